@@ -1,0 +1,184 @@
+"""Stack parameters: one validated file for every tunable and fixed number of the stack.
+
+The 11 tunable MPC weights (theta in the paper, section III.E) live in ``[mpc]`` beside the
+fixed MPC settings; grid, planner, tracker and robot limits have sections of their own.
+Every model forbids unknown keys so that a typo in a params file is an error naming the key,
+never a silent default. ``TUNABLE_BOUNDS`` is the search space the tuner samples from; the
+same bounds validate a params file, so a tuned theta always loads.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+# Search bounds of the 11 tunable parameters (REFERENCE_NOTES section 1, the authors' bounds).
+# log=True marks ranges that span more than a decade: the tuner samples those in log space.
+TUNABLE_BOUNDS: dict[str, tuple[float, float, bool]] = {
+    "Q_x": (50.0, 500.0, False),
+    "Q_y": (50.0, 500.0, False),
+    "Q_psi": (0.01, 15.0, True),
+    "Q_T": (20.0, 300.0, False),
+    "R_vx": (0.1, 3.0, True),
+    "R_vy": (0.1, 3.0, True),
+    "R_omega": (0.1, 3.0, True),
+    "R_jerk": (0.1, 5.0, True),
+    "W_obs": (50.0, 400.0, False),
+    "alpha_obs": (1.0, 8.0, False),
+    "r_obs": (0.35, 0.85, False),
+}
+TUNABLE_NAMES: tuple[str, ...] = tuple(TUNABLE_BOUNDS)
+
+
+class ParamsError(ValueError):
+    """A params file that cannot be read or fails validation; the message names file and key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=True)
+
+
+class MpcParams(_Section):
+    """Nonlinear MPC (eqs. 11-15): the 11 tunable weights and the fixed problem settings."""
+
+    Q_x: float = Field(200.0, description="position tracking weight, x [1/m^2]")
+    Q_y: float = Field(200.0, description="position tracking weight, y [1/m^2]")
+    Q_psi: float = Field(1.0, description="yaw tracking weight [1/rad^2]")
+    Q_T: float = Field(100.0, description="terminal weight multiplier: Q_T * Q on the last state")
+    R_vx: float = Field(1.0, description="control effort weight on vx [s^2/m^2]")
+    R_vy: float = Field(1.0, description="control effort weight on vy [s^2/m^2]")
+    R_omega: float = Field(0.5, description="control effort weight on omega [s^2/rad^2]")
+    R_jerk: float = Field(0.5, description="weight on ||u_k - u_{k-1}||^2")
+    W_obs: float = Field(200.0, description="sigmoid barrier height W")
+    alpha_obs: float = Field(4.0, description="sigmoid barrier steepness alpha [1/m]")
+    r_obs: float = Field(0.55, description="sigmoid barrier safety radius r [m]")
+
+    horizon: int = Field(50, ge=2, le=200, description="prediction steps N")
+    dt: float = Field(0.1, gt=0.0, le=1.0, description="prediction step [s]")
+    n_obstacles: int = Field(12, ge=1, le=64, description="M nearest LiDAR returns in the barrier")
+    obstacle_radius_m: float = Field(3.0, gt=0.0, description="search radius for barrier points [m]")
+    v_ref: float = Field(0.6, gt=0.0, le=2.0, description="reference cruise speed along the path [m/s]")
+    solver: Literal["ipopt", "rti"] = Field("ipopt", description="full IPOPT solve or one SQP step per tick")
+    max_iter: int = Field(100, ge=1, le=1000, description="IPOPT iteration cap")
+    failure_hold_s: float = Field(0.5, ge=0.0, description="how long a shifted plan may stand in after a failure [s]")
+
+    @model_validator(mode="after")
+    def _check_tunable_bounds(self) -> MpcParams:
+        for name, (low, high, _) in TUNABLE_BOUNDS.items():
+            value = getattr(self, name)
+            if not (math.isfinite(value) and low <= value <= high):
+                raise ValueError(f"mpc.{name} = {value!r} is outside its bounds [{low}, {high}]")
+        return self
+
+    def theta(self) -> dict[str, float]:
+        """The 11 tunable values, in ``TUNABLE_NAMES`` order."""
+        return {name: float(getattr(self, name)) for name in TUNABLE_NAMES}
+
+
+class GridParams(_Section):
+    """Local Gaussian occupancy grid (eq. 6) and the cloud filters in front of it."""
+
+    half_width_m: float = Field(5.0, gt=0.5, le=50.0, description="h_w: the grid is 2*h_w on a side [m]")
+    resolution_m: float = Field(0.25, gt=0.01, le=2.0, description="Delta, cell side [m]")
+    sigma_m: float = Field(0.05, gt=0.0, le=2.0, description="Gaussian spread sigma [m]")
+    inflation_m: float = Field(0.20, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
+    p_thresh: float = Field(0.45, gt=0.0, lt=1.0, description="hard obstacle threshold on P(c)")
+    ground_z_m: float = Field(0.05, description="returns below this height are ground [m]")
+    max_z_m: float = Field(1.5, description="returns above this height are ignored [m]")
+    self_radius_m: float = Field(0.30, ge=0.0, description="returns closer than this to the robot are its body [m]")
+    max_range_m: float = Field(15.0, gt=0.0, description="returns farther than this are dropped [m]")
+
+
+class GraphParams(_Section):
+    """Persistent topological navigation graph."""
+
+    node_spacing_m: float = Field(1.5, gt=0.1, description="a new node once the robot is this far from all nodes [m]")
+    edge_radius_m: float = Field(4.0, gt=0.1, description="line-of-sight edges to nodes within this range [m]")
+    frontier_spacing_m: float = Field(1.0, gt=0.1, description="spacing of frontier nodes on the grid edge [m]")
+    period_s: float = Field(0.5, gt=0.0, description="graph update period [s]")
+
+
+class PlannerParams(_Section):
+    """Rolling-horizon A* (eqs. 7-10)."""
+
+    period_s: float = Field(1.0, gt=0.0, description="replanning period [s]")
+    w_obs: float = Field(5.0, ge=0.0, description="soft obstacle weight in the edge cost")
+    resample_m: float = Field(0.20, gt=0.0, description="path resampling spacing [m]")
+    smooth_width: int = Field(5, ge=1, description="moving-average window (odd) in samples")
+
+
+class TrackerParams(_Section):
+    """20 Hz tracker turning the MPC prediction into body-frame cmd_vel."""
+
+    period_s: float = Field(0.05, gt=0.0, description="tracker period [s]")
+    kp_xy: float = Field(1.0, ge=0.0, description="position correction gain [1/s]")
+    kp_yaw: float = Field(1.0, ge=0.0, description="yaw correction gain [1/s]")
+    stale_after_s: float = Field(0.5, gt=0.0, description="plan, pose or scan older than this: command zero [s]")
+
+
+class RobotLimits(_Section):
+    """Body-frame velocity box of the robot (the MPC bounds and the tracker clamp)."""
+
+    vx_min: float = Field(-0.5, le=0.0, description="[m/s]")
+    vx_max: float = Field(1.0, gt=0.0, description="[m/s]")
+    vy_max: float = Field(0.5, ge=0.0, description="|vy| bound [m/s]")
+    omega_max: float = Field(1.5, gt=0.0, description="|omega| bound [rad/s]")
+
+
+class StackParams(_Section):
+    """Everything a stack instance reads from its params file."""
+
+    mpc: MpcParams = MpcParams()
+    grid: GridParams = GridParams()
+    graph: GraphParams = GraphParams()
+    planner: PlannerParams = PlannerParams()
+    tracker: TrackerParams = TrackerParams()
+    limits: RobotLimits = RobotLimits()
+
+    def with_theta(self, theta: dict[str, float]) -> StackParams:
+        """A copy with the tunable MPC values replaced (validated against the bounds)."""
+        unknown = set(theta) - set(TUNABLE_NAMES)
+        if unknown:
+            raise ParamsError(f"unknown tunable parameter(s): {', '.join(sorted(unknown))}")
+        mpc = MpcParams.model_validate({**self.mpc.model_dump(), **theta})
+        return self.model_copy(update={"mpc": mpc})
+
+
+def _describe(error: ValidationError) -> str:
+    first = error.errors()[0]
+    where = ".".join(str(part) for part in first["loc"]) or "<top level>"
+    return f"{where}: {first['msg']}"
+
+
+def parse_params(data: dict[str, object], source: str = "<params>") -> StackParams:
+    """Validate a params mapping; ``ParamsError`` names the source and the offending key."""
+    try:
+        return StackParams.model_validate(data)
+    except ValidationError as error:
+        raise ParamsError(f"{source}: {_describe(error)}") from None
+
+
+def load_params(path: str | Path | None) -> StackParams:
+    """Read a TOML params file (``None``: the built-in defaults, which equal params/baseline.toml)."""
+    if path is None:
+        return StackParams()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: no such params file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise ParamsError(f"{path}: cannot read params: {error}") from None
+    return parse_params(data, str(path))
+
+
+def dump_params(params: StackParams, path: str | Path, header: str = "") -> None:
+    """Write a params file that ``load_params`` reads back to the same values."""
+    text = tomli_w.dumps(params.model_dump())
+    comment = "".join(f"# {line}\n" for line in header.splitlines())
+    Path(path).write_text(comment + text)
