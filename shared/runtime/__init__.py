@@ -1,0 +1,1 @@
+"""Runtime shared by every service process: Zenoh configuration and the service shell."""

@@ -1,0 +1,53 @@
+"""Message models, the codec and the key layout of the bus."""
+
+from shared.schemas.codec import MessageError, decode, encode
+from shared.schemas.keys import DEFAULT_NAMESPACE, SERVICES, StackKeys
+from shared.schemas.messages import (
+    SCHEMA_VERSION,
+    Clock,
+    EpisodeRequest,
+    EpisodeResult,
+    EpisodeStart,
+    Goal,
+    Header,
+    Health,
+    JobResult,
+    Message,
+    MpcPlan,
+    NavGraphMsg,
+    OccupancyGridMsg,
+    PathMsg,
+    PointCloud,
+    Pose2D,
+    Ready,
+    TuningJob,
+    VelocityCommand,
+)
+
+__all__ = [
+    "DEFAULT_NAMESPACE",
+    "SCHEMA_VERSION",
+    "SERVICES",
+    "Clock",
+    "EpisodeRequest",
+    "EpisodeResult",
+    "EpisodeStart",
+    "Goal",
+    "Header",
+    "Health",
+    "JobResult",
+    "Message",
+    "MessageError",
+    "MpcPlan",
+    "NavGraphMsg",
+    "OccupancyGridMsg",
+    "PathMsg",
+    "PointCloud",
+    "Pose2D",
+    "Ready",
+    "StackKeys",
+    "TuningJob",
+    "VelocityCommand",
+    "decode",
+    "encode",
+]

@@ -1,0 +1,161 @@
+"""``navstack``: the command line of the navigation stack.
+
+Every subcommand parses here and runs in the module that owns its concept. A bad argument or a
+missing file prints one line saying what is wrong and exits 2; no traceback reaches the user.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
+
+
+class UsageError(Exception):
+    """A user mistake: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return path
+
+
+def _pose(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+    if len(values) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"expected x,y or x,y,yaw, got {text!r}")
+    return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _add_zenoh(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--zenoh-listen", default=DEFAULT_ENDPOINT,
+                        help=f"endpoint of the stack's Zenoh router (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--namespace", default="nav", help="key prefix of this stack instance (default nav)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="navstack", description="Map-free navigation stack with a self-tuning nonlinear MPC.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    up = sub.add_parser("up", help="start a launch profile's services under the supervisor")
+    up.add_argument("--profile", default="sim", help="launch profile in deploy/launch (sim, go2, ...)")
+    up.add_argument("--world", help="world name or file for the sim profile")
+    up.add_argument("--params", type=_existing_file, help="stack params TOML")
+    up.add_argument("--realtime", action="store_true", help="wall-clock loops instead of lock-step")
+    up.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
+    up.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    _add_zenoh(up)
+
+    run = sub.add_parser("run", help="run a suite of missions through the real service processes")
+    run.add_argument("--world", required=True, help="world name (E1, E2, E3, office, warehouse) or file")
+    run.add_argument("--suite", default="all", help="task suite of the world (all, smoke, train, ...)")
+    run.add_argument("--params", type=_existing_file, help="stack params TOML (default params/baseline.toml)")
+    run.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
+    run.add_argument("--seed", type=_positive_int, default=0)
+    run.add_argument("--start", type=_pose, help="ad-hoc start x,y[,yaw] (with --goal)")
+    run.add_argument("--goal", type=_pose, action="append", help="ad-hoc goal x,y (repeatable, in order)")
+    run.add_argument("--json", type=Path, help="write per-task results and a summary as JSON")
+    run.add_argument("--png", type=Path, help="write one picture per task into this folder")
+    run.add_argument("--record", type=Path, help="record the run's bus traffic to an MCAP file")
+    run.add_argument("--log-dir", type=Path, default=Path("logs"))
+    _add_zenoh(run)
+
+    tune = sub.add_parser("tune", help="Bayesian tuning of the MPC weights over a farm of sim+stack workers")
+    tune.add_argument("rest", nargs=argparse.REMAINDER)
+
+    worker = sub.add_parser("worker", help="serve tuning jobs with K sim+stack slots")
+    worker.add_argument("rest", nargs=argparse.REMAINDER)
+
+    evaluate = sub.add_parser("eval", help="compare params sets on worlds (Table I)")
+    evaluate.add_argument("rest", nargs=argparse.REMAINDER)
+
+    bench = sub.add_parser("bench", help="benchmarks that print figures")
+    bench_sub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)
+    bench_sim = bench_sub.add_parser("sim", help="LiDAR ray casting and sim stepping speed")
+    bench_sim.add_argument("--world", default="E2")
+    bench_sim.add_argument("--json", type=Path)
+    bench_mpc = bench_sub.add_parser("mpc", help="closed-loop MPC solvers side by side")
+    bench_mpc.add_argument("--json", type=Path)
+
+    world = sub.add_parser("world", help="inspect world files")
+    world_sub = world.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
+    info = world_sub.add_parser("info", help="obstacle count, bounding box, free space")
+    info.add_argument("world", help="world name or file")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    show = world_sub.add_parser("show", help="draw the world top-down")
+    show.add_argument("world", help="world name or file")
+    show.add_argument("--png", type=Path, required=True)
+    return parser
+
+
+def _not_yet(issue: int, what: str) -> Callable[[argparse.Namespace], int]:
+    def handler(_: argparse.Namespace) -> int:
+        print(f"navstack: '{what}' arrives with issue #{issue}; not available yet", file=sys.stderr)
+        return 2
+
+    return handler
+
+
+def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
+    if args.command == "up":
+        from navstack.up import up
+
+        return up
+    if args.command == "run":
+        from navstack.mission import run
+
+        return run
+    if args.command == "world":
+        from navstack.world_cmd import world
+
+        return world
+    if args.command == "bench":
+        from navstack.bench import bench
+
+        return bench
+    if args.command == "tune":
+        return _not_yet(6, "navstack tune")
+    if args.command == "worker":
+        return _not_yet(6, "navstack worker")
+    return _not_yet(7, "navstack eval")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _handler(args)(args)
+    except UsageError as error:
+        print(f"navstack {args.command}: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("navstack: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Starting one stack instance (router + services) and watching it over Zenoh.
+
+Shared by ``navstack up``, ``navstack run`` and the farm worker's slots: each builds the launch
+variables the same way and waits for the same liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+import zenoh
+
+from deploy.supervisor import LaunchError, Supervisor, load_launch
+from shared.runtime.zenoh_config import ConfigError, check_endpoint, open_session
+from shared.schemas import StackKeys
+from shared.schemas.keys import check_namespace
+
+
+def connect_endpoint(listen: str) -> str:
+    """The endpoint a local process dials to reach a router listening on ``listen``."""
+    proto, _, address = listen.partition("/")
+    host, _, port = address.rpartition(":")
+    if host in {"0.0.0.0", "[::]", ""}:
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+def launch_variables(namespace: str, zenoh_listen: str, params: Path | None, realtime: bool,
+                     world: str | None = None) -> dict[str, str]:
+    try:
+        check_endpoint(zenoh_listen)
+        check_namespace(namespace)
+    except (ConfigError, ValueError) as error:
+        raise LaunchError(str(error)) from None
+    return {
+        "namespace": namespace,
+        "zenoh_listen": zenoh_listen,
+        "zenoh_connect": connect_endpoint(zenoh_listen),
+        "params": str(params.resolve()) if params else "",
+        "clock": "--realtime" if realtime else "--lockstep",
+        "world": world or "",
+    }
+
+
+def make_supervisor(profile: str, variables: dict[str, str], log_dir: Path, start_router: bool = True,
+                    echo: bool = False) -> Supervisor:
+    return Supervisor(load_launch(profile), variables, log_dir, start_router=start_router, echo=echo)
+
+
+class AliveWatcher:
+    """Tracks which services of a namespace hold their liveliness token."""
+
+    def __init__(self, session: zenoh.Session, keys: StackKeys) -> None:
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._prefix = keys.alive("")
+        self._subscriber = session.liveliness().declare_subscriber(keys.alive_all, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr)[len(self._prefix):]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+
+    @property
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def wait_for(self, services: Iterable[str], timeout_s: float,
+                 supervisor: Supervisor | None = None) -> set[str]:
+        """Wait until every service is alive; return those still missing at the timeout."""
+        wanted = set(services)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if supervisor is not None:
+                supervisor.poll()
+            missing = wanted - self.alive
+            if not missing:
+                return set()
+            time.sleep(0.05)
+        return wanted - self.alive
+
+
+def monitor_session(zenoh_listen: str) -> zenoh.Session:
+    return open_session("peer", connect=[connect_endpoint(zenoh_listen)])

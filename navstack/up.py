@@ -1,0 +1,63 @@
+"""``navstack up``: run a launch profile in the foreground until Ctrl-C (or ``--duration``)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+
+from deploy.supervisor import LaunchError, load_launch
+from navstack.cli import UsageError
+from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
+from shared.schemas import StackKeys
+
+STATUS_PERIOD_S = 5.0
+
+
+def up(args: argparse.Namespace) -> int:
+    try:
+        launch = load_launch(args.profile)
+        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, args.world)
+        if args.world:
+            from services.sim.world import WorldError, load_world
+
+            try:
+                load_world(args.world)
+            except WorldError as error:
+                raise UsageError(str(error)) from None
+        supervisor = make_supervisor(args.profile, variables, args.log_dir / args.namespace, echo=True)
+    except LaunchError as error:
+        raise UsageError(str(error)) from None
+    expected = [p.name for p in launch.process if not p.router]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    supervisor.start()
+    session = monitor_session(args.zenoh_listen)
+    try:
+        watcher = AliveWatcher(session, StackKeys(args.namespace))
+        missing = watcher.wait_for(expected, 20.0, supervisor)
+        if missing:
+            print(f"navstack up: not alive after 20 s: {', '.join(sorted(missing))} (see {args.log_dir})",
+                  file=sys.stderr)
+        else:
+            print(f"navstack up: {', '.join(expected)} alive under {args.namespace}/ on {args.zenoh_listen}",
+                  file=sys.stderr, flush=True)
+        deadline = time.monotonic() + args.duration if args.duration else float("inf")
+        next_status = time.monotonic() + STATUS_PERIOD_S
+        while not stop.is_set() and time.monotonic() < deadline:
+            supervisor.poll()
+            if time.monotonic() >= next_status:
+                next_status += STATUS_PERIOD_S
+                alive = watcher.alive
+                restarts = sum(c.restarts for c in supervisor.children)
+                line = " ".join(f"{n}:{'up' if n in alive else 'DOWN'}" for n in expected)
+                print(f"navstack up: {line} restarts={restarts}", file=sys.stderr, flush=True)
+            stop.wait(0.1)
+    finally:
+        supervisor.stop()
+        session.close()
+    print("navstack up: stopped", file=sys.stderr)
+    return 0

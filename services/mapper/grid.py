@@ -1,0 +1,220 @@
+"""Local Gaussian occupancy grid (paper section III.B, eq. 6), rebuilt from every LiDAR scan.
+
+Method: filter the cloud (``filter_cloud``), then for every cell centre find the 2-D distance
+``d`` to the nearest return with a KD-tree (``scipy.spatial.cKDTree``) and map it to an
+occupancy value ``P(c)``.
+
+Change from the paper. Eq. 6, ``P = 1 - Phi(d / sigma)``, is at most 0.5 (at d = 0): with
+sigma = 0.05 m and P_thresh = 0.45 a cell is hard-blocked only when a return lies within 6 mm of
+its centre, so a thin wall whose returns fall between cell centres blocks nothing and A* plans
+through it. We use instead
+
+    P(c) = 2 * (1 - Phi(max(0, d - r_c) / sigma)),    r_c = max(inflation_m, resolution / sqrt(2))
+
+which is 1 within the contact radius ``r_c`` (the robot radius) and keeps the paper's Gaussian
+fall-off, now from 1 to 0, beyond it. ``r_c`` is never below half a cell diagonal: a return
+anywhere inside a cell then sets that cell to 1, so every cell a wall passes through is blocked.
+Those cells form a 4-connected chain, which 8-connected A* cannot cross diagonally. The hard
+obstacle radius is ``r_c + sigma * Phi^-1(1 - P_thresh / 2)`` (0.238 m with the defaults).
+
+Conventions: the grid is square, of side ``2 * half_width_m``, its lower-left corner snapped to a
+multiple of the resolution so that cells do not shift by fractions of a cell from scan to scan.
+Cell ``(ix, iy)`` has its centre at ``origin + (i + 0.5) * resolution`` and is stored at
+``prob[iy, ix]``. Heights are measured above the ground plane z = 0 of the world frame, so low
+obstacles (a 0.15 m step) survive the ground filter whatever the sensor height.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+from scipy.special import ndtr
+
+from shared.params import GridParams
+
+Cell = tuple[int, int]
+"""A grid cell as (ix, iy): column along x, row along y."""
+
+FloatArray = NDArray[np.float64]
+
+
+def _as_xy(value: ArrayLike, name: str) -> tuple[float, float]:
+    xy = np.asarray(value, dtype=float)
+    if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+        raise ValueError(f"{name} must be two finite numbers (x, y), got {value!r}")
+    return float(xy[0]), float(xy[1])
+
+
+def _centers(origin_xy: tuple[float, float], resolution: float, cells: ArrayLike) -> FloatArray:
+    return np.asarray(origin_xy) + (np.asarray(cells, dtype=float) + 0.5) * resolution
+
+
+def _as_points(points: ArrayLike, name: str = "points") -> FloatArray:
+    array = np.asarray(points, dtype=float)
+    if array.ndim != 2 or array.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (N, 3) or (N, 2), got {array.shape}")
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid:
+    """A robot-centred occupancy grid: ``prob[iy, ix]`` in [0, 1], float32, read-only."""
+
+    origin_xy: tuple[float, float]  # lower-left corner of cell (0, 0), world frame [m]
+    resolution: float  # cell side Delta [m]
+    prob: NDArray[np.float32]  # (ny, nx) occupancy P(c)
+    p_thresh: float  # hard-obstacle threshold the grid was built for
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.resolution) and self.resolution > 0.0):
+            raise ValueError(f"resolution must be a positive number of metres, got {self.resolution!r}")
+        if self.prob.ndim != 2 or min(self.prob.shape) < 1:
+            raise ValueError(f"prob must be a non-empty (ny, nx) array, got shape {self.prob.shape}")
+        if not 0.0 < self.p_thresh <= 1.0:
+            raise ValueError(f"p_thresh must lie in (0, 1], got {self.p_thresh!r}")
+        self.prob.setflags(write=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ny, nx)."""
+        ny, nx = self.prob.shape
+        return int(ny), int(nx)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of the covered square [m]."""
+        ny, nx = self.shape
+        x0, y0 = self.origin_xy
+        return x0, y0, x0 + nx * self.resolution, y0 + ny * self.resolution
+
+    @cached_property
+    def blocked(self) -> NDArray[np.bool_]:
+        """(ny, nx) mask of hard obstacles, ``prob >= p_thresh``."""
+        mask = self.prob >= self.p_thresh
+        mask.setflags(write=False)
+        return mask
+
+    def contains(self, xy: ArrayLike) -> bool:
+        """Whether a world point lies inside the grid (lower and left edges included)."""
+        x, y = _as_xy(xy, "xy")
+        x_min, y_min, x_max, y_max = self.bounds
+        return x_min <= x < x_max and y_min <= y < y_max
+
+    def in_bounds(self, cell: Cell) -> bool:
+        ny, nx = self.shape
+        return 0 <= cell[0] < nx and 0 <= cell[1] < ny
+
+    def world_to_cell(self, xy: ArrayLike) -> Cell:
+        """The cell holding a world point; it may lie outside the grid (check ``in_bounds``)."""
+        x, y = _as_xy(xy, "xy")
+        return (
+            math.floor((x - self.origin_xy[0]) / self.resolution),
+            math.floor((y - self.origin_xy[1]) / self.resolution),
+        )
+
+    def cell_to_world(self, cell: Cell) -> tuple[float, float]:
+        """The world coordinates of a cell centre [m]."""
+        centre = self.cell_centers(np.asarray([cell]))[0]
+        return float(centre[0]), float(centre[1])
+
+    def cell_centers(self, cells: NDArray[np.integer]) -> FloatArray:
+        """World centres (K, 2) of cells given as a (K, 2) array of (ix, iy)."""
+        return _centers(self.origin_xy, self.resolution, cells)
+
+    def segment_cells(self, a: ArrayLike, b: ArrayLike) -> tuple[NDArray[np.intp], FloatArray]:
+        """Every grid cell the segment a-b passes through, in order, with the length inside each.
+
+        Exact traversal (the segment is cut at every cell border it crosses), so a segment that
+        clips a blocked cell's corner is seen to touch it. Returns cells (K, 2) as (ix, iy) and
+        lengths (K,) [m]; parts of the segment outside the grid are left out.
+        """
+        pa = (np.asarray(_as_xy(a, "a")) - self.origin_xy) / self.resolution
+        pb = (np.asarray(_as_xy(b, "b")) - self.origin_xy) / self.resolution
+        delta = pb - pa
+        cuts = [np.array([0.0, 1.0])]
+        for axis in (0, 1):
+            if delta[axis] != 0.0:
+                low, high = sorted((pa[axis], pb[axis]))
+                borders = np.arange(math.ceil(low), math.floor(high) + 1, dtype=float)
+                cuts.append((borders - pa[axis]) / delta[axis])
+        t = np.unique(np.clip(np.concatenate(cuts), 0.0, 1.0))
+        if t.size < 2:  # a == b: the single cell holding the point
+            t = np.array([0.0, 1.0])
+        mids = pa + 0.5 * (t[:-1] + t[1:])[:, None] * delta
+        cells = np.floor(mids).astype(np.intp)
+        lengths = np.diff(t) * float(np.hypot(*delta)) * self.resolution
+        ny, nx = self.shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
+        return cells[inside], lengths[inside]
+
+
+def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> FloatArray:
+    """Keep the returns that can be obstacles: an (M, 3) subset of the (N, 3) world-frame cloud.
+
+    Dropped: non-finite rows; ground (z < ground_z_m) and overhead (z > max_z_m) returns, heights
+    above the world ground plane z = 0; the robot's own body (horizontal distance to the robot
+    below self_radius_m); returns beyond max_range_m horizontally.
+    """
+    cloud = _as_points(points)
+    if cloud.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {cloud.shape}")
+    rx, ry = _as_xy(robot_xy, "robot_xy")
+    finite = np.all(np.isfinite(cloud), axis=1)
+    cloud = cloud[finite]
+    z = cloud[:, 2]
+    horizontal = np.hypot(cloud[:, 0] - rx, cloud[:, 1] - ry)
+    keep = (
+        (z >= params.ground_z_m)
+        & (z <= params.max_z_m)
+        & (horizontal >= params.self_radius_m)
+        & (horizontal <= params.max_range_m)
+    )
+    return cloud[keep]
+
+
+def grid_geometry(center_xy: ArrayLike, params: GridParams) -> tuple[tuple[float, float], int]:
+    """Origin (lower-left corner, snapped to the resolution) and cells per side of the grid."""
+    cx, cy = _as_xy(center_xy, "center_xy")
+    res = params.resolution_m
+    n = math.ceil(2.0 * params.half_width_m / res - 1e-9)
+    half = 0.5 * n * res
+    origin = (round((cx - half) / res) * res, round((cy - half) / res) * res)
+    return origin, n
+
+
+def nearest_return_distance(centers: FloatArray, points_xy: FloatArray) -> FloatArray:
+    """2-D distance from each centre (K, 2) to its nearest point in (M, 2), by KD-tree; inf if M = 0."""
+    if len(points_xy) == 0:
+        return np.full(len(centers), np.inf)
+    distance, _ = cKDTree(points_xy).query(centers, k=1)
+    return np.asarray(distance, dtype=float)
+
+
+def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArray:
+    """P = 2 * (1 - Phi(max(0, d - r_c) / sigma)); see the module docstring for why not eq. 6 as printed."""
+    contact = max(params.inflation_m, params.resolution_m / math.sqrt(2.0))
+    excess = np.maximum(np.asarray(distance, dtype=float) - contact, 0.0)
+    return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
+
+
+def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> OccupancyGrid:
+    """The occupancy grid around ``center_xy`` from filtered returns (N, 3) or (N, 2), world frame.
+
+    Only x and y of the returns matter here: the height filtering is ``filter_cloud``'s job.
+    """
+    cloud = _as_points(points)
+    if not np.all(np.isfinite(cloud)):
+        raise ValueError("points contain NaN or inf: pass them through filter_cloud first")
+    origin, n = grid_geometry(center_xy, params)
+    index = np.arange(n)
+    ix, iy = np.meshgrid(index, index)  # (ny, nx) each, row = iy
+    cells = np.column_stack([ix.ravel(), iy.ravel()])
+    centers = _centers(origin, params.resolution_m, cells)
+    distance = nearest_return_distance(centers, cloud[:, :2])
+    prob = occupancy_from_distance(distance, params).reshape(n, n).astype(np.float32)
+    return OccupancyGrid(origin_xy=origin, resolution=params.resolution_m, prob=prob, p_thresh=params.p_thresh)

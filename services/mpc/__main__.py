@@ -1,0 +1,5 @@
+import sys
+
+from services.mpc.service import main
+
+sys.exit(main())

@@ -1,0 +1,372 @@
+"""Nonlinear MPC of paper section III.D (eqs. 11-15): CasADi multiple shooting, IPOPT or RTI.
+
+Problem (built once per controller, in SX; each tick only parameter values change):
+
+    min  sum_{k<N} [e_k'Q e_k + u_k'R u_k + R_jerk |u_k - u_{k-1}|^2 + J_obs(x_k)]
+         + Q_T e_N'Q e_N + J_obs(x_N)
+    s.t. x_0 = x0,  x_{k+1} = f(x_k, u_k) (holonomic forward Euler, eq. 11),  u in the box
+
+with u_{-1} the previously applied command, J_obs the sigmoid barrier in its tanh form
+W/2 (1 - tanh(alpha/2 (d - r))) over the M nearest LiDAR points (eq. 14), and every weight a
+parameter, so a tuner can change theta without a rebuild.
+
+Yaw error: the quadratic term on e_psi uses the smooth periodic 2 (1 - cos e_psi) instead of
+e_psi^2. It equals e_psi^2 to fourth order, has no 2*pi jump at +-pi (the reference code's bug)
+and, unlike atan2(sin e, cos e)^2, no kink at e = +-pi for a Newton method to trip on.
+
+Solvers (``MpcParams.solver``), behind the same ``solve``:
+- "ipopt": full solve; MUMPS, shifted primal and dual warm start (lam_x0, lam_g0 with
+  warm_start_init_point and a small mu_init: about 30% fewer iterations than primal only).
+- "rti": real-time iteration, one SQP step per tick (sqpmethod, max_iter 1, no line search,
+  exact Hessian convexified by regularisation; the eigen-based strategies silently return the
+  initial guess in CasADi 3.8.2). QP solver: osqp, whose time stayed bounded where qrqp showed
+  rare 70-120 ms spikes. RTI needs a converged point to start from, so the first tick of an
+  episode (and the tick after any failure) is a full IPOPT solve. A poor step (QP failure,
+  non-finite values, dynamics/initial-state residual above ``RTI_MAX_RESIDUAL`` or a cost
+  above ``RTI_COST_JUMP`` times the cost of the shifted guess) is replaced by a full IPOPT
+  solve in the same tick: one slow tick is better than following a bad step.
+
+``MpcPolicy`` turns solve results into the plan to publish: on failure the last good plan,
+shifted by the elapsed time, for at most ``failure_hold_s``, then none (zero command). It never
+locks out: the next successful solve is published as usual.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from services.mpc.reference import nearest_obstacles, reference_trajectory
+from services.mpc.tracker import shift_plan
+from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
+
+FloatArray = NDArray[np.float64]
+
+NX = 3  # state (p_x [m], p_y [m], psi [rad])
+NU = 3  # control (v_x [m/s], v_y [m/s], omega [rad/s]), body frame
+DIST_EPS = 1e-6  # epsilon under the barrier's square root [m^2] (eq. 14)
+
+# RTI step acceptance (see module docstring). The residual is max |x_0 - x0, x_{k+1} - f(x_k, u_k)|
+# [m or rad] after the step; a good warm-started step leaves it below 1e-3.
+RTI_MAX_RESIDUAL = 0.05
+RTI_COST_JUMP = 2.0  # accepted cost <= RTI_COST_JUMP * cost(shifted guess) + RTI_COST_SLACK
+RTI_COST_SLACK = 1.0
+
+IPOPT_OPTIONS: dict[str, Any] = {
+    "print_time": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.linear_solver": "mumps",
+    "ipopt.tol": 1e-6,
+    "ipopt.acceptable_tol": 1e-4,
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+    "ipopt.warm_start_slack_bound_push": 1e-6,
+    "ipopt.mu_init": 1e-3,
+}
+
+RTI_OPTIONS: dict[str, Any] = {
+    "print_time": False,
+    "print_header": False,
+    "print_iteration": False,
+    "print_status": False,
+    "error_on_fail": False,
+    "max_iter": 1,
+    "max_iter_ls": 0,
+    "hessian_approximation": "exact",
+    "convexify_strategy": "regularize",
+    "convexify_margin": 1e-6,
+    "qpsol": "osqp",
+    "qpsol_options": {
+        "error_on_fail": False,
+        "warm_start_primal": True,
+        "warm_start_dual": True,
+        "osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000, "polish": False},
+    },
+}
+
+
+class MpcInputError(ValueError):
+    """An input to the MPC (pose, path, obstacles, weights) with the wrong shape or value."""
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """One tick's result. ``states``/``controls`` are the plan; garbage when ``success`` is false."""
+
+    states: FloatArray  # (N+1, 3) [m, m, rad], states[0] = x0
+    controls: FloatArray  # (N, 3) body frame [m/s, m/s, rad/s]
+    solve_ms: float  # wall time of the solver call(s) [ms]
+    iterations: int  # solver iterations (RTI: 1, plus IPOPT's on a fallback)
+    status: str  # solver return status; "rti" for an accepted RTI step, "rti->ipopt:..." on fallback
+    cost: float  # objective value J at the returned point
+    success: bool
+    reference: FloatArray  # (N+1, 3) the reference tracked this tick
+
+
+def _barrier(position: ca.SX, obstacles: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
+    """Sum over obstacle columns of W/2 (1 - tanh(alpha/2 (d - r))) (eq. 14, overflow-free form)."""
+    dx = position[0] - obstacles[0, :]
+    dy = position[1] - obstacles[1, :]
+    d = ca.sqrt(dx * dx + dy * dy + DIST_EPS)
+    return ca.sum2(w / 2 * (1 - ca.tanh(alpha / 2 * (d - r))))
+
+
+def _dynamics(x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
+    """Holonomic forward-Euler step (eq. 11): body-frame velocity rotated by the yaw."""
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    return ca.vertcat(x[0] + (u[0] * c - u[1] * s) * dt, x[1] + (u[0] * s + u[1] * c) * dt, x[2] + u[2] * dt)
+
+
+class MpcController:
+    """The MPC of eqs. 11-14 for one robot: build once, then ``solve`` every tick.
+
+    Not thread-safe (it owns the warm start). Decision vector: all states then all controls,
+    column by column; parameter vector: x0, reference, obstacles, u_prev, theta.
+    """
+
+    def __init__(self, params: MpcParams, limits: RobotLimits) -> None:
+        self.params = params
+        self.limits = limits
+        n, m = params.horizon, params.n_obstacles
+        self.n, self.m = n, m
+        self.n_w = NX * (n + 1) + NU * n
+        self.n_g = NX * (n + 1)
+
+        # Variables and parameters.
+        xs = ca.SX.sym("X", NX, n + 1)
+        us = ca.SX.sym("U", NU, n)
+        x0 = ca.SX.sym("x0", NX)
+        ref = ca.SX.sym("ref", NX, n + 1)
+        obs = ca.SX.sym("obs", 2, m)
+        u_prev = ca.SX.sym("u_prev", NU)
+        theta = ca.SX.sym("theta", len(TUNABLE_NAMES))
+        th = dict(zip(TUNABLE_NAMES, ca.vertsplit(theta), strict=True))
+        w = ca.veccat(xs, us)
+        p = ca.vertcat(x0, ca.vec(ref), ca.vec(obs), u_prev, theta)
+        self.n_p = p.shape[0]
+
+        # Objective (eq. 12-14).
+        def tracking(k: int) -> ca.SX:
+            e = xs[:, k] - ref[:, k]
+            return th["Q_x"] * e[0] ** 2 + th["Q_y"] * e[1] ** 2 + th["Q_psi"] * 2 * (1 - ca.cos(e[2]))
+
+        def barrier(k: int) -> ca.SX:
+            return _barrier(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
+
+        cost = th["Q_T"] * tracking(n) + barrier(n)
+        for k in range(n):
+            du = us[:, k] - (u_prev if k == 0 else us[:, k - 1])
+            cost += tracking(k) + barrier(k)
+            cost += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
+            cost += th["R_jerk"] * ca.sumsqr(du)
+
+        # Constraints: initial state and multiple-shooting continuity, all equalities.
+        g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
+        nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
+        self.objective = ca.Function("mpc_cost", [w, p], [cost], ["w", "p"], ["J"])
+        self.constraints = ca.Function("mpc_g", [w, p], [nlp["g"]], ["w", "p"], ["g"])
+
+        # Bounds: only the controls are boxed.
+        lower = np.tile([limits.vx_min, -limits.vy_max, -limits.omega_max], n)
+        upper = np.tile([limits.vx_max, limits.vy_max, limits.omega_max], n)
+        self.lbw = np.concatenate((np.full(NX * (n + 1), -np.inf), lower))
+        self.ubw = np.concatenate((np.full(NX * (n + 1), np.inf), upper))
+
+        self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, {**IPOPT_OPTIONS, "ipopt.max_iter": params.max_iter})
+        self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, RTI_OPTIONS) if params.solver == "rti" else None
+        self._theta = np.array([params.theta()[name] for name in TUNABLE_NAMES])
+        self._warm: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (w, lam_x, lam_g)
+
+    # -- configuration ---------------------------------------------------------------------
+
+    def set_weights(self, theta: Mapping[str, float]) -> None:
+        """Replace some or all of the 11 tunable weights (validated against their bounds); no rebuild."""
+        unknown = set(theta) - set(TUNABLE_NAMES)
+        if unknown:
+            raise MpcInputError(f"unknown MPC weight(s): {', '.join(sorted(unknown))}")
+        try:
+            checked = MpcParams.model_validate({**self.params.model_dump(), **theta})
+        except ValueError as error:
+            raise MpcInputError(f"invalid MPC weights: {error}") from None
+        self.params = checked
+        self._theta = np.array([checked.theta()[name] for name in TUNABLE_NAMES])
+
+    def reset(self) -> None:
+        """Forget the warm start (new episode or after a failure)."""
+        self._warm = None
+
+    # -- numeric helpers -------------------------------------------------------------------
+
+    def parameters(self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray) -> FloatArray:
+        """The NLP parameter vector for these inputs and the current weights."""
+        return np.concatenate((x0, reference.reshape(-1), obstacles.reshape(-1), u_prev, self._theta))
+
+    def split(self, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Decision vector -> states (N+1, 3), controls (N, 3)."""
+        k = NX * (self.n + 1)
+        return w[:k].reshape(self.n + 1, NX), w[k:].reshape(self.n, NU)
+
+    def _initial_guess(self, x0: FloatArray, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Warm start shifted by one step, or (cold) the reference states and zero controls."""
+        if self._warm is None:
+            states, controls = reference.copy(), np.zeros((self.n, NU))
+            states[0] = x0
+            return np.concatenate((states.reshape(-1), controls.reshape(-1))), np.zeros(self.n_w), np.zeros(self.n_g)
+        w, lam_x, lam_g = self._warm
+        nx = NX * (self.n + 1)
+        w = np.concatenate((_shift(w[:nx], NX), _shift(w[nx:], NU)))
+        w[:NX] = x0
+        lam_x = np.concatenate((_shift(lam_x[:nx], NX), _shift(lam_x[nx:], NU)))
+        return w, lam_x, _shift(lam_g, NX)
+
+    # -- solve -----------------------------------------------------------------------------
+
+    def solve(
+        self, x0: object, path: object, obstacle_points: object, u_prev: object = (0.0, 0.0, 0.0)
+    ) -> MpcSolution:
+        """One MPC tick. All inputs in the world frame: x0 (x, y, psi), path (K, 2), points (P, 2|3).
+
+        ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1}).
+        Never raises on solver failure: check ``success``.
+        """
+        try:
+            reference = reference_trajectory(path, x0, self.params.v_ref, self.n, self.params.dt)
+            pose = np.asarray(x0, dtype=np.float64).reshape(NX)
+            obstacles = nearest_obstacles(obstacle_points, pose, self.m, self.params.obstacle_radius_m)
+        except ValueError as error:
+            raise MpcInputError(str(error)) from None
+        u_last = np.asarray(u_prev, dtype=np.float64).reshape(-1)
+        if u_last.shape != (NU,) or not np.all(np.isfinite(u_last)):
+            raise MpcInputError(f"u_prev must be 3 finite numbers, got {np.asarray(u_prev).tolist()!r}")
+        p = self.parameters(pose, reference, obstacles, u_last)
+        guess = self._initial_guess(pose, reference)
+
+        if self._rti is not None and self._warm is not None:
+            result, elapsed, status = self._rti_step(guess, p)
+            iterations = 1
+            if result is None:
+                result, more_ms, iterations_ipopt, ipopt_status = self._ipopt_solve(guess, p)
+                elapsed += more_ms
+                iterations += iterations_ipopt
+                status = f"rti->ipopt:{status}:{ipopt_status}"
+                success = ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+            else:
+                success = True
+        else:
+            result, elapsed, iterations, status = self._ipopt_solve(guess, p)
+            success = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+        w = np.asarray(result["x"]).reshape(-1)
+        success = success and bool(np.all(np.isfinite(w)))
+        if success:
+            self._warm = (w, np.asarray(result["lam_x"]).reshape(-1), np.asarray(result["lam_g"]).reshape(-1))
+        else:
+            self._warm = None
+        states, controls = self.split(w)
+        return MpcSolution(
+            states=states,
+            controls=controls,
+            solve_ms=elapsed,
+            iterations=iterations,
+            status=status,
+            cost=float(result["f"]),
+            success=success,
+            reference=reference,
+        )
+
+    def _ipopt_solve(self, guess: tuple[FloatArray, ...], p: FloatArray) -> tuple[dict[str, Any], float, int, str]:
+        w0, lam_x0, lam_g0 = guess
+        start = time.perf_counter()
+        result = self._ipopt(
+            x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0
+        )
+        elapsed = (time.perf_counter() - start) * 1e3
+        stats = self._ipopt.stats()
+        return result, elapsed, int(stats.get("iter_count", 0)), str(stats.get("return_status", "unknown"))
+
+    def _rti_step(self, guess: tuple[FloatArray, ...], p: FloatArray) -> tuple[dict[str, Any] | None, float, str]:
+        """One SQP step; the result, or ``None`` with the reason when the step is poor."""
+        assert self._rti is not None
+        w0, lam_x0, lam_g0 = guess
+        start = time.perf_counter()
+        result = self._rti(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
+        elapsed = (time.perf_counter() - start) * 1e3
+        w = np.asarray(result["x"]).reshape(-1)
+        g = np.asarray(result["g"]).reshape(-1)
+        cost = float(result["f"])
+        stats = self._rti.stats()
+        status = str(stats.get("return_status", "unknown"))
+        if status not in ("Maximum_Iterations_Exceeded", "Solve_Succeeded"):
+            return None, elapsed, f"qp:{status}"
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(g)) and math.isfinite(cost)):
+            return None, elapsed, "non-finite"
+        if float(np.max(np.abs(g))) > RTI_MAX_RESIDUAL:
+            return None, elapsed, "residual"
+        guess_cost = float(self.objective(w0, p))
+        if cost > RTI_COST_JUMP * guess_cost + RTI_COST_SLACK:
+            return None, elapsed, "cost-jump"
+        return result, elapsed, "rti"
+
+
+def _shift(values: FloatArray, block: int) -> FloatArray:
+    """Drop the first ``block`` entries and repeat the last block (a one-step receding shift)."""
+    return np.concatenate((values[block:], values[-block:]))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan to publish: states (N+1, 3), controls (N, 3), step dt [s], time of states[0] [s]."""
+
+    states: FloatArray
+    controls: FloatArray
+    dt: float
+    stamp_s: float
+
+
+class MpcPolicy:
+    """Failure policy between the solver and the publisher.
+
+    ``update`` returns the plan to publish now: the new plan after a success; after a failure
+    the last good plan shifted by the time elapsed since it, while that is within
+    ``hold_s``; otherwise ``None`` (publish no plan: the tracker commands zero). A later
+    success always resumes normal operation; there is no lockout.
+    """
+
+    def __init__(self, hold_s: float, dt: float) -> None:
+        if not (hold_s >= 0.0 and dt > 0.0):
+            raise ValueError(f"need hold_s >= 0 and dt > 0, got hold_s={hold_s}, dt={dt}")
+        self.hold_s = hold_s
+        self.dt = dt
+        self.state = "idle"  # "ok" | "holding" | "stopped" | "idle" (no plan yet)
+        self._last: Plan | None = None
+
+    def update(self, solution: MpcSolution, now_s: float) -> Plan | None:
+        """The plan to publish at time ``now_s`` [s] given this tick's ``solution``."""
+        if solution.success:
+            self._last = Plan(solution.states, solution.controls, self.dt, now_s)
+            self.state = "ok"
+            return self._last
+        if self._last is None:
+            self.state = "idle"
+            return None
+        elapsed = now_s - self._last.stamp_s
+        if elapsed > self.hold_s:
+            self.state = "stopped"
+            return None
+        self.state = "holding"
+        states, controls = shift_plan(self._last.states, self._last.controls, self.dt, elapsed)
+        return Plan(states, controls, self.dt, now_s)
+
+    def reset(self) -> None:
+        """Forget the last plan (new episode)."""
+        self._last = None
+        self.state = "idle"

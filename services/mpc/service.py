@@ -1,0 +1,122 @@
+"""mpc service: path + pose + cloud in, ``<ns>/control/plan`` out at 10 Hz.
+
+Wraps ``MpcController`` (the NLP, built once) and ``MpcPolicy`` (hold a shifted plan for at most
+``failure_hold_s`` after a failed solve, then publish a failed plan so the tracker stops). The
+controller is rebuilt only when an episode's params change the problem's shape; new weights
+alone are parameter values.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from services.mapper.grid import filter_cloud
+from services.mpc.nlp import MpcController, MpcPolicy
+from services.mpc.tracker import sample_plan
+from shared.params import TUNABLE_NAMES, StackParams
+from shared.runtime.clock import tick_time, ticks
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.schemas import EpisodeStart, Header, MpcPlan, PathMsg, PointCloud, Pose2D
+
+
+def _shape(params: StackParams) -> dict[str, Any]:
+    """The settings that need a new NLP when they change (everything but the 11 weights)."""
+    fixed = {k: v for k, v in params.mpc.model_dump().items() if k not in TUNABLE_NAMES}
+    return {"mpc": fixed, "limits": params.limits.model_dump()}
+
+
+class MpcNode:
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        self._build(shell.params)
+        shell.input("pose", shell.keys.pose, Pose2D)
+        shell.input("cloud", shell.keys.cloud, PointCloud)
+        shell.input("path", shell.keys.path, PathMsg)
+        shell.on_episode(self.on_episode)
+        period = ticks(shell.params.mpc.dt)
+        shell.add_loop(Loop("mpc", period, shell.params.mpc.dt, {"pose": 1, "cloud": period, "path": period},
+                            self.step))
+
+    def _build(self, params: StackParams) -> None:
+        self.params = params
+        self.controller = MpcController(params.mpc, params.limits)
+        self.policy = MpcPolicy(params.mpc.failure_hold_s, params.mpc.dt)
+        self.built_shape = _shape(params)
+        self.last_plan: MpcPlan | None = None
+
+    def on_episode(self, _: EpisodeStart) -> None:
+        params = self.shell.params
+        if _shape(params) != self.built_shape:
+            self._build(params)
+        else:
+            self.controller.set_weights(params.mpc.theta())
+            self.controller.reset()
+            self.policy.reset()
+            self.params = params
+            self.last_plan = None
+
+    def _u_prev(self, pose: Pose2D, now: float) -> np.ndarray:
+        """The command applied since the last tick: the last plan at this time, else the measured velocity."""
+        if self.last_plan is not None and self.last_plan.success:
+            _, control = sample_plan(np.array(self.last_plan.states), np.array(self.last_plan.controls),
+                                     self.last_plan.dt, now - self.last_plan.header.stamp)
+            return control
+        return np.array([pose.vx, pose.vy, pose.omega])
+
+    def step(self, tick: int, inputs: dict[str, Any]) -> None:
+        pose: Pose2D | None = inputs.get("pose")
+        path: PathMsg | None = inputs.get("path")
+        cloud: PointCloud | None = inputs.get("cloud")
+        if pose is None:
+            return
+        now = tick_time(tick) if tick >= 0 else time.time()
+        if cloud is None:
+            scan_age = math.inf
+        elif tick >= 0:
+            scan_age = now - cloud.header.stamp
+        else:
+            scan_age = self.shell.age_s("cloud")
+        header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
+        x0 = np.array([pose.x, pose.y, pose.psi])
+        if path is None or not path.points or cloud is None or scan_age > self.params.tracker.stale_after_s:
+            reason = "no path" if path is None or not path.points else "no fresh scan"
+            self.policy.reset()
+            self._publish_stop(header, reason, scan_age)
+            return
+        points = filter_cloud(cloud.points, (pose.x, pose.y), self.params.grid)
+        solution = self.controller.solve(x0, np.array(path.points), points, self._u_prev(pose, now))
+        self.shell.count("solves" if solution.success else "solve_failures")
+        plan = self.policy.update(solution, now)
+        if plan is None:
+            self._publish_stop(header, f"solver failed: {solution.status}", scan_age, solution.solve_ms)
+            return
+        message = MpcPlan(
+            header=header, dt=plan.dt, states=[tuple(s) for s in plan.states.tolist()],
+            controls=[tuple(u) for u in plan.controls.tolist()],
+            reference=[tuple(r) for r in solution.reference.tolist()],
+            solve_ms=solution.solve_ms, iterations=solution.iterations, status=solution.status,
+            cost=solution.cost if math.isfinite(solution.cost) else 0.0, success=True,
+            held=not solution.success, scan_age_s=min(scan_age, 1e6),
+        )
+        self.last_plan = message
+        self.shell.publish(self.shell.keys.plan, message)
+
+    def _publish_stop(self, header: Header, reason: str, scan_age: float, solve_ms: float = 0.0) -> None:
+        """A plan with success False: the tracker commands zero on it, and downstream sees why."""
+        self.last_plan = None
+        self.shell.publish(self.shell.keys.plan, MpcPlan(
+            header=header, dt=self.params.mpc.dt, states=[], controls=[], solve_ms=solve_ms, iterations=0,
+            status=reason, cost=0.0, success=False, scan_age_s=min(scan_age, 1e6)))
+
+
+def main() -> int:
+    return main_for("mpc", __doc__ or "", MpcNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

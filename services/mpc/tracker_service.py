@@ -1,0 +1,77 @@
+"""tracker service: MPC plan + pose in, body-frame ``<ns>/control/cmd_vel`` out at 20 Hz.
+
+Its own process so that an MPC solve never delays a command in real time. Zero is commanded
+whenever the plan, the pose or the scan behind the plan is older than ``stale_after_s`` (in
+lock-step measured in sim time, in real time by arrival on this host's clock) or the MPC
+published a stop. After inputs stop, one zero command is sent and then the tracker stays silent
+(real time) until they return, so a robot bridge sees an explicit stop, not a flood.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+from services.mpc.tracker import ZERO_COMMAND, command_or_stop
+from shared.runtime.clock import tick_time, ticks
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.schemas import Header, MpcPlan, Pose2D, VelocityCommand
+
+
+class TrackerNode:
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        self.stopped = False
+        shell.input("pose", shell.keys.pose, Pose2D)
+        shell.input("plan", shell.keys.plan, MpcPlan)
+        params = shell.params
+        shell.add_loop(Loop("tracker", ticks(params.tracker.period_s), params.tracker.period_s,
+                            {"pose": 1, "plan": ticks(params.mpc.dt)}, self.step))
+
+    def _ages(self, tick: int, pose: Pose2D | None, plan: MpcPlan | None) -> tuple[float, float, float]:
+        """(plan age, pose age, scan age) [s]."""
+        if plan is None or pose is None:
+            return math.inf, math.inf, math.inf
+        if tick >= 0:
+            now = tick_time(tick)
+            plan_age = now - plan.header.stamp
+            return plan_age, now - pose.header.stamp, plan.scan_age_s + plan_age
+        plan_age = self.shell.age_s("plan")
+        return plan_age, self.shell.age_s("pose"), plan.scan_age_s + plan_age
+
+    def step(self, tick: int, inputs: dict[str, Any]) -> None:
+        pose: Pose2D | None = inputs.get("pose")
+        plan: MpcPlan | None = inputs.get("plan")
+        params = self.shell.params
+        plan_age, pose_age, scan_age = self._ages(tick, pose, plan)
+        usable = plan is not None and plan.success and pose is not None
+        command = command_or_stop(
+            plan.states if usable and plan else None, plan.controls if usable and plan else None,
+            plan.dt if plan else params.mpc.dt, plan_age, (pose.x, pose.y, pose.psi) if pose else None,
+            pose_age, scan_age, params.limits, params.tracker)
+        reason = ""
+        if command == ZERO_COMMAND:
+            if plan is None or pose is None:
+                reason = "no plan or pose"
+            elif not plan.success:
+                reason = f"mpc: {plan.status}"
+            else:
+                reason = "stale input"
+        if tick < 0 and reason and self.stopped:
+            return  # real time: one zero after inputs stop, then silence until they return
+        self.stopped = bool(reason)
+        stamp = tick_time(tick) if tick >= 0 else time.time()
+        self.shell.count("stops" if reason else "commands")
+        self.shell.publish(self.shell.keys.cmd_vel, VelocityCommand(
+            header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
+            vx=command[0], vy=command[1], omega=command[2], reason=reason))
+
+
+def main() -> int:
+    return main_for("tracker", __doc__ or "", TrackerNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""Composite navigation score of the offline tuner (paper section III.E, eqs. 16-19).
+
+One scenario run is summarised by :class:`ScenarioMetrics`; :func:`scenario_score` turns it into
+the five metrics and the branch score of eq. 19, and :func:`aggregate` forms the weighted sum of
+eq. 16 over the scenarios of a trial.
+
+The metrics follow the paper:
+
+* goal progress ``phi = max(0, (d0 - d_f) / d0)``;
+* path efficiency ``eta = min(1, d0 / L)``;
+* control smoothness ``s = exp(-jbar / 2)``, ``jbar`` the mean L1 norm of the command sequence's
+  second difference over k = 1..K-2 (eq. 17);
+* obstacle avoidance ``O = 0.5 (1 - f_danger) + 0.3 (1 - f_warning) + 0.2 min(dbar / 2, 1)``
+  (eq. 18), danger ``d < 0.3 m``, warning ``0.3 <= d < 0.6 m``, ``dbar`` the mean per-scan
+  clearance with each distance capped at 2 m;
+* time efficiency ``tau = min(1, T_ref / T_elapsed)``, ``T_ref = d0 / 0.5 m/s``.
+
+Where the equations are undefined or reward doing nothing, this module decides as follows (the
+authors' implementation scored a robot that never moved at 0.25, with ``eta = 1`` for zero path
+length):
+
+* A collision counts as not reached, whatever ``reached`` says (branch ``"collision"``).
+* Not-reached branch: the quality terms are earned in proportion to progress,
+  ``J_s = 0.25 phi + phi (0.1 eta + 0.1 s + 0.15 O)``. Eq. 19 as written pays
+  ``0.1 s + 0.15 O`` (up to 0.25) to a robot that stands still in open space, since zero
+  commands are perfectly smooth and standing still is perfectly safe, and eq. 18 adds 0.1 more
+  for any robot that travels less than ``d0``. That made standing still outscore honest
+  failures (and a robot jittering 1 cm in place collect ``eta = 1``). Scaled by ``phi`` the
+  branch is continuous in progress, zero for a robot that makes none, and its maximum is still
+  0.6 (at ``phi = 1``). The reached branch is eq. 19 unchanged.
+* ``eta = min(1, d0 / L)`` as in eq. 18; for ``L ~ 0`` it is 1 if the goal was reached (there
+  was nothing to travel) and 0 otherwise (a robot that never moved is not efficient).
+* Fewer than 3 commands leave no second difference: ``s = 1`` if the goal was reached (nothing
+  rough was commanded), else ``s = 0`` (a failed run earns no credit it cannot show).
+* No scans: ``O = 0`` in both branches; safety that was not observed earns nothing. A scan with
+  no return (``inf``) counts as clear, i.e. a clearance of the 2 m cap.
+* ``tau`` is only defined when the goal is reached; it is reported as 0 otherwise (unused), and
+  an elapsed time of ~0 s gives ``tau = 1``.
+* ``d0`` must be at least ``MIN_D0_M``: a scenario whose goal sequence has no length cannot be
+  scored (it is a scenario definition error, raised as :class:`ScoreInputError`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+DANGER_M = 0.3  # [m] clearance below which a scan is in the danger zone
+WARNING_M = 0.6  # [m] clearance below which a scan is in the warning zone
+CLEARANCE_CAP_M = 2.0  # [m] per-scan clearance cap in the mean clearance dbar
+TAU_REF_SPEED = 0.5  # [m/s] speed that defines the reference time T_ref = d0 / 0.5
+MIN_D0_M = 1e-3  # [m] shortest scoreable initial distance to go
+MIN_PATH_M = 1e-6  # [m] path length below which the robot counts as not having moved
+MIN_ELAPSED_S = 1e-9  # [s] elapsed time below which tau is 1
+
+Branch = Literal["reached", "not_reached", "collision"]
+
+
+class ScoreInputError(ValueError):
+    """Metrics or weights that cannot be scored; the message names the offending field."""
+
+
+def _finite_nonnegative(name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ScoreInputError(f"{name} must be finite and >= 0, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ScenarioMetrics:
+    """What one scenario run measured: the inputs of eqs. 17-19.
+
+    Arrays are copied to read-only float64 arrays on construction, so a metrics object cannot
+    change after it was scored.
+    """
+
+    reached: bool  # all goals of the sequence reached within tolerance
+    collision: bool  # the robot touched an obstacle
+    d0: float  # [m] initial distance to go: length of the goal-sequence polyline
+    d_final: float  # [m] distance still to go at the end of the run
+    path_length: float  # [m] arc length L actually travelled
+    commands: np.ndarray = field(repr=False)  # (K, 3) body-frame commands (vx, vy, omega)
+    scan_min_distances: np.ndarray = field(repr=False)  # (S,) per-scan minimum LiDAR distance [m]
+    elapsed_s: float = 0.0  # [s] run time until the end of the scenario
+
+    def __post_init__(self) -> None:
+        d0 = _finite_nonnegative("d0", self.d0)
+        if d0 < MIN_D0_M:
+            raise ScoreInputError(f"d0 must be >= {MIN_D0_M} m (a goal sequence with length), got {d0!r}")
+        object.__setattr__(self, "d0", d0)
+        object.__setattr__(self, "d_final", _finite_nonnegative("d_final", self.d_final))
+        object.__setattr__(self, "path_length", _finite_nonnegative("path_length", self.path_length))
+        object.__setattr__(self, "elapsed_s", _finite_nonnegative("elapsed_s", self.elapsed_s))
+        object.__setattr__(self, "reached", bool(self.reached))
+        object.__setattr__(self, "collision", bool(self.collision))
+
+        commands = np.array(self.commands, dtype=np.float64)
+        if commands.size == 0:
+            commands = commands.reshape(0, 3)
+        if commands.ndim != 2 or commands.shape[1] != 3:
+            raise ScoreInputError(f"commands must have shape (K, 3), got {commands.shape}")
+        if not np.all(np.isfinite(commands)):
+            raise ScoreInputError("commands must be finite")
+        scans = np.array(self.scan_min_distances, dtype=np.float64).reshape(-1)
+        if np.any(np.isnan(scans)) or np.any(scans < 0.0):
+            raise ScoreInputError("scan_min_distances must be >= 0 (inf for a scan with no return), not NaN")
+        commands.flags.writeable = False
+        scans.flags.writeable = False
+        object.__setattr__(self, "commands", commands)
+        object.__setattr__(self, "scan_min_distances", scans)
+
+
+@dataclass(frozen=True)
+class ScoreBreakdown:
+    """The five metrics of one scenario (as eqs. 17-18 define them) and the branch score (all in [0, 1])."""
+
+    phi: float  # goal progress
+    eta: float  # path efficiency
+    smoothness: float  # s = exp(-jbar / 2)
+    obstacle: float  # O, eq. 18
+    tau: float  # time efficiency (0 when not reached)
+    score: float  # J_s, eq. 19
+    branch: Branch
+
+
+def mean_jerk(commands: np.ndarray) -> float:
+    """``jbar`` of eq. 17: mean L1 norm of the second difference of a (K, 3) command sequence, K >= 3."""
+    second = np.diff(commands, n=2, axis=0)
+    return float(np.mean(np.sum(np.abs(second), axis=1)))
+
+
+def obstacle_score(scan_min_distances: np.ndarray) -> float:
+    """``O`` of eq. 18 from per-scan minimum distances [m]; 0 when there are no scans."""
+    if scan_min_distances.size == 0:
+        return 0.0
+    f_danger = float(np.mean(scan_min_distances < DANGER_M))
+    f_warning = float(np.mean((scan_min_distances >= DANGER_M) & (scan_min_distances < WARNING_M)))
+    d_bar = float(np.mean(np.minimum(scan_min_distances, CLEARANCE_CAP_M)))
+    return 0.5 * (1.0 - f_danger) + 0.3 * (1.0 - f_warning) + 0.2 * min(d_bar / 2.0, 1.0)
+
+
+def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
+    """Per-scenario score ``J_s`` (eq. 19) with its metrics; degenerate cases as in the module docstring."""
+    reached = m.reached and not m.collision
+    branch: Branch = "reached" if reached else ("collision" if m.collision else "not_reached")
+
+    phi = max(0.0, (m.d0 - m.d_final) / m.d0)
+    if m.path_length >= MIN_PATH_M:
+        eta = min(1.0, m.d0 / m.path_length)
+    else:
+        eta = 1.0 if reached else 0.0
+    if m.commands.shape[0] >= 3:
+        smoothness = math.exp(-mean_jerk(m.commands) / 2.0)
+    else:
+        smoothness = 1.0 if reached else 0.0
+    obstacle = obstacle_score(m.scan_min_distances)
+
+    if reached:
+        t_ref = m.d0 / TAU_REF_SPEED
+        tau = 1.0 if m.elapsed_s < MIN_ELAPSED_S else min(1.0, t_ref / m.elapsed_s)
+        score = 0.35 + 0.2 * eta + 0.15 * smoothness + 0.2 * obstacle + 0.1 * tau
+    else:
+        tau = 0.0
+        score = 0.25 * phi + phi * (0.1 * eta + 0.1 * smoothness + 0.15 * obstacle)
+    return ScoreBreakdown(phi, eta, smoothness, obstacle, tau, score, branch)
+
+
+def aggregate(scores: Sequence[float], weights: Sequence[float]) -> float:
+    """Trial score ``J = sum_s w_s J_s`` (eq. 16), the weights normalised to sum to 1.
+
+    Raises :class:`ScoreInputError` for empty or mismatched inputs, non-finite values, negative
+    weights, or weights that sum to zero.
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if s.size == 0:
+        raise ScoreInputError("aggregate needs at least one scenario score")
+    if s.size != w.size:
+        raise ScoreInputError(f"{s.size} scores but {w.size} weights")
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(w))):
+        raise ScoreInputError("scores and weights must be finite")
+    if np.any(w < 0.0):
+        raise ScoreInputError(f"weights must be >= 0, got {w.tolist()}")
+    total = float(np.sum(w))
+    if total <= 0.0:
+        raise ScoreInputError("weights sum to zero")
+    return float(np.dot(w / total, s))

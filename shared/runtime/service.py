@@ -1,0 +1,388 @@
+"""The service shell: one Zenoh session, liveliness, health, inputs, loops and clean shutdown.
+
+A service is a core (pure algorithm) plus a few ``Loop``s declared on this shell. The shell owns
+everything that is not the algorithm:
+
+- Zenoh callbacks never block or decode: they hand raw payloads to one FIFO that the main thread
+  drains, so handlers and loops run on a single thread and need no locks.
+- Bad payloads are decoded to ``MessageError``, counted in health and logged; the service goes on.
+- Loops run either on the wall clock (``period_s``) with the newest inputs, or in lock-step: a loop
+  with period p ticks runs for tick k (k % p == 0) once every input it needs is there for that tick
+  (the producer's message stamped ``k - k % producer_period``), so its output depends only on the
+  inputs of that tick, never on timing.
+- ``EpisodeStart`` from the sim resets loops and inputs, applies the episode's params, and is
+  answered with ``Ready`` so the sim starts tick 0 only when every service has dropped its state.
+- SIGINT/SIGTERM stop the loop; the session closes within the 2 s budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import tomllib
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+
+from shared.params import ParamsError, StackParams, load_params, parse_params
+from shared.schemas import (
+    EpisodeStart,
+    Health,
+    Message,
+    MessageError,
+    Ready,
+    StackKeys,
+    decode,
+    encode,
+)
+from shared.schemas.keys import DEFAULT_NAMESPACE
+from shared.runtime.zenoh_config import DEFAULT_ENDPOINT, ConfigError, open_session
+
+M = TypeVar("M", bound=Message)
+HEALTH_PERIOD_S = 1.0
+TICK_HISTORY = 64  # ticks of each input kept for lock-step lookups
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """Command-line options every service shares."""
+
+    namespace: str = DEFAULT_NAMESPACE
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    zenoh_config: Path | None = None
+    params: Path | None = None
+    lockstep: bool = True
+    log_level: str = "INFO"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def service_parser(name: str, description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=description)
+    parser.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="key prefix of this stack instance")
+    parser.add_argument("--connect", action="append", help=f"Zenoh endpoint (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config file")
+    parser.add_argument("--params", type=Path, help="stack params TOML (default: built-in baseline)")
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help="sim-time lock-step")
+    clock.add_argument("--realtime", dest="lockstep", action="store_false", help="wall-clock loops")
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def parse_service_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> ServiceOptions:
+    args = parser.parse_args(argv)
+    common = {"namespace", "connect", "zenoh_config", "params", "lockstep", "log_level"}
+    return ServiceOptions(
+        namespace=args.namespace,
+        connect=tuple(args.connect or (DEFAULT_ENDPOINT,)),
+        zenoh_config=args.zenoh_config,
+        params=args.params,
+        lockstep=args.lockstep,
+        log_level=args.log_level,
+        extra={k: v for k, v in vars(args).items() if k not in common},
+    )
+
+
+@dataclass
+class Loop:
+    """A periodic computation of a service.
+
+    ``needs`` maps input names to their producer's period in ticks; in lock-step the loop runs for
+    tick k only when each of them has arrived for tick ``k - k % period``. ``step`` gets the tick
+    (-1 on the wall clock) and the inputs (in real time: whatever has arrived so far).
+    """
+
+    name: str
+    period_ticks: int
+    period_s: float
+    needs: dict[str, int]
+    step: Callable[[int, dict[str, Any]], None]
+    next_tick: int = 0
+    next_wall: float = 0.0
+
+
+class RateMeter:
+    """Runs per second over a sliding window, for health reports."""
+
+    def __init__(self, window_s: float = 5.0) -> None:
+        self._times: deque[float] = deque()
+        self._window = window_s
+
+    def mark(self) -> None:
+        now = time.monotonic()
+        self._times.append(now)
+        while self._times and now - self._times[0] > self._window:
+            self._times.popleft()
+
+    def rate(self) -> float:
+        now = time.monotonic()
+        while self._times and now - self._times[0] > self._window:
+            self._times.popleft()
+        return len(self._times) / self._window
+
+
+class ServiceShell:
+    """Zenoh wiring, health and scheduling around one service's core."""
+
+    def __init__(self, name: str, options: ServiceOptions, session: zenoh.Session | None = None) -> None:
+        self.name = name
+        self.options = options
+        self.keys = StackKeys(options.namespace)
+        self.log = logging.getLogger(name)
+        self.params: StackParams = load_params(options.params)
+        self.lockstep = options.lockstep
+        self.episode = 0
+        self.counts: Counter[str] = Counter()
+        self.bad_messages = 0
+        self.last_error = ""
+        self._started = time.monotonic()
+        self._rates: dict[str, RateMeter] = {}
+        self._inbox: queue.SimpleQueue[tuple[str, bytes, Callable[[bytes, str], None]]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._loops: list[Loop] = []
+        self._latest: dict[str, Any] = {}
+        self._arrival: dict[str, float] = {}
+        self._by_tick: dict[str, dict[int, Any]] = {}
+        self._episode_handlers: list[Callable[[EpisodeStart], None]] = []
+        self._subscribers: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self.session = session or open_session("peer", options.connect, config_file=options.zenoh_config)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(name))
+        self._health_pub = self.session.declare_publisher(self.keys.health(name))
+        self.subscribe(self.keys.episode_start, EpisodeStart, self._on_episode_start)
+
+    # --- wiring -------------------------------------------------------------------------------------
+
+    def subscribe(self, key: str, model: type[M], handler: Callable[[M], None]) -> None:
+        """Call ``handler`` on the main thread with each valid message on ``key``."""
+
+        def dispatch(payload: bytes, key_expr: str) -> None:
+            handler(decode(payload, model, key_expr))
+
+        def callback(sample: zenoh.Sample) -> None:
+            self._inbox.put((str(sample.key_expr), sample.payload.to_bytes(), dispatch))
+
+        self._subscribers.append(self.session.declare_subscriber(key, callback))
+
+    def subscribe_raw(self, key: str, handler: Callable[[bytes, str], None]) -> None:
+        """Call ``handler(payload, key)`` on the main thread for non-msgpack payloads (CDR)."""
+
+        def callback(sample: zenoh.Sample) -> None:
+            self._inbox.put((str(sample.key_expr), sample.payload.to_bytes(), handler))
+
+        self._subscribers.append(self.session.declare_subscriber(key, callback))
+
+    def input(self, name: str, key: str, model: type[M], on_message: Callable[[M], None] | None = None) -> None:
+        """Declare a named loop input fed from ``key`` (kept by tick in lock-step)."""
+
+        def store(message: M) -> None:
+            header = getattr(message, "header", None)
+            if self.lockstep and header is not None:
+                if header.episode != self.episode:
+                    self.count("stale_episode")
+                    return
+                ticks = self._by_tick.setdefault(name, {})
+                ticks[header.tick] = message
+                if len(ticks) > TICK_HISTORY:
+                    del ticks[min(ticks)]
+            self._latest[name] = message
+            self._arrival[name] = time.monotonic()
+            self.count(f"in_{name}")
+            if on_message is not None:
+                on_message(message)
+            if self.lockstep:
+                self._run_ready_loops()
+
+        self.subscribe(key, model, store)
+
+    def publish(self, key: str, message: Message) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.session.declare_publisher(key)
+        publisher.put(encode(message))
+
+    def add_loop(self, loop: Loop) -> None:
+        self._loops.append(loop)
+
+    def on_episode(self, handler: Callable[[EpisodeStart], None]) -> None:
+        """Register a reset hook called (after the shell's own reset) on every EpisodeStart."""
+        self._episode_handlers.append(handler)
+
+    def latest(self, name: str) -> Any:
+        return self._latest.get(name)
+
+    def age_s(self, name: str) -> float:
+        """Wall-clock seconds since input ``name`` last arrived (inf if never)."""
+        arrived = self._arrival.get(name)
+        return float("inf") if arrived is None else time.monotonic() - arrived
+
+    # --- bookkeeping --------------------------------------------------------------------------------
+
+    def count(self, what: str) -> None:
+        self.counts[what] += 1
+
+    def mark(self, loop_name: str) -> None:
+        self._rates.setdefault(loop_name, RateMeter()).mark()
+
+    def report_error(self, what: str) -> None:
+        self.last_error = what
+        self.log.warning(what)
+
+    def health(self) -> Health:
+        return Health(
+            service=self.name,
+            pid=os.getpid(),
+            stamp=time.time(),
+            uptime_s=time.monotonic() - self._started,
+            loop_hz={name: meter.rate() for name, meter in self._rates.items()},
+            counts=dict(self.counts),
+            bad_messages=self.bad_messages,
+            last_error=self.last_error,
+        )
+
+    # --- episodes and lock-step ---------------------------------------------------------------------
+
+    def _on_episode_start(self, start: EpisodeStart) -> None:
+        error = ""
+        if start.params_toml:
+            try:
+                self.params = parse_params(tomllib.loads(start.params_toml), f"episode {start.episode} params")
+            except (ParamsError, tomllib.TOMLDecodeError) as exc:
+                error = str(exc)
+                self.report_error(error)
+        self.episode = start.episode
+        self.lockstep = start.lockstep
+        self._latest.clear()
+        self._arrival.clear()
+        self._by_tick.clear()
+        for loop in self._loops:
+            loop.next_tick = 0
+            loop.next_wall = 0.0
+        if not error:
+            for handler in self._episode_handlers:
+                handler(start)
+        self.publish(self.keys.ready(self.name), Ready(service=self.name, episode=start.episode, error=error))
+
+    def _inputs_for(self, loop: Loop, tick: int) -> dict[str, Any] | None:
+        inputs: dict[str, Any] = {}
+        for name, period in loop.needs.items():
+            message = self._by_tick.get(name, {}).get(tick - tick % period)
+            if message is None:
+                return None
+            inputs[name] = message
+        return inputs
+
+    def _run_ready_loops(self) -> None:
+        progressed = True
+        while progressed:
+            progressed = False
+            for loop in self._loops:
+                inputs = self._inputs_for(loop, loop.next_tick)
+                if inputs is None:
+                    continue
+                tick = loop.next_tick
+                loop.next_tick += loop.period_ticks
+                self._step(loop, tick, inputs)
+                progressed = True
+
+    def _step(self, loop: Loop, tick: int, inputs: dict[str, Any]) -> None:
+        try:
+            loop.step(tick, inputs)
+        except Exception as error:  # a failing step must not take the service down
+            self.count(f"error_{loop.name}")
+            self.report_error(f"{loop.name}: {type(error).__name__}: {error}")
+            self.log.exception("loop %s failed", loop.name)
+        self.mark(loop.name)
+
+    def _run_due_wall_loops(self) -> float:
+        """Run wall-clock loops that are due; return seconds until the next one."""
+        now = time.monotonic()
+        wait = 0.1
+        for loop in self._loops:
+            if now >= loop.next_wall:
+                loop.next_wall = max(loop.next_wall + loop.period_s, now)
+                self._step(loop, -1, dict(self._latest))
+            wait = min(wait, max(0.0, loop.next_wall - time.monotonic()))
+        return wait
+
+    # --- main loop ----------------------------------------------------------------------------------
+
+    def _health_thread(self) -> None:
+        while not self._stop.wait(HEALTH_PERIOD_S):
+            try:
+                self._health_pub.put(encode(self.health()))
+            except Exception as error:  # the session may be closing
+                self.log.debug("health publish failed: %s", error)
+
+    def process_one(self, timeout_s: float) -> bool:
+        """Handle one inbox item (if any arrives within ``timeout_s``); False on timeout."""
+        try:
+            key, payload, dispatch = self._inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            return False
+        try:
+            dispatch(payload, key)
+        except MessageError as error:
+            self.bad_messages += 1
+            self.count("bad_messages")
+            self.report_error(str(error))
+        return True
+
+    def request_stop(self, *_: object) -> None:
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def run(self) -> None:
+        """Serve until SIGINT/SIGTERM."""
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        threading.Thread(target=self._health_thread, name="health", daemon=True).start()
+        self.log.info("%s up under %s/ (%s)", self.name, self.keys.namespace,
+                      "lock-step" if self.lockstep else "real time")
+        try:
+            while not self._stop.is_set():
+                wait = 0.1 if self.lockstep else self._run_due_wall_loops()
+                self.process_one(wait)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        try:
+            self._token.undeclare()
+            self.session.close()
+        except Exception as error:  # closing twice or after a router loss is harmless
+            self.log.debug("close: %s", error)
+
+
+def main_for(name: str, description: str, build: Callable[[ServiceShell], None],
+             argv: Sequence[str] | None = None,
+             add_arguments: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
+    """Entry point of a service process: parse flags, build the shell, wire the core, serve."""
+    parser = service_parser(name, description)
+    if add_arguments is not None:
+        add_arguments(parser)
+    options = parse_service_args(parser, argv)
+    logging.basicConfig(level=options.log_level, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    try:
+        shell = ServiceShell(name, options)
+    except (ParamsError, ConfigError, ValueError) as error:
+        print(f"{name}: {error}", file=sys.stderr)
+        return 2
+    build(shell)
+    shell.run()
+    return 0

@@ -1,0 +1,68 @@
+"""Zenoh session configuration shared by the router, every service, the tuner and the tests.
+
+Like ROS 2's rmw_zenoh: one router per host, every process a peer connected to it, multicast
+scouting off so that instances never find each other by accident. The lease is set explicitly
+(3 s) because a frozen (not dead) peer is only noticed when it expires.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LEASE_MS = 3000
+
+Mode = Literal["router", "peer", "client"]
+
+
+class ConfigError(ValueError):
+    """A Zenoh config file or endpoint that cannot be used."""
+
+
+def check_endpoint(endpoint: str) -> str:
+    """Endpoints look like ``tcp/127.0.0.1:7447`` (also udp, tls, quic, unixsock-stream)."""
+    proto, sep, address = endpoint.partition("/")
+    if not sep or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"} or not address:
+        raise ConfigError(f"bad Zenoh endpoint {endpoint!r}: expected e.g. tcp/127.0.0.1:7447")
+    return endpoint
+
+
+def session_config(
+    mode: Mode = "peer",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A Zenoh config: from a JSON5 file when given, then mode, endpoints and our fixed settings."""
+    if config_file is not None:
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except Exception as error:  # zenoh raises its own ZError for a bad file
+            raise ConfigError(f"{config_file}: cannot load Zenoh config: {error}") from None
+    else:
+        config = zenoh.Config()
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    config.insert_json5("mode", json.dumps(mode))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
+    if mode != "router":
+        # Peers reach each other through the router only; no peer-to-peer mesh of listeners.
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return config
+
+
+def open_session(
+    mode: Mode = "peer",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | Path | None = None,
+) -> zenoh.Session:
+    return zenoh.open(session_config(mode, connect, listen, config_file))
