@@ -63,6 +63,9 @@ class MpcParams(_Section):
     n_obstacles: int = Field(12, ge=1, le=64, description="M nearest LiDAR returns in the barrier")
     obstacle_radius_m: float = Field(3.0, gt=0.0, description="search radius for barrier points [m]")
     v_ref: float = Field(0.6, gt=0.0, le=2.0, description="reference cruise speed along the path [m/s]")
+    ref_max_lead_m: float = Field(
+        1.0, ge=0.0, description="how far the advancing reference start may run ahead of the closest path point [m]"
+    )
     solver: Literal["ipopt", "rti"] = Field("ipopt", description="full IPOPT solve or one SQP step per tick")
     max_iter: int = Field(100, ge=1, le=1000, description="IPOPT iteration cap")
     failure_hold_s: float = Field(0.5, ge=0.0, description="how long a shifted plan may stand in after a failure [s]")
@@ -100,6 +103,7 @@ class GraphParams(_Section):
     node_spacing_m: float = Field(1.5, gt=0.1, description="a new node once the robot is this far from all nodes [m]")
     edge_radius_m: float = Field(4.0, gt=0.1, description="line-of-sight edges to nodes within this range [m]")
     frontier_spacing_m: float = Field(1.0, gt=0.1, description="spacing of frontier nodes on the grid edge [m]")
+    w_obs: float = Field(5.0, ge=0.0, description="edge cost = length * (1 + w_obs * mean P along the edge)")
     period_s: float = Field(0.5, gt=0.0, description="graph update period [s]")
 
 
@@ -110,6 +114,7 @@ class PlannerParams(_Section):
     w_obs: float = Field(5.0, ge=0.0, description="soft obstacle weight in the edge cost")
     resample_m: float = Field(0.20, gt=0.0, description="path resampling spacing [m]")
     smooth_width: int = Field(5, ge=1, description="moving-average window (odd) in samples")
+    waypoint_reached_m: float = Field(1.0, gt=0.0, description="graph waypoints this close count as reached [m]")
 
 
 class TrackerParams(_Section):

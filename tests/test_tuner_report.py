@@ -30,7 +30,10 @@ def _objective(trial: optuna.Trial) -> float:
 
 def _study(n_trials: int, storage: str | None = None) -> optuna.Study:
     study = optuna.create_study(
-        study_name="report-test", storage=storage, direction=STUDY_DIRECTION, sampler=build_sampler(9, n_startup_trials=10)
+        study_name="report-test",
+        storage=storage,
+        direction=STUDY_DIRECTION,
+        sampler=build_sampler(9, n_startup_trials=10),
     )
     study.set_user_attr("seed", 9)
     study.optimize(_objective, n_trials=n_trials)

@@ -67,7 +67,9 @@ def test_reached_branch_hand_computed() -> None:
 
 
 def test_reached_branch_caps_at_one() -> None:
-    b = scenario_score(metrics(path_length=9.0, elapsed_s=5.0, commands=np.ones((10, 3)), scan_min_distances=[3.0]))
+    b = scenario_score(
+        metrics(path_length=9.0, elapsed_s=5.0, commands=np.ones((10, 3)), scan_min_distances=[3.0])
+    )
     assert (b.eta, b.tau, b.smoothness, b.obstacle) == pytest.approx((1.0, 1.0, 1.0, 1.0))
     assert b.score == pytest.approx(1.0)
 
@@ -75,36 +77,52 @@ def test_reached_branch_caps_at_one() -> None:
 def test_not_reached_branch_hand_computed() -> None:
     # phi = (4 - 2) / 4 = 0.5, eta = min(1, 4 / 8) = 0.5, constant commands: s = 1, all scans 1 m: O = 0.9
     b = scenario_score(
-        metrics(reached=False, d0=4.0, d_final=2.0, path_length=8.0, commands=np.ones((6, 3)), scan_min_distances=[1.0, 1.0])
+        metrics(
+            reached=False,
+            d0=4.0,
+            d_final=2.0,
+            path_length=8.0,
+            commands=np.ones((6, 3)),
+            scan_min_distances=[1.0, 1.0],
+        )
     )
     assert b.branch == "not_reached"
     assert (b.phi, b.eta, b.smoothness, b.obstacle, b.tau) == pytest.approx((0.5, 0.5, 1.0, 0.9, 0.0))
-    assert b.score == pytest.approx(0.25 * 0.5 + 0.5 * (0.1 * 0.5 + 0.1 * 1.0 + 0.15 * 0.9))
-    assert b.score == pytest.approx(0.2675)
+    assert b.score == pytest.approx(0.25 * 0.5 + 0.1 * 0.5 + 0.1 * 1.0 + 0.15 * 0.9)
+    assert b.score == pytest.approx(0.41)
 
 
 def test_overshoot_gives_zero_progress() -> None:
     b = scenario_score(metrics(reached=False, d_final=12.0, commands=COMMANDS, scan_min_distances=SCANS))
     assert b.phi == 0.0
-    assert b.score == 0.0
+    assert b.score == pytest.approx(0.1 * b.eta + 0.1 * b.smoothness + 0.15 * b.obstacle)
 
 
 def test_collision_counts_as_not_reached() -> None:
     b = scenario_score(metrics(collision=True))
     assert b.branch == "collision"
-    expected = 0.25 * 0.97 + 0.97 * (0.1 * 0.8 + 0.1 * S_COMMANDS + 0.15 * O_SCANS)
+    expected = 0.25 * 0.97 + 0.1 * 0.8 + 0.1 * S_COMMANDS + 0.15 * O_SCANS
     assert b.score == pytest.approx(expected)
     assert b.tau == 0.0
 
 
 def test_robot_that_never_moves_scores_zero() -> None:
-    still = metrics(reached=False, d_final=10.0, path_length=0.0, commands=np.zeros((100, 3)), scan_min_distances=[3.0] * 50)
+    still = metrics(
+        reached=False,
+        d_final=10.0,
+        path_length=0.0,
+        commands=np.zeros((100, 3)),
+        scan_min_distances=[3.0] * 50,
+    )
     b = scenario_score(still)
     assert b.eta == 0.0
     assert b.score == 0.0
-    # and the score grows continuously from there: 1 cm of progress earns almost nothing
+    # jittering in place (under MIN_MOVE_M of path) still counts as never having moved
     crept = scenario_score(metrics(**{**still.__dict__, "d_final": 9.99, "path_length": 0.01}))
-    assert 0.0 < crept.score < 0.001
+    assert crept.score == 0.0
+    # a robot that moved but failed gets eq. 19's not-reached branch as written
+    moved = scenario_score(metrics(**{**still.__dict__, "d_final": 9.0, "path_length": 1.0}))
+    assert moved.score == pytest.approx(0.25 * 0.1 + 0.1 * 1.0 + 0.1 * 1.0 + 0.15 * moved.obstacle)
 
 
 def test_degenerate_inputs() -> None:
@@ -170,7 +188,9 @@ def test_score_in_unit_interval(
     seed: int,
 ) -> None:
     commands = np.random.default_rng(seed).uniform(-2.0, 2.0, (k, 3))
-    b = scenario_score(ScenarioMetrics(reached, collision, d0, d_final, path_length, commands, np.array(scans), elapsed))
+    b = scenario_score(
+        ScenarioMetrics(reached, collision, d0, d_final, path_length, commands, np.array(scans), elapsed)
+    )
     for value in (b.phi, b.eta, b.smoothness, b.obstacle, b.tau, b.score):
         assert 0.0 <= value <= 1.0
     assert (b.branch == "reached") == (reached and not collision)

@@ -51,7 +51,10 @@ def test_normalise_thetas_linear_and_log() -> None:
     lows = [TUNABLE_BOUNDS[n][0] for n in TUNABLE_NAMES]
     highs = [TUNABLE_BOUNDS[n][1] for n in TUNABLE_NAMES]
     # geometric mean for log parameters, arithmetic mean otherwise, maps to 0.5
-    mids = [math.sqrt(lo * hi) if TUNABLE_BOUNDS[n][2] else 0.5 * (lo + hi) for n, lo, hi in zip(TUNABLE_NAMES, lows, highs, strict=True)]
+    mids = [
+        math.sqrt(lo * hi) if TUNABLE_BOUNDS[n][2] else 0.5 * (lo + hi)
+        for n, lo, hi in zip(TUNABLE_NAMES, lows, highs, strict=True)
+    ]
     x = normalise_thetas(np.array([lows, highs, mids]))
     np.testing.assert_allclose(x, [[0.0] * 11, [1.0] * 11, [0.5] * 11], atol=1e-12)
 
@@ -109,7 +112,7 @@ def test_study_observations_skips_unusable_trials(synthetic_study: optuna.Study)
     study.tell(failed, state=optuna.trial.TrialState.FAIL)
     thetas, scores = study_observations(study)
     assert thetas.shape == (3, 11)
-    np.testing.assert_allclose(scores, [t.value for t in synthetic_study.trials[:3]])
+    np.testing.assert_allclose(scores, [float(t.value or 0.0) for t in synthetic_study.trials[:3]])
 
 
 def test_bad_input_raises_sensitivity_error() -> None:

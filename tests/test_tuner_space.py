@@ -38,7 +38,17 @@ def _run(seed: int, n_trials: int) -> optuna.Study:
 def test_paper_constants_and_gamma() -> None:
     assert (N_TRIALS_PAPER, N_STARTUP_TRIALS_PAPER, N_EI_CANDIDATES_PAPER) == (120, 20, 20)
     # the 0.15 quantile, rounded up, capped at 25
-    assert [paper_gamma(n) for n in (1, 7, 20, 21, 100, 120, 166, 167, 1000)] == [1, 2, 3, 4, 15, 18, 25, 25, 25]
+    assert [paper_gamma(n) for n in (1, 7, 20, 21, 100, 120, 166, 167, 1000)] == [
+        1,
+        2,
+        3,
+        4,
+        15,
+        18,
+        25,
+        25,
+        25,
+    ]
 
 
 def test_sampler_carries_paper_settings_without_warning() -> None:
@@ -55,7 +65,9 @@ def test_sampler_carries_paper_settings_without_warning() -> None:
     assert (custom._n_startup_trials, custom._n_ei_candidates) == (5, 8)
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [({"n_startup_trials": -1}, "n_startup"), ({"n_ei_candidates": 0}, "n_ei")])
+@pytest.mark.parametrize(
+    ("kwargs", "message"), [({"n_startup_trials": -1}, "n_startup"), ({"n_ei_candidates": 0}, "n_ei")]
+)
 def test_sampler_rejects_bad_settings(kwargs: dict[str, int], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         build_sampler(0, **kwargs)

@@ -43,7 +43,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from services.mpc.reference import nearest_obstacles, reference_trajectory
+from services.mpc.reference import advancing_start, nearest_obstacles, reference_trajectory
 from services.mpc.tracker import shift_plan
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
@@ -55,12 +55,17 @@ DIST_EPS = 1e-6  # epsilon under the barrier's square root [m^2] (eq. 14)
 
 # RTI step acceptance (see module docstring). The residual is max |x_0 - x0, x_{k+1} - f(x_k, u_k)|
 # [m or rad] after the step; a good warm-started step leaves it below 1e-3.
-RTI_MAX_RESIDUAL = 0.05
+RTI_MAX_RESIDUAL = 0.02
 RTI_COST_JUMP = 2.0  # accepted cost <= RTI_COST_JUMP * cost(shifted guess) + RTI_COST_SLACK
 RTI_COST_SLACK = 1.0
 
 IPOPT_OPTIONS: dict[str, Any] = {
     "print_time": False,
+    "calc_lam_p": False,
+    "ipopt.nlp_scaling_method": "none",
+    "ipopt.mu_strategy": "adaptive",
+    "ipopt.mumps_permuting_scaling": 0,
+    "ipopt.mumps_scaling": 0,
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
     "ipopt.linear_solver": "mumps",
@@ -75,6 +80,7 @@ IPOPT_OPTIONS: dict[str, Any] = {
 
 RTI_OPTIONS: dict[str, Any] = {
     "print_time": False,
+    "calc_lam_p": False,
     "print_header": False,
     "print_iteration": False,
     "print_status": False,
@@ -185,6 +191,7 @@ class MpcController:
         self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, RTI_OPTIONS) if params.solver == "rti" else None
         self._theta = np.array([params.theta()[name] for name in TUNABLE_NAMES])
         self._warm: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (w, lam_x, lam_g)
+        self._expected: FloatArray | None = None  # last reference's state 1 (x, y) [m]
 
     # -- configuration ---------------------------------------------------------------------
 
@@ -201,8 +208,9 @@ class MpcController:
         self._theta = np.array([checked.theta()[name] for name in TUNABLE_NAMES])
 
     def reset(self) -> None:
-        """Forget the warm start (new episode or after a failure)."""
+        """Forget the warm start and the reference progress (new episode)."""
         self._warm = None
+        self._expected = None
 
     # -- numeric helpers -------------------------------------------------------------------
 
@@ -238,12 +246,17 @@ class MpcController:
         ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1}).
         Never raises on solver failure: check ``success``.
         """
+        prm = self.params
         try:
-            reference = reference_trajectory(path, x0, self.params.v_ref, self.n, self.params.dt)
-            pose = np.asarray(x0, dtype=np.float64).reshape(NX)
-            obstacles = nearest_obstacles(obstacle_points, pose, self.m, self.params.obstacle_radius_m)
+            pose = np.asarray(x0, dtype=np.float64).reshape(-1)
+            s0 = None
+            if self._expected is not None and pose.shape == (NX,):
+                s0 = advancing_start(path, pose[:2], self._expected, prm.ref_max_lead_m)
+            reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0)
+            obstacles = nearest_obstacles(obstacle_points, pose, self.m, prm.obstacle_radius_m)
         except ValueError as error:
             raise MpcInputError(str(error)) from None
+        self._expected = reference[1, :2].copy()
         u_last = np.asarray(u_prev, dtype=np.float64).reshape(-1)
         if u_last.shape != (NU,) or not np.all(np.isfinite(u_last)):
             raise MpcInputError(f"u_prev must be 3 finite numbers, got {np.asarray(u_prev).tolist()!r}")

@@ -2,8 +2,13 @@
 
 ``reference_trajectory`` advances along the A* path at the cruise speed ``v_ref`` from the
 arc length ``s0`` of the point of the path closest to the robot: s_k = min(s0 + v_ref*k*dt, L).
-Advancing matters: the sigmoid barrier still costs about 28 at 1 m with the baseline weights,
-so a reference pinned to the closest point would let the barrier hold the robot still.
+Advancing matters: the sigmoid barrier still costs about 28 at 1 m with the baseline weights.
+Measured here: with s0 re-anchored to the closest point every tick, a robot on a straight path
+with three LiDAR points 0.3-0.5 m beside it planned "wait, then dash past" on every tick and
+stood still 1.5 m short of them forever (the barrier is summed over time, and re-anchoring
+forgives the wait). ``advancing_start`` therefore lets s0 keep advancing at v_ref from the
+previous tick, at most ``ref_max_lead_m`` ahead of the closest point; the same robot then
+passes with 0.9 m clearance.
 
 ``nearest_obstacles`` picks the M LiDAR returns nearest to the robot within the search radius
 and fills the unused slots with far sentinels, so the NLP keeps one fixed parameter layout.
@@ -57,9 +62,32 @@ def closest_arc_length(path: FloatArray, position: FloatArray) -> float:
     return float(cumulative[i] + t[i] * math.sqrt(seg_len2[i]))
 
 
-def reference_trajectory(path: object, x0: object, v_ref: float, N: int, dt: float) -> FloatArray:
+def advancing_start(path: object, position: object, expected: object, max_lead_m: float) -> float:
+    """Arc length [m] where this tick's reference starts, given where the last one expected to be.
+
+    ``expected`` is the previous reference one step on (its state 1, world frame). Its
+    projection on ``path`` is clipped to [s_c, s_c + max_lead_m], s_c the arc length closest to
+    the robot's ``position``: the reference keeps advancing at v_ref while the robot is held
+    back, by at most ``max_lead_m``, and never falls behind the robot.
+    """
+    points = _as_path(path)
+    if len(points) == 1:
+        return 0.0
+    here = np.asarray(position, dtype=np.float64).reshape(-1)[:2]
+    ahead = np.asarray(expected, dtype=np.float64).reshape(-1)[:2]
+    if not (np.all(np.isfinite(here)) and np.all(np.isfinite(ahead)) and max_lead_m >= 0.0):
+        raise ValueError("position and expected must be finite points and max_lead_m >= 0")
+    s_closest = closest_arc_length(points, here)
+    return min(max(closest_arc_length(points, ahead), s_closest), s_closest + max_lead_m)
+
+
+def reference_trajectory(
+    path: object, x0: object, v_ref: float, N: int, dt: float, s0: float | None = None
+) -> FloatArray:
     """Reference states (N+1, 3) [m, m, rad] along ``path`` (K, 2) from the robot pose ``x0``.
 
+    ``s0`` [m] is the arc length where the reference starts; ``None`` takes the point of the path
+    closest to the robot (eq. 15 as written; see ``MpcController`` for why it passes its own).
     Positions are linearly interpolated at s_k (eq. 15); yaw is the tangent of the segment that
     holds s_k, unwrapped so that psi_ref,0 lies within pi of the robot's yaw (a small wrapped
     error, no 2*pi jump). A one-point path gives a constant reference at that point with the
@@ -77,8 +105,11 @@ def reference_trajectory(path: object, x0: object, v_ref: float, N: int, dt: flo
     seg = np.diff(points, axis=0)
     cumulative = np.concatenate(([0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))))
     length = float(cumulative[-1])
-    s0 = closest_arc_length(points, pose[:2])
-    s = np.minimum(s0 + v_ref * dt * np.arange(N + 1), length)
+    if s0 is None:
+        s0 = closest_arc_length(points, pose[:2])
+    elif not math.isfinite(s0):
+        raise ValueError(f"s0 must be finite, got {s0}")
+    s = np.minimum(max(s0, 0.0) + v_ref * dt * np.arange(N + 1), length)
     ref[:, 0] = np.interp(s, cumulative, points[:, 0])
     ref[:, 1] = np.interp(s, cumulative, points[:, 1])
     segment = np.clip(np.searchsorted(cumulative, s, side="right") - 1, 0, len(seg) - 1)

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 __all__ = [
     "SPORT_API_MOVE",
@@ -70,9 +70,7 @@ _UNITREE_API_MSGS = {
     "unitree_api/msg/RequestIdentity": "int64 id\nint64 api_id\n",
     "unitree_api/msg/RequestLease": "int64 id\n",
     "unitree_api/msg/RequestPolicy": "int32 priority\nbool noreply\n",
-    "unitree_api/msg/RequestHeader": (
-        "RequestIdentity identity\nRequestLease lease\nRequestPolicy policy\n"
-    ),
+    "unitree_api/msg/RequestHeader": ("RequestIdentity identity\nRequestLease lease\nRequestPolicy policy\n"),
     "unitree_api/msg/Request": "RequestHeader header\nstring parameter\nuint8[] binary\n",
 }
 
@@ -155,7 +153,8 @@ def _deserialize(payload: bytes | bytearray | memoryview, typename: str) -> Any:
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise CdrError(f"{typename}: payload must be bytes, got {type(payload).__name__}")
     try:
-        return _STORE.deserialize_cdr(payload, typename)
+        view = payload if isinstance(payload, bytes) else memoryview(payload)
+        return _STORE.deserialize_cdr(view, typename)
     except (SerdeError, struct.error, ValueError, IndexError, TypeError, OverflowError) as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CdrError(f"{typename}: malformed payload ({len(payload)} bytes): {reason}") from exc
@@ -237,13 +236,9 @@ def decode_pointcloud2(payload: bytes | bytearray | memoryview) -> CloudFrame:
         return CloudFrame(stamp_s, frame_id, np.empty((0, 3), dtype=np.float32))
 
     if point_step <= 0 or width * point_step > row_step:
-        raise CdrError(
-            f"{POINTCLOUD2}: width*point_step ({width}*{point_step}) exceeds row_step {row_step}"
-        )
+        raise CdrError(f"{POINTCLOUD2}: width*point_step ({width}*{point_step}) exceeds row_step {row_step}")
     if data.size != height * row_step:
-        raise CdrError(
-            f"{POINTCLOUD2}: data has {data.size} bytes, height*row_step is {height * row_step}"
-        )
+        raise CdrError(f"{POINTCLOUD2}: data has {data.size} bytes, height*row_step is {height * row_step}")
     fields = {str(f.name): f for f in msg.fields}
     order = ">" if msg.is_bigendian else "<"
     formats, offsets = [], []
@@ -269,9 +264,7 @@ def decode_pointcloud2(payload: bytes | bytearray | memoryview) -> CloudFrame:
         {"names": ["x", "y", "z"], "formats": formats, "offsets": offsets, "itemsize": point_step}
     )
     # One strided view over the raw bytes: rows may be padded (row_step > width*point_step).
-    view = np.ndarray(
-        shape=(height, width), dtype=point_dtype, buffer=data, strides=(row_step, point_step)
-    )
+    view = np.ndarray(shape=(height, width), dtype=point_dtype, buffer=data, strides=(row_step, point_step))
     points = np.empty((height * width, 3), dtype=np.float32)
     grid = points.reshape(height, width, 3)
     for column, name in enumerate(("x", "y", "z")):

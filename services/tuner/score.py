@@ -20,14 +20,10 @@ authors' implementation scored a robot that never moved at 0.25, with ``eta = 1`
 length):
 
 * A collision counts as not reached, whatever ``reached`` says (branch ``"collision"``).
-* Not-reached branch: the quality terms are earned in proportion to progress,
-  ``J_s = 0.25 phi + phi (0.1 eta + 0.1 s + 0.15 O)``. Eq. 19 as written pays
-  ``0.1 s + 0.15 O`` (up to 0.25) to a robot that stands still in open space, since zero
-  commands are perfectly smooth and standing still is perfectly safe, and eq. 18 adds 0.1 more
-  for any robot that travels less than ``d0``. That made standing still outscore honest
-  failures (and a robot jittering 1 cm in place collect ``eta = 1``). Scaled by ``phi`` the
-  branch is continuous in progress, zero for a robot that makes none, and its maximum is still
-  0.6 (at ``phi = 1``). The reached branch is eq. 19 unchanged.
+* Not-reached branch: eq. 19 as written, ``0.25 phi + 0.1 eta + 0.1 s + 0.15 O``, except for a
+  robot that never moved (path length below ``MIN_MOVE_M``): it scores 0. As written, eq. 19
+  pays ``0.1 s + 0.15 O`` (up to 0.25) to a robot standing still in open space (zero commands
+  are perfectly smooth, standing still is perfectly safe), which would outscore honest failures.
 * ``eta = min(1, d0 / L)`` as in eq. 18; for ``L ~ 0`` it is 1 if the goal was reached (there
   was nothing to travel) and 0 otherwise (a robot that never moved is not efficient).
 * Fewer than 3 commands leave no second difference: ``s = 1`` if the goal was reached (nothing
@@ -54,7 +50,8 @@ WARNING_M = 0.6  # [m] clearance below which a scan is in the warning zone
 CLEARANCE_CAP_M = 2.0  # [m] per-scan clearance cap in the mean clearance dbar
 TAU_REF_SPEED = 0.5  # [m/s] speed that defines the reference time T_ref = d0 / 0.5
 MIN_D0_M = 1e-3  # [m] shortest scoreable initial distance to go
-MIN_PATH_M = 1e-6  # [m] path length below which the robot counts as not having moved
+MIN_PATH_M = 1e-6  # [m] path length below which eta is undefined
+MIN_MOVE_M = 0.05  # [m] a failed run shorter than this never moved: it scores 0
 MIN_ELAPSED_S = 1e-9  # [s] elapsed time below which tau is 1
 
 Branch = Literal["reached", "not_reached", "collision"]
@@ -86,7 +83,7 @@ class ScenarioMetrics:
     path_length: float  # [m] arc length L actually travelled
     commands: np.ndarray = field(repr=False)  # (K, 3) body-frame commands (vx, vy, omega)
     scan_min_distances: np.ndarray = field(repr=False)  # (S,) per-scan minimum LiDAR distance [m]
-    elapsed_s: float = 0.0  # [s] run time until the end of the scenario
+    elapsed_s: float  # [s] run time until the end of the scenario
 
     def __post_init__(self) -> None:
         d0 = _finite_nonnegative("d0", self.d0)
@@ -150,10 +147,8 @@ def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
     branch: Branch = "reached" if reached else ("collision" if m.collision else "not_reached")
 
     phi = max(0.0, (m.d0 - m.d_final) / m.d0)
-    if m.path_length >= MIN_PATH_M:
-        eta = min(1.0, m.d0 / m.path_length)
-    else:
-        eta = 1.0 if reached else 0.0
+    moved = m.path_length >= MIN_PATH_M
+    eta = min(1.0, m.d0 / m.path_length) if moved else float(reached)
     if m.commands.shape[0] >= 3:
         smoothness = math.exp(-mean_jerk(m.commands) / 2.0)
     else:
@@ -166,7 +161,8 @@ def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
         score = 0.35 + 0.2 * eta + 0.15 * smoothness + 0.2 * obstacle + 0.1 * tau
     else:
         tau = 0.0
-        score = 0.25 * phi + phi * (0.1 * eta + 0.1 * smoothness + 0.15 * obstacle)
+        moved = m.path_length >= MIN_MOVE_M
+        score = 0.25 * phi + 0.1 * eta + 0.1 * smoothness + 0.15 * obstacle if moved else 0.0
     return ScoreBreakdown(phi, eta, smoothness, obstacle, tau, score, branch)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import Literal
 
 import optuna
 
@@ -23,7 +24,7 @@ N_STARTUP_TRIALS_PAPER = 20  # N_rand, uniform cold-start trials
 N_EI_CANDIDATES_PAPER = 20  # candidates drawn from l(theta) per TPE step
 GAMMA_QUANTILE = 0.15  # fraction of trials in the "good" density l(theta)
 GAMMA_CAP = 25  # most trials in l(theta), Optuna's usual cap
-STUDY_DIRECTION = "maximize"  # the composite score is better when larger
+STUDY_DIRECTION: Literal["maximize"] = "maximize"  # the composite score is better when larger
 BASELINE_ATTR = "baseline"  # user attribute marking the enqueued hand-tuned theta_0
 
 # Optuna >= 4.9 deprecates a custom ``gamma`` but still honours it; the paper needs 0.15.
@@ -38,7 +39,8 @@ def paper_gamma(n: int) -> int:
 def suggest_theta(trial: optuna.Trial) -> dict[str, float]:
     """Sample the 11 tunable weights for ``trial``, in ``TUNABLE_NAMES`` order."""
     return {
-        name: trial.suggest_float(name, low, high, log=log) for name, (low, high, log) in TUNABLE_BOUNDS.items()
+        name: trial.suggest_float(name, low, high, log=log)
+        for name, (low, high, log) in TUNABLE_BOUNDS.items()
     }
 
 

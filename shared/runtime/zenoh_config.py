@@ -53,9 +53,6 @@ def session_config(
         config.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
-    if mode != "router":
-        # Peers reach each other through the router only; no peer-to-peer mesh of listeners.
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return config
 
 
