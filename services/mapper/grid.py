@@ -44,10 +44,17 @@ FloatArray = NDArray[np.float64]
 
 
 def _as_xy(value: ArrayLike, name: str) -> tuple[float, float]:
-    xy = np.asarray(value, dtype=float)
-    if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+    """Validate a point (x, y); tuples of floats (the common case) skip the numpy conversion."""
+    if isinstance(value, tuple) and len(value) == 2 and all(type(v) is float for v in value):
+        x, y = value
+    else:
+        xy = np.asarray(value, dtype=float)
+        if xy.shape != (2,):
+            raise ValueError(f"{name} must be two finite numbers (x, y), got {value!r}")
+        x, y = float(xy[0]), float(xy[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
         raise ValueError(f"{name} must be two finite numbers (x, y), got {value!r}")
-    return float(xy[0]), float(xy[1])
+    return x, y
 
 
 def _centers(origin_xy: tuple[float, float], resolution: float, cells: ArrayLike) -> FloatArray:
@@ -133,24 +140,30 @@ class OccupancyGrid:
         clips a blocked cell's corner is seen to touch it. Returns cells (K, 2) as (ix, iy) and
         lengths (K,) [m]; parts of the segment outside the grid are left out.
         """
-        pa = (np.asarray(_as_xy(a, "a")) - self.origin_xy) / self.resolution
-        pb = (np.asarray(_as_xy(b, "b")) - self.origin_xy) / self.resolution
-        delta = pb - pa
-        cuts = [np.array([0.0, 1.0])]
-        for axis in (0, 1):
-            if delta[axis] != 0.0:
-                low, high = sorted((pa[axis], pb[axis]))
-                borders = np.arange(math.ceil(low), math.floor(high) + 1, dtype=float)
-                cuts.append((borders - pa[axis]) / delta[axis])
-        t = np.unique(np.clip(np.concatenate(cuts), 0.0, 1.0))
-        if t.size < 2:  # a == b: the single cell holding the point
-            t = np.array([0.0, 1.0])
-        mids = pa + 0.5 * (t[:-1] + t[1:])[:, None] * delta
-        cells = np.floor(mids).astype(np.intp)
-        lengths = np.diff(t) * float(np.hypot(*delta)) * self.resolution
+        (ax, ay), (bx, by) = _as_xy(a, "a"), _as_xy(b, "b")
+        res = self.resolution
+        ua, va = (ax - self.origin_xy[0]) / res, (ay - self.origin_xy[1]) / res
+        du, dv = (bx - ax) / res, (by - ay) / res
+        cuts = {0.0, 1.0}
+        for start, step in ((ua, du), (va, dv)):
+            if step != 0.0:
+                low, high = sorted((start, start + step))
+                cuts.update((k - start) / step for k in range(math.ceil(low), math.floor(high) + 1))
+        t = sorted(c for c in cuts if 0.0 <= c <= 1.0)
+        length = math.hypot(du, dv) * res
         ny, nx = self.shape
-        inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
-        return cells[inside], lengths[inside]
+        cells: list[tuple[int, int]] = []
+        lengths: list[float] = []
+        for t0, t1 in zip(t, t[1:], strict=False):
+            mid = 0.5 * (t0 + t1)
+            ix, iy = math.floor(ua + mid * du), math.floor(va + mid * dv)
+            if 0 <= ix < nx and 0 <= iy < ny:
+                cells.append((ix, iy))
+                lengths.append((t1 - t0) * length)
+        if len(t) < 2:  # a == b: the single cell holding the point
+            cell = (math.floor(ua), math.floor(va))
+            cells, lengths = ([cell], [0.0]) if self.in_bounds(cell) else ([], [])
+        return np.asarray(cells, dtype=np.intp).reshape(-1, 2), np.asarray(lengths, dtype=float)
 
 
 def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> FloatArray:
@@ -191,7 +204,7 @@ def nearest_return_distance(centers: FloatArray, points_xy: FloatArray) -> Float
     """2-D distance from each centre (K, 2) to its nearest point in (M, 2), by KD-tree; inf if M = 0."""
     if len(points_xy) == 0:
         return np.full(len(centers), np.inf)
-    distance, _ = cKDTree(points_xy).query(centers, k=1)
+    distance, _ = cKDTree(points_xy, balanced_tree=False).query(centers, k=1)
     return np.asarray(distance, dtype=float)
 
 

@@ -93,21 +93,25 @@ def _xy(value: ArrayLike, name: str) -> XY:
 
 
 def _visible_cells(grid: OccupancyGrid, origin: XY) -> np.ndarray:
-    """(ny, nx) mask of the cells a ray from ``origin`` reaches before any other blocked cell."""
+    """(ny, nx) mask of the cells whose centre a ray from ``origin`` reaches unobstructed.
+
+    Rays are sampled every half cell; samples within 0.75 cell of either end are not judged
+    (the robot may stand in an inflated cell, and an obstacle cell is itself seen).
+    """
     ny, nx = grid.shape
     cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
     cells = np.column_stack([cols.ravel(), rows.ravel()])
     vectors = grid.cell_centers(cells) - np.asarray(origin)
-    steps = max(2, math.ceil(float(np.max(np.hypot(*vectors.T))) / (0.5 * grid.resolution)))
-    fractions = np.arange(1, steps) / steps
-    samples = np.asarray(origin) + fractions[None, :, None] * vectors[:, None, :]
-    sample_cells = np.floor((samples - np.asarray(grid.origin_xy)) / grid.resolution).astype(np.intp)
-    sx = np.clip(sample_cells[..., 0], 0, nx - 1)
-    sy = np.clip(sample_cells[..., 1], 0, ny - 1)
-    own = (sx == cells[:, 0:1]) & (sy == cells[:, 1:2])
-    ox, oy = grid.world_to_cell(origin)
-    at_origin = (sx == ox) & (sy == oy)
-    occluded = grid.blocked[sy, sx] & ~own & ~at_origin
+    distance = np.hypot(vectors[:, 0], vectors[:, 1])
+    res = grid.resolution
+    along = np.arange(0.75 * res, float(distance.max()), 0.5 * res)  # [m] from the origin
+    judged = along[None, :] < distance[:, None] - 0.75 * res
+    fractions = along[None, :] / np.maximum(distance, 1e-9)[:, None]
+    local = np.asarray(origin) - np.asarray(grid.origin_xy)
+    sx = np.floor((local[0] + fractions * vectors[:, 0:1]) / res).astype(np.intp)
+    sy = np.floor((local[1] + fractions * vectors[:, 1:2]) / res).astype(np.intp)
+    flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
+    occluded = grid.blocked.ravel()[flat] & judged
     return ~occluded.any(axis=1).reshape(ny, nx)
 
 
@@ -206,7 +210,8 @@ class NavGraph:
 
         visible = _visible_cells(grid, robot)
         rows, cols = np.nonzero(visible)
-        self._explored.update(self._global_key(grid, (int(c), int(r))) for r, c in zip(rows, cols, strict=True))
+        gx, gy = self._global_key(grid, (0, 0))
+        self._explored.update(zip((cols + gx).tolist(), (rows + gy).tolist(), strict=True))
 
         # Re-check every edge whose two ends are in view.
         in_view = {node for node, xy in self._nodes.items() if grid.contains(xy)}

@@ -87,9 +87,7 @@ RTI_OPTIONS: dict[str, Any] = {
     "error_on_fail": False,
     "max_iter": 1,
     "max_iter_ls": 0,
-    "hessian_approximation": "exact",
-    "convexify_strategy": "regularize",
-    "convexify_margin": 1e-6,
+    "hessian_approximation": "exact",  # with the Gauss-Newton "hess_lag" given at build time
     "qpsol": "osqp",
     "qpsol_options": {
         "error_on_fail": False,
@@ -126,6 +124,22 @@ def _barrier(position: ca.SX, obstacles: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX
     return ca.sum2(w / 2 * (1 - ca.tanh(alpha / 2 * (d - r))))
 
 
+def _barrier_curvature(position: ca.SX, obstacles: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
+    """PSD 2x2 part of the barrier's Hessian in the position: sum_j max(b''(d_j), 0) n_j n_j'.
+
+    b(d) = W/2 (1 - tanh(z)), z = alpha/2 (d - r): b'' = W alpha^2/4 sech^2(z) tanh(z); the
+    tangential curvature b'(d)/d is negative everywhere and is left out.
+    """
+    block = ca.SX.zeros(2, 2)
+    for j in range(obstacles.shape[1]):
+        delta = position - obstacles[:, j]
+        d2 = ca.sumsqr(delta) + DIST_EPS
+        z = alpha / 2 * (ca.sqrt(d2) - r)
+        curvature = ca.fmax(w * alpha**2 / 4 * (1 - ca.tanh(z) ** 2) * ca.tanh(z), 0)
+        block += curvature / d2 * (delta @ delta.T)
+    return block
+
+
 def _dynamics(x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
     """Holonomic forward-Euler step (eq. 11): body-frame velocity rotated by the yaw."""
     c, s = ca.cos(x[2]), ca.sin(x[2])
@@ -160,24 +174,26 @@ class MpcController:
         p = ca.vertcat(x0, ca.vec(ref), ca.vec(obs), u_prev, theta)
         self.n_p = p.shape[0]
 
-        # Objective (eq. 12-14).
-        def tracking(k: int) -> ca.SX:
-            e = xs[:, k] - ref[:, k]
-            return th["Q_x"] * e[0] ** 2 + th["Q_y"] * e[1] ** 2 + th["Q_psi"] * 2 * (1 - ca.cos(e[2]))
-
-        def barrier(k: int) -> ca.SX:
-            return _barrier(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
-
-        cost = th["Q_T"] * tracking(n) + barrier(n)
+        # Objective (eqs. 12-14), split into its quadratic part and the yaw and barrier terms.
+        stage_weight = [1.0] * n + [th["Q_T"]]  # Q on x_0..x_{N-1}, Q_T * Q on x_N
+        quadratic = ca.SX(0)
+        for k in range(n + 1):
+            e = xs[:2, k] - ref[:2, k]
+            quadratic += stage_weight[k] * (th["Q_x"] * e[0] ** 2 + th["Q_y"] * e[1] ** 2)
         for k in range(n):
             du = us[:, k] - (u_prev if k == 0 else us[:, k - 1])
-            cost += tracking(k) + barrier(k)
-            cost += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
-            cost += th["R_jerk"] * ca.sumsqr(du)
+            quadratic += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
+            quadratic += th["R_jerk"] * ca.sumsqr(du)
+        yaw_error = [xs[2, k] - ref[2, k] for k in range(n + 1)]
+        cost = quadratic
+        for k in range(n + 1):
+            cost += stage_weight[k] * th["Q_psi"] * 2 * (1 - ca.cos(yaw_error[k]))
+            cost += _barrier(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
 
         # Constraints: initial state and multiple-shooting continuity, all equalities.
         g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
+        self._nlp = nlp
         self.objective = ca.Function("mpc_cost", [w, p], [cost], ["w", "p"], ["J"])
         self.constraints = ca.Function("mpc_g", [w, p], [nlp["g"]], ["w", "p"], ["g"])
 
@@ -187,8 +203,25 @@ class MpcController:
         self.lbw = np.concatenate((np.full(NX * (n + 1), -np.inf), lower))
         self.ubw = np.concatenate((np.full(NX * (n + 1), np.inf), upper))
 
+        # RTI Hessian: a convex (generalised Gauss-Newton) model of the Lagrangian's. The quadratic
+        # part is exact; 2(1 - cos e) = (2 sin(e/2))^2 gets its Gauss-Newton curvature
+        # 2 cos^2(e/2); each barrier term keeps its radial curvature where positive and drops the
+        # (always negative) tangential one, an exact per-term eigenvalue clip; the dynamics'
+        # second derivatives are dropped. PSD by construction: no convexify step is needed.
+        hess = ca.hessian(quadratic, w)[0]
+        for k in range(n + 1):
+            i = NX * k
+            hess[i + 2, i + 2] += stage_weight[k] * th["Q_psi"] * 2 * ca.cos(yaw_error[k] / 2) ** 2
+            hess[i : i + 2, i : i + 2] += _barrier_curvature(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", self.n_g)
+        hess_lag = ca.Function(
+            "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
+        )
+
         self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, {**IPOPT_OPTIONS, "ipopt.max_iter": params.max_iter})
-        self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, RTI_OPTIONS) if params.solver == "rti" else None
+        self._rti = None
+        if params.solver == "rti":
+            self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, {**RTI_OPTIONS, "hess_lag": hess_lag})
         self._theta = np.array([params.theta()[name] for name in TUNABLE_NAMES])
         self._warm: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (w, lam_x, lam_g)
         self._expected: FloatArray | None = None  # last reference's state 1 (x, y) [m]

@@ -101,17 +101,18 @@ class _Solid(_Model):
     pitch: float = 0.0
     yaw: float = 0.0
 
-    def _height(self) -> float:
+    @classmethod
+    def _height_of(cls, data: dict[str, Any]) -> float:
+        """Vertical extent from raw input, for a two-value center (KeyError etc. if malformed)."""
         raise NotImplementedError
 
     @model_validator(mode="before")
     @classmethod
     def _ground_center(cls, data: Any) -> Any:
         if isinstance(data, dict) and isinstance(data.get("center"), list | tuple) and len(data["center"]) == 2:
-            probe = cls.model_construct(**{k: v for k, v in data.items() if k != "center"})
             try:
-                height = probe._height()
-            except (AttributeError, TypeError, IndexError):
+                height = float(cls._height_of(data))
+            except (KeyError, TypeError, IndexError, ValueError):
                 return data  # the field validators report the missing or malformed size
             data = {**data, "center": (*data["center"], height / 2.0)}
         return data
@@ -150,8 +151,9 @@ class Box(_Solid):
             raise ValueError(f"box size must be positive and finite, got {list(self.size)}")
         return self
 
-    def _height(self) -> float:
-        return float(self.size[2])
+    @classmethod
+    def _height_of(cls, data: dict[str, Any]) -> float:
+        return float(data["size"][2])
 
     def local_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         half = np.asarray(self.size) / 2.0
@@ -174,8 +176,9 @@ class Cylinder(_Solid):
     radius: float = Field(gt=0.0, description="[m]")
     height: float = Field(gt=0.0, description="length along the axis [m]")
 
-    def _height(self) -> float:
-        return float(self.height)
+    @classmethod
+    def _height_of(cls, data: dict[str, Any]) -> float:
+        return float(data["height"])
 
     def segments(self) -> int:
         """Polygon sides of the tessellation: chords of about ``CYLINDER_CHORD_M``, 16..128."""
@@ -665,21 +668,14 @@ def _load_reference(name: str) -> World:
         raise WorldError(f"reference world '{name}': {path} not found (set NAVSTACK_REFERENCE_WORLDS)")
     base = _load_reference_json(path) if path.suffix == ".json" else _load_sdf(path, [])
     tasks = _reference_tasks(directory, scenario_world)
-    scenario_names = tuple(t.name for t in tasks if not t.name.startswith("smoke_"))
-    return base.model_copy(
-        update={
-            "name": name,
-            "description": f"authors' world from {path.name}; tasks from tuner_scenarios.json",
-            "bounds": None,
-        }
-    ).__class__(
-        **{
-            **base.model_dump(exclude={"tasks", "suites", "bounds", "name", "description"}),
-            "name": name,
-            "description": f"authors' world from {path.name}; tasks from tuner_scenarios.json",
-            "tasks": tasks,
-            "suites": {"tuner": scenario_names, "smoke": (tasks[-1].name,)},
-        }
+    return World(
+        name=name,
+        description=f"authors' world from {path.name}; tasks from tuner_scenarios.json",
+        source=str(path),
+        boxes=base.boxes,
+        cylinders=base.cylinders,
+        tasks=tuple(tasks),
+        suites={"tuner": tuple(t.name for t in tasks[:-1]), "smoke": (tasks[-1].name,)},
     )
 
 

@@ -45,6 +45,8 @@ from typing import Literal
 
 import numpy as np
 
+from shared.schemas.messages import EpisodeResult
+
 DANGER_M = 0.3  # [m] clearance below which a scan is in the danger zone
 WARNING_M = 0.6  # [m] clearance below which a scan is in the warning zone
 CLEARANCE_CAP_M = 2.0  # [m] per-scan clearance cap in the mean clearance dbar
@@ -186,3 +188,17 @@ def aggregate(scores: Sequence[float], weights: Sequence[float]) -> float:
     if total <= 0.0:
         raise ScoreInputError("weights sum to zero")
     return float(np.dot(w / total, s))
+
+
+def episode_metrics(result: EpisodeResult) -> ScenarioMetrics:
+    """The score inputs of one simulated episode (a stack failure counts as not reached)."""
+    return ScenarioMetrics(
+        reached=result.success,
+        collision=result.collision,
+        d0=result.d0,
+        d_final=result.d_remaining,
+        path_length=result.path_length_m,
+        commands=np.asarray(result.commands, dtype=float).reshape(-1, 3),
+        scan_min_distances=np.asarray(result.scan_min_distances, dtype=float),
+        elapsed_s=result.elapsed_s,
+    )

@@ -182,6 +182,14 @@ class ServiceShell:
 
         self._subscribers.append(self.session.declare_subscriber(key, callback))
 
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Call ``handler(query)`` on the main thread; it may reply whenever it is done."""
+
+        def callback(query: zenoh.Query) -> None:
+            self._inbox.put((str(query.key_expr), b"", lambda _payload, _key: handler(query)))
+
+        self._subscribers.append(self.session.declare_queryable(key, callback))
+
     def input(self, name: str, key: str, model: type[M], on_message: Callable[[M], None] | None = None) -> None:
         """Declare a named loop input fed from ``key`` (kept by tick in lock-step)."""
 

@@ -1,0 +1,28 @@
+"""``navstack bench sim|mpc``: benchmarks that print figures (and write JSON when asked)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from navstack.cli import UsageError
+from services.sim.world import WorldError
+
+
+def bench(args: argparse.Namespace) -> int:
+    if args.bench == "sim":
+        from services.sim.tools import bench_sim
+
+        try:
+            figures = bench_sim(world=args.world)
+        except WorldError as error:
+            raise UsageError(str(error)) from None
+    else:
+        from services.mpc.bench import bench_mpc
+
+        figures = bench_mpc(json_out=None)
+    print(json.dumps(figures, indent=2))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=2))
+    return 0

@@ -1,0 +1,227 @@
+"""``navstack run``: missions through the real service processes.
+
+Starts the router, the sim and the stack services through the supervisor, asks the sim for one
+episode per task over Zenoh (``<ns>/sim/run``), shows a progress line per task, prints a results
+table and writes JSON, pictures and an MCAP recording when asked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+import zenoh
+
+from deploy.supervisor import LaunchError
+from navstack.cli import UsageError
+from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
+from services.sim.world import Task, World, WorldError, load_world
+from services.tuner.score import episode_metrics, scenario_score
+from shared.params import ParamsError, StackParams, load_params
+from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, StackKeys, decode, encode
+from shared.schemas.keys import SERVICES
+
+STARTUP_TIMEOUT_S = 60.0
+
+
+@dataclass
+class TaskRun:
+    world: World
+    task: Task
+    result: EpisodeResult
+    score: float
+
+
+class Progress:
+    """One status line per task, refreshed from the sim's clock."""
+
+    def __init__(self, session: zenoh.Session, keys: StackKeys, interactive: bool) -> None:
+        self.sim_time = 0.0
+        self.interactive = interactive
+        self._subscriber = session.declare_subscriber(keys.clock, self._on_clock)
+
+    def _on_clock(self, sample: zenoh.Sample) -> None:
+        try:
+            self.sim_time = decode(sample.payload.to_bytes(), Clock).t
+        except MessageError:
+            pass
+
+    def show(self, text: str, final: bool = False) -> None:
+        if self.interactive:
+            print(f"\r\033[K{text}", end="\n" if final else "", file=sys.stderr, flush=True)
+        elif final:
+            print(text, file=sys.stderr, flush=True)
+
+
+def request_episode(session: zenoh.Session, keys: StackKeys, request: EpisodeRequest, timeout_s: float,
+                    progress: Progress | None = None, label: str = "") -> EpisodeResult:
+    """Run one episode on the sim of ``keys`` and wait for its result."""
+    replies = session.get(keys.episode_run, payload=encode(request), timeout=timeout_s)
+    done = threading.Event()
+    outcome: list[EpisodeResult | str] = []
+
+    def collect() -> None:
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    outcome.append(decode(reply.ok.payload.to_bytes(), EpisodeResult, keys.episode_run))
+                except MessageError as error:
+                    outcome.append(str(error))
+            else:
+                outcome.append(reply.err.payload.to_bytes().decode(errors="replace"))
+        done.set()
+
+    threading.Thread(target=collect, daemon=True).start()
+    started = time.monotonic()
+    while not done.wait(0.25):
+        if progress is not None:
+            progress.show(f"{label}  sim {progress.sim_time:6.1f} s  wall {time.monotonic() - started:6.1f} s")
+    if not outcome:
+        raise RuntimeError(f"no answer from {keys.episode_run} within {timeout_s:.0f} s")
+    first = outcome[0]
+    if isinstance(first, str):
+        raise RuntimeError(f"sim refused the episode: {first}")
+    return first
+
+
+def episode_timeout_s(task: Task, realtime: bool) -> float:
+    """Wall-clock limit of one episode: the budget in real time, generously more in lock-step."""
+    return task.time_budget_s + 60.0 if realtime else 10.0 * task.time_budget_s + 120.0
+
+
+def _tasks(args: argparse.Namespace, world: World) -> list[Task]:
+    if args.goal:
+        start = args.start or (0.0, 0.0, 0.0)
+        return [world.adhoc_task(start, [g[:2] for g in args.goal])]
+    if args.start:
+        raise UsageError("--start needs at least one --goal")
+    return world.suite(args.suite)
+
+
+def summarize(runs: list[TaskRun]) -> dict[str, Any]:
+    def mean(values: list[float]) -> float | None:
+        finite = [v for v in values if v is not None and math.isfinite(v)]
+        return float(np.mean(finite)) if finite else None
+
+    return {
+        "tasks": len(runs),
+        "success_rate": mean([float(r.result.success) for r in runs]),
+        "collisions": sum(r.result.collision for r in runs),
+        "path_length_m": mean([r.result.path_length_m for r in runs]),
+        "time_to_goal_s": mean([r.result.time_to_goal_s for r in runs if r.result.time_to_goal_s is not None]),
+        "mpc_solve_ms_mean": mean([r.result.solve_ms_mean for r in runs]),
+        "score": mean([r.score for r in runs]),
+    }
+
+
+def task_record(run: TaskRun) -> dict[str, Any]:
+    result = run.result
+    solve = np.asarray(result.mpc_solve_ms)
+    return {
+        "world": run.world.name,
+        "task": run.task.name,
+        "success": result.success,
+        "collision": result.collision,
+        "time_to_goal_s": result.time_to_goal_s,
+        "path_length_m": result.path_length_m,
+        "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
+        "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
+        "score": run.score,
+        "timed_out": result.timed_out,
+        "stack_failure": result.stack_failure,
+        "elapsed_s": result.elapsed_s,
+        "wall_s": result.wall_s,
+    }
+
+
+def print_table(runs: list[TaskRun]) -> None:
+    header = f"{'world':<10} {'task':<24} {'ok':<4} {'coll':<5} {'TTG s':>7} {'PL m':>7} {'TSM ms':>7} {'score':>6}"
+    print(header)
+    print("-" * len(header))
+    for run in runs:
+        r = task_record(run)
+        ttg = f"{r['time_to_goal_s']:.1f}" if r["time_to_goal_s"] is not None else "-"
+        tsm = f"{r['mpc_solve_ms_mean']:.2f}" if r["mpc_solve_ms_mean"] is not None else "-"
+        print(f"{r['world']:<10} {r['task']:<24} {'yes' if r['success'] else 'NO':<4} "
+              f"{'yes' if r['collision'] else 'no':<5} {ttg:>7} {r['path_length_m']:>7.2f} {tsm:>7} {r['score']:>6.3f}")
+    s = summarize(runs)
+    print(f"success {s['success_rate'] * 100:.0f}% of {s['tasks']}, collisions {s['collisions']}, "
+          f"mean score {s['score']:.3f}")
+
+
+def params_toml(params: StackParams) -> str:
+    return tomli_w.dumps(params.model_dump())
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        world = load_world(args.world)
+        tasks = _tasks(args, world)
+        params = load_params(args.params)
+        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, args.world)
+        supervisor = make_supervisor("sim", variables, args.log_dir / args.namespace)
+    except (WorldError, ParamsError, LaunchError) as error:
+        raise UsageError(str(error)) from None
+    keys = StackKeys(args.namespace)
+    recorder = None
+    supervisor.start()
+    session = monitor_session(args.zenoh_listen)
+    runs: list[TaskRun] = []
+    try:
+        watcher = AliveWatcher(session, keys)
+        missing = watcher.wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
+        if missing:
+            print(f"navstack run: services not alive after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}; "
+                  f"logs in {args.log_dir / args.namespace}", file=sys.stderr)
+            return 1
+        if args.record:
+            from navstack.record import McapRecorder
+
+            recorder = McapRecorder(session, keys, args.record)
+        snapshots = None
+        if args.png:
+            from navstack.pictures import Snapshots
+
+            snapshots = Snapshots(session, keys)
+        progress = Progress(session, keys, sys.stderr.isatty())
+        for index, task in enumerate(tasks, 1):
+            label = f"[{index}/{len(tasks)}] {world.name}/{task.name}"
+            request = EpisodeRequest(world=args.world, task=task.name, seed=args.seed,
+                                     params_toml=params_toml(params),
+                                     start=task.start if args.goal else None,
+                                     goals=list(task.goals) if args.goal else None)
+            if snapshots is not None:
+                snapshots.clear()
+            result = request_episode(session, keys, request, episode_timeout_s(task, args.realtime),
+                                     progress, label)
+            score = scenario_score(episode_metrics(result)).score
+            runs.append(TaskRun(world, task, result, score))
+            verdict = "success" if result.success else (
+                "COLLISION" if result.collision else result.stack_failure or ("TIMEOUT" if result.timed_out else "FAILED"))
+            progress.show(f"{label}  {verdict}  sim {result.elapsed_s:.1f} s  wall {result.wall_s:.1f} s  "
+                          f"PL {result.path_length_m:.2f} m  score {score:.3f}", final=True)
+            if snapshots is not None:
+                from navstack.pictures import draw_task
+
+                args.png.mkdir(parents=True, exist_ok=True)
+                draw_task(world, task, result, snapshots, args.png / f"{world.name}_{task.name}.png")
+    finally:
+        if recorder is not None:
+            recorder.close()
+        session.close()
+        supervisor.stop()
+    print_table(runs)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"tasks": [task_record(r) for r in runs], "summary": summarize(runs)},
+                                        indent=2))
+    return 0 if all(r.result.success for r in runs) else 1

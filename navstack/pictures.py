@@ -1,0 +1,130 @@
+"""Pictures of a mission: world, occupancy grid, navigation graph, A* path, MPC prediction,
+executed path and LiDAR points on one top-down figure (matplotlib, Agg, no pyplot state)."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon
+
+from services.sim.world import Task, World
+from shared.schemas import (
+    EpisodeResult,
+    MessageError,
+    MpcPlan,
+    NavGraphMsg,
+    OccupancyGridMsg,
+    PathMsg,
+    PointCloud,
+    StackKeys,
+    decode,
+)
+
+
+class Snapshots:
+    """The newest grid, graph, path, plan and cloud of a stack instance (decoded when drawn)."""
+
+    MODELS: dict[str, type] = {"grid": OccupancyGridMsg, "graph": NavGraphMsg, "path": PathMsg,
+                               "plan": MpcPlan, "cloud": PointCloud}
+
+    def __init__(self, session: zenoh.Session, keys: StackKeys) -> None:
+        self._raw: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self._subscribers = [
+            session.declare_subscriber(getattr(keys, name), self._keeper(name)) for name in self.MODELS
+        ]
+
+    def _keeper(self, name: str) -> Any:
+        def keep(sample: zenoh.Sample) -> None:
+            if name == "plan":
+                payload = sample.payload.to_bytes()
+                try:
+                    if not decode(payload, MpcPlan).states:
+                        return  # keep the last real prediction, not a stop
+                except MessageError:
+                    return
+            with self._lock:
+                self._raw[name] = sample.payload.to_bytes()
+        return keep
+
+    def clear(self) -> None:
+        with self._lock:
+            self._raw.clear()
+
+    def get(self, name: str) -> Any:
+        with self._lock:
+            payload = self._raw.get(name)
+        if payload is None:
+            return None
+        try:
+            return decode(payload, self.MODELS[name])
+        except MessageError:
+            return None
+
+
+def draw_world(ax: Any, world: World, task: Task | None = None) -> None:
+    for solid in world.solids():
+        ax.add_patch(Polygon(solid.footprint, closed=True, facecolor="0.55", edgecolor="0.3", lw=0.5))
+    if task is not None:
+        ax.plot(*task.start[:2], marker="o", color="tab:purple", ms=9, label="start")
+        goals = np.asarray(task.goals)
+        ax.plot(goals[:, 0], goals[:, 1], "*", color="tab:blue", ms=13, label="goals")
+        for i, (gx, gy) in enumerate(task.goals, 1):
+            ax.annotate(str(i), (gx, gy), textcoords="offset points", xytext=(6, 6), fontsize=8)
+    if world.bounds is not None:
+        xmin, ymin, xmax, ymax = world.bounds
+        ax.set_xlim(xmin, xmax)
+        ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapshots, png: Path) -> None:
+    figure = Figure(figsize=(9, 8))
+    FigureCanvasAgg(figure)
+    ax = figure.add_subplot()
+    grid: OccupancyGridMsg | None = snapshots.get("grid")
+    if grid is not None:
+        extent = (grid.origin_x, grid.origin_x + grid.width * grid.resolution,
+                  grid.origin_y, grid.origin_y + grid.height * grid.resolution)
+        ax.imshow(grid.prob, origin="lower", extent=extent, cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0)
+    draw_world(ax, world, task)
+    graph: NavGraphMsg | None = snapshots.get("graph")
+    if graph is not None:
+        nodes = {n.id: n for n in graph.nodes}
+        for edge in graph.edges:
+            a, b = nodes.get(edge.u), nodes.get(edge.v)
+            if a is not None and b is not None:
+                ax.plot([a.x, b.x], [a.y, b.y], color="tab:cyan", lw=0.6, zorder=2)
+        for node in graph.nodes:
+            ax.plot(node.x, node.y, "s" if node.frontier else "o", color="tab:olive" if node.frontier else "tab:cyan",
+                    ms=4, zorder=3)
+    cloud: PointCloud | None = snapshots.get("cloud")
+    if cloud is not None and cloud.count:
+        points = cloud.points[:: max(1, cloud.count // 3000)]
+        ax.scatter(points[:, 0], points[:, 1], s=1, color="gold", zorder=4, label="LiDAR")
+    trajectory = np.asarray(result.trajectory)
+    if trajectory.size:
+        ax.plot(trajectory[:, 1], trajectory[:, 2], color="tab:red", lw=1.6, zorder=5, label="executed")
+        ax.plot(trajectory[-1, 1], trajectory[-1, 2], "o", color="tab:green", ms=7, zorder=6, label="robot")
+    path: PathMsg | None = snapshots.get("path")
+    if path is not None and path.points:
+        points = np.asarray(path.points)
+        ax.plot(points[:, 0], points[:, 1], ":", color="0.2", lw=1.4, zorder=5, label=f"A* ({path.source})")
+    plan: MpcPlan | None = snapshots.get("plan")
+    if plan is not None and plan.states:
+        states = np.asarray(plan.states)
+        ax.plot(states[:, 0], states[:, 1], color="tab:orange", lw=1.4, zorder=6, label="MPC prediction")
+    verdict = "success" if result.success else ("collision" if result.collision else "failed")
+    ax.set_title(f"{world.name} / {task.name}: {verdict}, PL {result.path_length_m:.1f} m, "
+                 f"t {result.elapsed_s:.1f} s")
+    ax.legend(loc="upper right", fontsize=7)
+    figure.tight_layout()
+    figure.savefig(png, dpi=110)

@@ -1,0 +1,85 @@
+"""planner service: grid + pose + graph route + goal in, ``<ns>/plan/path`` out.
+
+Checks every grid (10 Hz) and replans with ``plan_step`` once per ``planner.period_s`` (1 Hz),
+or at once when the goal changes, there is no path, or the current path runs into a cell the new
+grid shows blocked. Between replans it republishes the current path, so every loop downstream
+always has a path of its tick.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+
+from services.mapper.grid import OccupancyGrid
+from services.planner.astar import path_blocked
+from services.planner.rolling import plan_step
+from shared.runtime.clock import ticks
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PathMsg, Pose2D
+
+
+def grid_from_message(message: OccupancyGridMsg, p_thresh: float) -> OccupancyGrid:
+    return OccupancyGrid(origin_xy=(message.origin_x, message.origin_y), resolution=message.resolution,
+                         prob=message.prob, p_thresh=p_thresh)
+
+
+class PlannerNode:
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        self.path: PathMsg | None = None
+        self.planned_at = -float("inf")
+        self.goal_id = -1
+        shell.input("pose", shell.keys.pose, Pose2D)
+        shell.input("grid", shell.keys.grid, OccupancyGridMsg)
+        shell.input("graph", shell.keys.graph, NavGraphMsg)
+        shell.input("goal", shell.keys.goal, Goal)
+        shell.on_episode(self.on_episode)
+        grid_ticks = ticks(0.1)
+        shell.add_loop(Loop("planner", grid_ticks, 0.1,
+                            {"pose": 1, "grid": grid_ticks, "graph": ticks(shell.params.graph.period_s)}, self.step))
+
+    def on_episode(self, _: EpisodeStart) -> None:
+        self.path = None
+        self.planned_at = -float("inf")
+        self.goal_id = -1
+
+    def step(self, tick: int, inputs: dict[str, Any]) -> None:
+        pose: Pose2D | None = inputs.get("pose")
+        grid_msg: OccupancyGridMsg | None = inputs.get("grid")
+        graph: NavGraphMsg | None = inputs.get("graph")
+        goal: Goal | None = self.shell.latest("goal")
+        if pose is None or grid_msg is None:
+            return
+        params = self.shell.params
+        now = grid_msg.header.stamp
+        header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
+        if goal is None:
+            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none",
+                                                             reason="no goal"))
+            return
+        grid = grid_from_message(grid_msg, params.grid.p_thresh)
+        stale = now - self.planned_at >= params.planner.period_s - 1e-9
+        changed = goal.goal_id != self.goal_id
+        blocked = self.path is not None and bool(self.path.points) and path_blocked(
+            np.array(self.path.points), grid, params.grid.p_thresh)
+        if stale or changed or blocked or self.path is None or not self.path.points:
+            self.shell.count("replans_blocked" if blocked and not stale else "replans")
+            result = plan_step(grid, (pose.x, pose.y), (goal.x, goal.y), graph.route if graph else None,
+                               params.planner, params.grid.p_thresh)
+            self.planned_at = now
+            self.goal_id = goal.goal_id
+            self.path = PathMsg(
+                header=header, points=[tuple(p) for p in result.path.tolist()] if result.path is not None else [],
+                target=result.target_xy, source=result.source, reason=result.reason)
+        self.shell.publish(self.shell.keys.path, self.path.model_copy(update={"header": header}))
+
+
+def main() -> int:
+    return main_for("planner", __doc__ or "", PlannerNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""sim service: the pybullet world, its LiDAR and odometry, and the episode protocol.
+
+Episodes are requested on the queryable ``<ns>/sim/run`` (an EpisodeRequest in, the
+EpisodeResult back, also published on ``<ns>/sim/result``). Per episode:
+
+1. publish ``EpisodeStart`` (with the request's params) and wait until every stack service has
+   answered ``Ready``: nothing of the previous episode survives in any process;
+2. per tick k (t = k * 0.05 s): publish the goal when it changes, raw odometry, the cloud on every
+   second tick (10 Hz) and the clock;
+3. lock-step: wait for ``cmd_vel`` stamped k, then step the body; a stack that does not answer
+   within ``--stall-timeout`` seconds of wall clock ends the episode as a stack failure.
+   Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
+   than 0.5 s).
+
+The queues for commands, readiness and plans are fed straight from Zenoh callbacks, because an
+episode runs on the main thread from start to end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import queue
+import sys
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+import zenoh
+
+from services.sim.episode import EpisodeTracker
+from services.sim.physics import Simulator
+from services.sim.world import World, WorldError, load_world
+from shared.runtime.clock import TICK_S, tick_time, ticks
+from shared.runtime.service import ServiceShell, main_for
+from shared.schemas import (
+    Clock,
+    EpisodeRequest,
+    EpisodeResult,
+    EpisodeStart,
+    Goal,
+    Header,
+    MessageError,
+    MpcPlan,
+    PointCloud,
+    Pose2D,
+    Ready,
+    VelocityCommand,
+    decode,
+    encode,
+)
+from shared.schemas.keys import STACK_SERVICES
+
+M = TypeVar("M")
+READY_TIMEOUT_S = 20.0
+REALTIME_CMD_TIMEOUT_S = 0.5
+
+
+class StackFailure(Exception):
+    """The stack did not answer in time or refused the episode."""
+
+
+class SimNode:
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        self.stall_timeout_s: float = shell.options.extra.get("stall_timeout") or 5.0
+        self.episode = 0
+        self._worlds: dict[str, World] = {}
+        self._sim: Simulator | None = None
+        self._sim_key: tuple[str, int] | None = None
+        self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._ready: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._plans: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        session = shell.session
+        keys = shell.keys
+        self._subs = [
+            session.declare_subscriber(keys.cmd_vel, self._feeder(self._commands)),
+            session.declare_subscriber(keys.ready_all, self._feeder(self._ready)),
+            session.declare_subscriber(keys.plan, self._feeder(self._plans)),
+        ]
+        shell.queryable(keys.episode_run, self.on_request)
+        default_world = shell.options.extra.get("world")
+        if default_world:
+            self._world(default_world)
+
+    @staticmethod
+    def _feeder(target: queue.SimpleQueue[bytes]) -> Callable[[zenoh.Sample], None]:
+        return lambda sample: target.put(sample.payload.to_bytes())
+
+    def _world(self, ref: str) -> World:
+        if ref not in self._worlds:
+            self._worlds[ref] = load_world(ref)
+        return self._worlds[ref]
+
+    def _simulator(self, world: World, seed: int) -> Simulator:
+        key = (world.source or world.name, seed)
+        if self._sim is None or self._sim_key != key:
+            if self._sim is not None:
+                self._sim.close()
+            self._sim = Simulator(world, seed=seed)
+            self._sim_key = key
+        return self._sim
+
+    # --- protocol ---------------------------------------------------------------------------------
+
+    def on_request(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            request = decode(query.payload.to_bytes() if query.payload else b"", EpisodeRequest, key)
+            result = self.run_episode(request)
+        except (MessageError, WorldError) as error:
+            self.shell.bad_messages += isinstance(error, MessageError)
+            self.shell.report_error(str(error))
+            query.reply_err(str(error).encode())
+            return
+        payload = encode(result)
+        self.shell.publish(self.shell.keys.episode_result, result)
+        query.reply(self.shell.keys.episode_run, payload)
+
+    def _drain(self, target: queue.SimpleQueue[bytes]) -> None:
+        while True:
+            try:
+                target.get_nowait()
+            except queue.Empty:
+                return
+
+    def _await_ready(self, episode: int) -> None:
+        waiting = set(STACK_SERVICES)
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while waiting:
+            try:
+                ready = decode(self._ready.get(timeout=max(0.0, deadline - time.monotonic())), Ready)
+            except queue.Empty:
+                raise StackFailure(f"no Ready from {', '.join(sorted(waiting))} within {READY_TIMEOUT_S:.0f} s")
+            except MessageError as error:
+                self.shell.report_error(str(error))
+                continue
+            if ready.episode != episode:
+                continue
+            if ready.error:
+                raise StackFailure(f"{ready.service} refused the episode: {ready.error}")
+            waiting.discard(ready.service)
+
+    def _await_command(self, tick: int, episode: int) -> VelocityCommand:
+        deadline = time.monotonic() + self.stall_timeout_s
+        while not self.shell.stopping:
+            try:
+                payload = self._commands.get(timeout=min(0.2, max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                if time.monotonic() >= deadline:
+                    raise StackFailure(f"no cmd_vel for tick {tick} within {self.stall_timeout_s:.1f} s") from None
+                continue
+            try:
+                command = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
+            except MessageError as error:
+                self.shell.bad_messages += 1
+                self.shell.report_error(str(error))
+                continue
+            if command.header.episode == episode and command.header.tick == tick:
+                return command
+        raise StackFailure("sim shutting down")
+
+    def _newest_command(self, current: VelocityCommand | None) -> VelocityCommand | None:
+        while True:
+            try:
+                payload = self._commands.get_nowait()
+            except queue.Empty:
+                return current
+            try:
+                current = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
+                self._command_arrival = time.monotonic()
+            except MessageError as error:
+                self.shell.bad_messages += 1
+                self.shell.report_error(str(error))
+
+    def _solve_times(self, episode: int) -> list[float]:
+        times = []
+        while True:
+            try:
+                plan = decode(self._plans.get_nowait(), MpcPlan)
+            except queue.Empty:
+                return times
+            except MessageError:
+                continue
+            if plan.header.episode == episode and plan.success and not plan.held:
+                times.append(plan.solve_ms)
+
+    def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        world = self._world(request.world)
+        if request.goals:
+            start = request.start or (0.0, 0.0, 0.0)
+            task = world.adhoc_task(start, request.goals)
+        else:
+            task = world.task(request.task)
+        self.episode += 1
+        episode = self.episode
+        lockstep = self.shell.lockstep
+        wall_start = time.monotonic()
+        sim = self._simulator(world, request.seed)
+        sim.reset(task)
+        tracker = EpisodeTracker(task)
+        for target in (self._commands, self._ready, self._plans):
+            self._drain(target)
+        keys = self.shell.keys
+        self.shell.publish(keys.episode_start, EpisodeStart(
+            episode=episode, world=request.world, task=task.name, seed=request.seed, lockstep=lockstep, dt=TICK_S,
+            start=task.start, goals=list(task.goals), params_toml=request.params_toml))
+        failure = ""
+        solve_ms: list[float] = []
+        try:
+            self._await_ready(episode)
+            self._run_ticks(sim, tracker, episode, lockstep, solve_ms)
+        except StackFailure as error:
+            failure = str(error)
+            self.shell.report_error(f"episode {episode}: {failure}")
+        solve_ms += self._solve_times(episode)
+        outcome = tracker.outcome()
+        self.shell.count("episodes")
+        return EpisodeResult(
+            episode=episode, world=request.world, task=task.name, seed=request.seed,
+            success=outcome.success and not failure, collision=outcome.collision, timed_out=outcome.timed_out,
+            stack_failure=failure, goals_reached=outcome.goals_reached, goal_count=len(task.goals),
+            time_to_goal_s=outcome.time_to_goal_s if not failure else None,
+            path_length_m=outcome.path_length_m, elapsed_s=outcome.elapsed_s, d0=outcome.d0,
+            d_remaining=outcome.d_remaining,
+            commands=[tuple(c) for c in np.asarray(outcome.commands).tolist()],
+            scan_min_distances=[min(float(d), 1e6) for d in outcome.scan_min_distances],
+            mpc_solve_ms=solve_ms, wall_s=time.monotonic() - wall_start,
+            trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
+        )
+
+    def _run_ticks(self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool,
+                   solve_ms: list[float]) -> None:
+        keys = self.shell.keys
+        cloud_every = ticks(0.1)
+        goal_sent = -1
+        command: VelocityCommand | None = None
+        self._command_arrival = -math.inf
+        wall0 = time.monotonic()
+        tick = 0
+        while not tracker.done:
+            if self.shell.stopping:
+                raise StackFailure("sim shutting down")
+            t = tick_time(tick)
+            stamp = t if lockstep else time.time()
+            header = Header(stamp=stamp, tick=tick if lockstep else -1, episode=episode, frame_id="odom")
+            if tracker.goal_index != goal_sent and tracker.current_goal is not None:
+                goal_sent = tracker.goal_index
+                gx, gy = tracker.current_goal
+                self.shell.publish(keys.goal, Goal(header=header.model_copy(update={"frame_id": "map"}),
+                                                   goal_id=goal_sent, x=gx, y=gy, tolerance_m=tracker.tolerance_m))
+            odom = sim.odometry()
+            self.shell.publish(keys.odom_raw, Pose2D(header=header, x=odom[0], y=odom[1], psi=odom[2],
+                                                     vx=odom[3], vy=odom[4], omega=odom[5]))
+            scan_min: float | None = None
+            if tick % cloud_every == 0:
+                points = sim.scan()
+                scan_min = tracker.scan_clearance(points, sim.state)
+                self.shell.publish(keys.cloud, PointCloud.from_points(
+                    header.model_copy(update={"frame_id": "map"}), points))
+            self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
+            if lockstep:
+                command = self._await_command(tick, episode)
+            else:
+                time.sleep(max(0.0, wall0 + t + TICK_S - time.monotonic()))
+                command = self._newest_command(command)
+                if time.monotonic() - self._command_arrival > REALTIME_CMD_TIMEOUT_S:
+                    command = None
+            cmd = (command.vx, command.vy, command.omega) if command is not None else (0.0, 0.0, 0.0)
+            collided = sim.step(cmd, TICK_S)
+            tracker.update(t + TICK_S, sim.state, cmd, collided, scan_min)
+            if tick % 40 == 0:
+                solve_ms += self._solve_times(episode)
+            tick += 1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", help="world to preload (name or file)")
+    parser.add_argument("--stall-timeout", type=float, default=5.0,
+                        help="lock-step: seconds of wall clock to wait for a tick's cmd_vel")
+
+
+def build(shell: ServiceShell) -> Any:
+    return SimNode(shell)
+
+
+def main() -> int:
+    return main_for("sim", __doc__ or "", build, add_arguments=add_arguments)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

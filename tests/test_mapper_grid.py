@@ -1,0 +1,202 @@
+"""Occupancy grid: cloud filter, geometry, KD-tree distances against brute force, thin walls."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.special import ndtr
+
+from services.mapper.grid import (
+    OccupancyGrid,
+    build_grid,
+    filter_cloud,
+    nearest_return_distance,
+    occupancy_from_distance,
+)
+from services.planner.astar import astar
+from shared.params import GridParams
+
+PARAMS = GridParams()
+
+
+def brute_force_distance(centers: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return np.sqrt(((centers[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+
+
+def wall_points(angle: float, offset: float, thickness: float = 0.1, spacing: float = 0.02) -> np.ndarray:
+    """Dense returns filling a straight wall strip through the grid (direction ``angle``)."""
+    along = np.arange(-8.0, 8.0, spacing)
+    across = np.linspace(-thickness / 2, thickness / 2, 3)
+    u = np.array([math.cos(angle), math.sin(angle)])
+    n = np.array([-u[1], u[0]])
+    a, c = np.meshgrid(along, across)
+    xy = a.ravel()[:, None] * u + (c.ravel() + offset)[:, None] * n
+    return np.column_stack([xy, np.full(len(xy), 0.5)])
+
+
+def sides_of_wall(grid: OccupancyGrid, angle: float, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    ny, nx = grid.shape
+    cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
+    centers = grid.cell_centers(np.column_stack([cols.ravel(), rows.ravel()])).reshape(ny, nx, 2)
+    signed = centers @ np.array([-math.sin(angle), math.cos(angle)]) - offset
+    return signed > 0.5, signed < -0.5
+
+
+def test_filter_cloud_drops_bad_ground_high_body_and_far_returns() -> None:
+    robot = (1.0, 2.0)
+    points = np.array(
+        [
+            [3.0, 2.0, 0.5],  # kept
+            [3.0, 2.0, 0.15],  # low obstacle: kept
+            [np.nan, 2.0, 0.5],
+            [3.0, np.inf, 0.5],
+            [3.0, 2.0, 0.01],  # ground
+            [3.0, 2.0, 2.0],  # overhead
+            [1.1, 2.1, 0.5],  # the robot's body
+            [20.0, 2.0, 0.5],  # beyond max range
+        ]
+    )
+    kept = filter_cloud(points, robot, PARAMS)
+    np.testing.assert_array_equal(kept, points[:2])
+
+
+@pytest.mark.parametrize("bad", [np.zeros((4, 2)), np.zeros(3), np.zeros((2, 3, 1))])
+def test_filter_cloud_rejects_wrong_shapes(bad: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="shape"):
+        filter_cloud(bad, (0.0, 0.0), PARAMS)
+
+
+def test_build_grid_rejects_non_finite_points() -> None:
+    with pytest.raises(ValueError, match="filter_cloud"):
+        build_grid(np.array([[np.nan, 0.0, 0.5]]), (0.0, 0.0), PARAMS)
+
+
+@pytest.mark.parametrize("center", [(0.0, 0.0), (0.37, -1.12), (12.6, 3.05), (-7.8, -0.124)])
+def test_grid_is_snapped_square_and_centred(center: tuple[float, float]) -> None:
+    grid = build_grid(np.zeros((0, 3)), center, PARAMS)
+    res = PARAMS.resolution_m
+    assert grid.shape == (40, 40)
+    for value in grid.origin_xy:
+        assert math.isclose(value / res, round(value / res), abs_tol=1e-9)
+    x_min, y_min, x_max, y_max = grid.bounds
+    assert abs((x_min + x_max) / 2 - center[0]) <= res / 2 + 1e-9
+    assert abs((y_min + y_max) / 2 - center[1]) <= res / 2 + 1e-9
+    assert grid.contains(center)
+    cell = grid.world_to_cell(center)
+    assert grid.in_bounds(cell)
+    cx, cy = grid.cell_to_world(cell)
+    assert cx == pytest.approx(grid.origin_xy[0] + (cell[0] + 0.5) * res)
+    assert cy == pytest.approx(grid.origin_xy[1] + (cell[1] + 0.5) * res)
+    assert abs(cx - center[0]) <= res / 2 and abs(cy - center[1]) <= res / 2
+    assert np.all(grid.prob == 0.0)
+
+
+def test_world_cell_round_trip_and_edges() -> None:
+    grid = build_grid(np.zeros((0, 3)), (0.0, 0.0), PARAMS)
+    x_min, y_min, x_max, y_max = grid.bounds
+    assert grid.contains((x_min, y_min)) and not grid.contains((x_max, 0.0)) and not grid.contains((0.0, y_max))
+    for cell in [(0, 0), (39, 0), (17, 23), (39, 39)]:
+        assert grid.world_to_cell(grid.cell_to_world(cell)) == cell
+    assert not grid.in_bounds(grid.world_to_cell((x_max + 0.01, 0.0)))
+    with pytest.raises(ValueError, match="finite"):
+        grid.contains((math.nan, 0.0))
+    with pytest.raises(ValueError):
+        grid.prob[0, 0] = 1.0  # read-only
+
+
+def test_kdtree_distances_equal_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-6.0, 6.0, size=(700, 2))
+    centers = rng.uniform(-5.0, 5.0, size=(500, 2))
+    np.testing.assert_allclose(
+        nearest_return_distance(centers, points), brute_force_distance(centers, points), rtol=0, atol=1e-12
+    )
+    assert np.all(np.isinf(nearest_return_distance(centers, np.zeros((0, 2)))))
+
+
+def test_grid_probability_equals_brute_force_mapping() -> None:
+    rng = np.random.default_rng(4)
+    cloud = np.column_stack([rng.uniform(-6, 6, (300, 2)), rng.uniform(0.1, 1.0, 300)])
+    grid = build_grid(cloud, (0.3, -0.2), PARAMS)
+    ny, nx = grid.shape
+    cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
+    centers = grid.cell_centers(np.column_stack([cols.ravel(), rows.ravel()]))
+    distance = brute_force_distance(centers, cloud[:, :2])
+    contact = max(PARAMS.inflation_m, PARAMS.resolution_m / math.sqrt(2))
+    expected = 2.0 * (1.0 - ndtr(np.maximum(distance - contact, 0.0) / PARAMS.sigma_m))
+    np.testing.assert_allclose(grid.prob.ravel(), expected, atol=1e-6)
+    assert grid.prob.dtype == np.float32
+
+
+def test_occupancy_mapping_values() -> None:
+    r, sigma = PARAMS.inflation_m, PARAMS.sigma_m
+    p = occupancy_from_distance(np.array([0.0, r, r + sigma, r + 2 * sigma, 10.0]), PARAMS)
+    np.testing.assert_allclose(p, [1.0, 1.0, 2 * (1 - ndtr(1.0)), 2 * (1 - ndtr(2.0)), 0.0], atol=1e-12)
+    # The hard-obstacle radius: r + sigma * Phi^-1(1 - P_thresh / 2) = 0.2378 m with the defaults.
+    edge = r + sigma * 0.7554150263604694
+    below, above = occupancy_from_distance(np.array([edge - 1e-4, edge + 1e-4]), PARAMS)
+    assert below >= PARAMS.p_thresh > above
+    # A coarse grid never has a contact radius below half a cell diagonal.
+    coarse = GridParams(resolution_m=1.0, inflation_m=0.0)
+    assert occupancy_from_distance(np.array([0.7]), coarse)[0] == 1.0
+
+
+def test_low_obstacle_survives_filter_and_blocks() -> None:
+    xs, ys = np.meshgrid(np.linspace(1.9, 2.1, 5), np.linspace(-0.1, 0.1, 5))
+    box = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.15)])  # a 0.15 m tall step
+    grid = build_grid(filter_cloud(box, (0.0, 0.0), PARAMS), (0.0, 0.0), PARAMS)
+    ix, iy = grid.world_to_cell((2.0, 0.0))
+    assert grid.blocked[iy, ix]
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 17.0, 30.0, 45.0, 60.0, 90.0, 112.0, 135.0])
+@pytest.mark.parametrize("offset", [0.0, 0.06, 0.125, 0.19])
+def test_thin_wall_is_a_barrier_for_8_connected_astar(angle_deg: float, offset: float) -> None:
+    angle = math.radians(angle_deg)
+    grid = build_grid(wall_points(angle, offset), (0.0, 0.0), PARAMS)
+    left, right = sides_of_wall(grid, angle, offset)
+    labels, _ = ndimage.label(~grid.blocked, structure=np.ones((3, 3)))  # 8-connected free space
+    assert set(labels[left].tolist()).isdisjoint(labels[right].tolist())
+    start = tuple(int(v) for v in np.argwhere(left)[0][::-1])
+    goal = tuple(int(v) for v in np.argwhere(right)[-1][::-1])
+    assert astar(grid, start, goal, 5.0, PARAMS.p_thresh) is None
+
+
+def test_paper_mapping_as_printed_lets_astar_through_a_thin_wall() -> None:
+    """Why the mapping was changed: 1 - Phi(d / sigma) blocks only cells within 6 mm of a return."""
+    angle, offset = math.radians(30.0), 0.06
+    grid = build_grid(wall_points(angle, offset), (0.0, 0.0), PARAMS)
+    ny, nx = grid.shape
+    cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
+    centers = grid.cell_centers(np.column_stack([cols.ravel(), rows.ravel()]))
+    distance = nearest_return_distance(centers, wall_points(angle, offset)[:, :2])
+    paper = (1.0 - ndtr(distance / PARAMS.sigma_m)).reshape(ny, nx).astype(np.float32)
+    paper_grid = OccupancyGrid(grid.origin_xy, grid.resolution, paper, PARAMS.p_thresh)
+    left, right = sides_of_wall(paper_grid, angle, offset)
+    start = tuple(int(v) for v in np.argwhere(left)[0][::-1])
+    goal = tuple(int(v) for v in np.argwhere(right)[-1][::-1])
+    assert astar(paper_grid, start, goal, 5.0, PARAMS.p_thresh) is not None
+
+
+def test_segment_cells_matches_dense_sampling() -> None:
+    grid = build_grid(np.zeros((0, 3)), (0.0, 0.0), PARAMS)
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        a, b = rng.uniform(-6.0, 6.0, 2), rng.uniform(-6.0, 6.0, 2)
+        if rng.random() < 0.2:
+            b[0] = a[0]  # vertical segments
+        cells, lengths = grid.segment_cells(a, b)
+        t = np.linspace(0.0, 1.0, 20001)
+        samples = a + t[:, None] * (b - a)
+        sampled = np.floor((samples - grid.origin_xy) / grid.resolution).astype(int)
+        inside = np.all((sampled >= 0) & (sampled < 40), axis=1)
+        # Every cell the dense samples visit is listed, in the same order of first visit.
+        _, first = np.unique(sampled[inside], axis=0, return_index=True)
+        ordered = sampled[inside][np.sort(first)]
+        listed = [tuple(c) for c in cells[lengths > 1e-3]]
+        assert [tuple(c) for c in ordered if tuple(c) in set(listed)] == listed
+        assert {tuple(c) for c in ordered} <= {tuple(c) for c in cells}
+        assert lengths.sum() == pytest.approx(inside.mean() * np.linalg.norm(b - a), abs=2e-3)
