@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from navstack.cli import UsageError
+from navstack.errors import UsageError
 from services.sim.world import WorldError
 
 

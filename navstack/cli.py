@@ -12,11 +12,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
+from navstack.errors import UsageError
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
-
-
-class UsageError(Exception):
-    """A user mistake: printed as one line, exit code 2."""
 
 
 class _Parser(argparse.ArgumentParser):

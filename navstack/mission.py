@@ -22,7 +22,7 @@ import tomli_w
 import zenoh
 
 from deploy.supervisor import LaunchError
-from navstack.cli import UsageError
+from navstack.errors import UsageError
 from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
 from services.sim.world import Task, World, WorldError, load_world
 from services.tuner.score import episode_metrics, scenario_score

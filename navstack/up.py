@@ -9,7 +9,7 @@ import threading
 import time
 
 from deploy.supervisor import LaunchError, load_launch
-from navstack.cli import UsageError
+from navstack.errors import UsageError
 from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
 from shared.schemas import StackKeys
 

@@ -16,15 +16,22 @@ and, unlike atan2(sin e, cos e)^2, no kink at e = +-pi for a Newton method to tr
 
 Solvers (``MpcParams.solver``), behind the same ``solve``:
 - "ipopt": full solve; MUMPS, shifted primal and dual warm start (lam_x0, lam_g0 with
-  warm_start_init_point and a small mu_init: about 30% fewer iterations than primal only).
-- "rti": real-time iteration, one SQP step per tick (sqpmethod, max_iter 1, no line search,
-  exact Hessian convexified by regularisation; the eigen-based strategies silently return the
-  initial guess in CasADi 3.8.2). QP solver: osqp, whose time stayed bounded where qrqp showed
-  rare 70-120 ms spikes. RTI needs a converged point to start from, so the first tick of an
-  episode (and the tick after any failure) is a full IPOPT solve. A poor step (QP failure,
-  non-finite values, dynamics/initial-state residual above ``RTI_MAX_RESIDUAL`` or a cost
-  above ``RTI_COST_JUMP`` times the cost of the shifted guess) is replaced by a full IPOPT
-  solve in the same tick: one slow tick is better than following a bad step.
+  warm_start_init_point and a small mu_init), adaptive mu, no NLP scaling, no MUMPS scaling:
+  each chosen by closed-loop measurement (about 2.5x faster than IPOPT's defaults here).
+- "rti": real-time iteration, one SQP step per tick (sqpmethod, max_iter 1, no line search).
+  The Hessian is a convex generalised Gauss-Newton model built here (see ``_barrier_curvature``)
+  rather than CasADi's convexify: "regularize" shifts the whole Hessian by a Gershgorin bound
+  and damped the steps so much that even 3 SQP iterations per tick stayed 4.6 cm from IPOPT in
+  the corridor benchmark (Gauss-Newton, 1 iteration: 2.3 cm there, 0.7 cm overall), and the
+  eigen-based strategies fail in CasADi 3.8.2 (they crash ``stats()`` here; elsewhere they were
+  seen to return the initial guess). QP solver osqp (eps 1e-4: looser changed no trajectory);
+  qrqp was faster at the median but showed 30 ms spikes at p99, as others saw before.
+  RTI needs a converged point to start from: the first tick of an episode, and the tick after a
+  failure, are full IPOPT solves. A poor step falls back to a full IPOPT solve in the same tick:
+  non-finite values; a residual max |x_0 - x0, x_{k+1} - f(x_k, u_k)| above ``RTI_MAX_RESIDUAL``
+  (a good warm-started step leaves < 1e-3 m; this is also how a failed QP shows, since
+  sqpmethod reports no QP status: an osqp capped at 3 iterations left 0.07-0.34 m); or a cost
+  above ``RTI_COST_JUMP`` times the shifted guess's cost (a step must not make the plan worse).
 
 ``MpcPolicy`` turns solve results into the plan to publish: on failure the last good plan,
 shifted by the elapsed time, for at most ``failure_hold_s``, then none (zero command). It never
@@ -93,7 +100,7 @@ RTI_OPTIONS: dict[str, Any] = {
         "error_on_fail": False,
         "warm_start_primal": True,
         "warm_start_dual": True,
-        "osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000, "polish": False},
+        "osqp": {"verbose": False, "eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 4000, "polish": False},
     },
 }
 
@@ -193,7 +200,6 @@ class MpcController:
         # Constraints: initial state and multiple-shooting continuity, all equalities.
         g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        self._nlp = nlp
         self.objective = ca.Function("mpc_cost", [w, p], [cost], ["w", "p"], ["J"])
         self.constraints = ca.Function("mpc_g", [w, p], [nlp["g"]], ["w", "p"], ["g"])
 

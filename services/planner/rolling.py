@@ -19,7 +19,10 @@ go in, one smoothed world-frame path comes out. The choices, in order:
 Both ends are handled the same way: a blocked robot cell starts A* from the nearest free cell.
 The path starts at the robot's exact position and, when the target is a point (the goal, a
 waypoint) whose cell was not replaced by a proxy, ends exactly on it; it is then resampled every
-``resample_m`` and smoothed over ``smooth_width`` samples.
+``resample_m`` and smoothed over ``smooth_width`` samples. A moving average cuts corners, by up
+to a cell where A* hugs an obstacle; if the smoothed path would enter a hard-obstacle cell the
+window is narrowed (5, 3, then 1 = resampling only), so that a fresh plan never trips
+``path_blocked`` and the service's early replanning cannot fire on its own output.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from services.mapper.grid import OccupancyGrid
-from services.planner.astar import astar, local_target, nearest_free, resample_and_smooth
+from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
 from shared.params import PlannerParams
 
 Source = Literal["goal", "graph", "none"]
@@ -53,6 +56,11 @@ def _xy(value: ArrayLike, name: str) -> tuple[float, float]:
     return float(xy[0]), float(xy[1])
 
 
+def _clear(grid: OccupancyGrid, a: tuple[float, float], b: tuple[float, float]) -> bool:
+    cells, _ = grid.segment_cells(a, b)
+    return not bool(np.any(grid.blocked[cells[:, 1], cells[:, 0]]))
+
+
 def _plan_to(
     grid: OccupancyGrid,
     robot: tuple[float, float],
@@ -70,11 +78,19 @@ def _plan_to(
     if cells is None:
         return None
     end = point if inside and goal_cell == target_cell else grid.cell_to_world(goal_cell)
-    middle = grid.cell_centers(np.asarray(cells[1:-1], dtype=np.intp).reshape(-1, 2))
-    if start_cell != grid.world_to_cell(robot):  # keep the free proxy start in the path
-        middle = np.vstack([grid.cell_centers(np.asarray([start_cell])), middle])
-    raw = np.vstack([np.asarray([robot]), middle, np.asarray([end])])
-    return resample_and_smooth(raw, params.resample_m, params.smooth_width), end
+    # Robot -> start centre -> ... -> goal centre -> end touches no hard obstacle: every segment
+    # lies in one cell or joins neighbouring free centres. The start (end) centre is left out
+    # where the robot (end) shares its cell and the shortcut past it is clear too.
+    raw = [robot, *(grid.cell_to_world(cell) for cell in cells), end]
+    if grid.world_to_cell(robot) == cells[0] and _clear(grid, raw[0], raw[2]):
+        del raw[1]
+    if len(raw) > 2 and grid.world_to_cell(end) == cells[-1] and _clear(grid, raw[-3], raw[-1]):
+        del raw[-2]
+    for width in range(params.smooth_width, 0, -2):
+        path = resample_and_smooth(raw, params.resample_m, width)
+        if not path_blocked(path, grid, p_thresh):
+            break
+    return path, end
 
 
 def plan_step(

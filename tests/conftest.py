@@ -1,0 +1,38 @@
+"""Shared fixtures: free loopback endpoints and Zenoh sessions for tests that spawn services."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.runtime.zenoh_config import open_session
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("NAVSTACK_REFERENCE_WORLDS", str(REPO.parent / "shared" / "reference_worlds"))
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def router(endpoint: str) -> Iterator[zenoh.Session]:
+    session = open_session("router", listen=[endpoint])
+    yield session
+    session.close()
+
+
+def peer(endpoint: str) -> zenoh.Session:
+    return open_session("peer", connect=[endpoint])

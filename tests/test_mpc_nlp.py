@@ -1,0 +1,229 @@
+"""MPC NLP (eqs. 11-15): cost against a numpy transcription, gradient against finite differences,
+bounds, obstacle clearance in closed loop, yaw wrap, failure policy, RTI against IPOPT."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.mpc.bench import integrate
+from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, MpcSolution
+from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
+
+N = 20  # a shorter horizon keeps the tests quick; the structure is the same
+LIMITS = RobotLimits()
+STRAIGHT = np.stack((np.linspace(0.0, 10.0, 51), np.zeros(51)), axis=1)
+
+
+def disc(cx: float, cy: float, radius: float = 0.2, n: int = 8) -> np.ndarray:
+    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    return np.stack((cx + radius * np.cos(a), cy + radius * np.sin(a)), axis=1)
+
+
+@pytest.fixture(scope="module")
+def ipopt() -> MpcController:
+    return MpcController(MpcParams(horizon=N), LIMITS)
+
+
+@pytest.fixture(scope="module")
+def rti() -> MpcController:
+    return MpcController(MpcParams(horizon=N, solver="rti"), LIMITS)
+
+
+def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
+    """Eqs. 12-14 written out independently of the CasADi build (same packing, same yaw wrap)."""
+    xs = w[: 3 * (n + 1)].reshape(n + 1, 3)
+    us = w[3 * (n + 1) :].reshape(n, 3)
+    ref = p[3 : 3 + 3 * (n + 1)].reshape(n + 1, 3)
+    rest = p[3 + 3 * (n + 1) :]
+    obs, u_prev, theta = rest[: 2 * m].reshape(m, 2), rest[2 * m : 2 * m + 3], dict(zip(TUNABLE_NAMES, rest[2 * m + 3 :]))
+    q = np.array([theta["Q_x"], theta["Q_y"]])
+    r = np.array([theta["R_vx"], theta["R_vy"], theta["R_omega"]])
+
+    def stage(k: int, weight: float) -> float:
+        e = xs[k] - ref[k]
+        d = np.sqrt(np.sum((xs[k, :2] - obs) ** 2, axis=1) + 1e-6)
+        barrier = np.sum(theta["W_obs"] / (1.0 + np.exp(theta["alpha_obs"] * (d - theta["r_obs"]))))
+        return weight * (q @ e[:2] ** 2 + theta["Q_psi"] * 2 * (1 - math.cos(e[2]))) + barrier
+
+    total = stage(n, theta["Q_T"])
+    for k in range(n):
+        du = us[k] - (u_prev if k == 0 else us[k - 1])
+        total += stage(k, 1.0) + r @ us[k] ** 2 + theta["R_jerk"] * du @ du
+    return float(total)
+
+
+def random_point(controller: MpcController, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n, m = controller.n, controller.m
+    w = rng.normal(scale=0.5, size=controller.n_w)
+    ref = rng.normal(scale=0.5, size=(n + 1, 3))
+    obs = rng.uniform(-1.0, 1.0, size=(m, 2))
+    p = controller.parameters(rng.normal(size=3), ref, obs, rng.normal(size=3))
+    return w, p
+
+
+def test_cost_matches_the_numpy_transcription(ipopt: MpcController) -> None:
+    for seed in range(3):
+        w, p = random_point(ipopt, seed)
+        assert float(ipopt.objective(w, p)) == pytest.approx(numpy_cost(w, p, ipopt.n, ipopt.m), rel=1e-10)
+
+
+def test_gradient_matches_central_finite_differences(ipopt: MpcController) -> None:
+    import casadi as ca
+
+    w_sym = ca.SX.sym("w", ipopt.n_w)
+    p_sym = ca.SX.sym("p", ipopt.n_p)
+    grad = ca.Function("g", [w_sym, p_sym], [ca.gradient(ipopt.objective(w_sym, p_sym), w_sym)])
+    w, p = random_point(ipopt, 7)
+    analytic = np.asarray(grad(w, p)).reshape(-1)
+    h = 1e-6
+    numeric = np.array([(numpy_cost(w + h * e, p, ipopt.n, ipopt.m) - numpy_cost(w - h * e, p, ipopt.n, ipopt.m)) / (2 * h)
+                        for e in np.eye(ipopt.n_w)])  # fmt: skip
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-4)
+
+
+def test_gauss_newton_hessian_is_psd_and_exact_without_obstacles_or_yaw_error(rti: MpcController) -> None:
+    import casadi as ca
+
+    hess_fn = rti._rti.get_function("nlp_hess_l") if False else None  # noqa: F841 (sqpmethod hides it)
+    w, p = random_point(rti, 11)
+    lam_g = np.zeros(rti.n_g)
+    hess = np.asarray(rti.gauss_newton_hessian(w, p, 1.0, lam_g))
+    assert np.min(np.linalg.eigvalsh(hess)) > -1e-8
+    # Far obstacles and zero yaw error: the model equals the exact Hessian of the cost.
+    states, controls = rti.split(w)
+    ref = states.copy()
+    ref[:, :2] += 0.3
+    p_far = rti.parameters(states[0], ref, np.full((rti.m, 2), 1e3), np.zeros(3))
+    w_sym = ca.SX.sym("w", rti.n_w)
+    exact = ca.Function("h", [w_sym], [ca.hessian(rti.objective(w_sym, p_far), w_sym)[0]])
+    np.testing.assert_allclose(np.asarray(rti.gauss_newton_hessian(w, p_far, 1.0, lam_g)), np.asarray(exact(w)), atol=1e-9)
+
+
+def test_controls_respect_the_bounds(ipopt: MpcController) -> None:
+    ipopt.reset()
+    far = np.array([[0.0, 0.0], [0.0, 30.0]])  # reference runs off sideways and turned
+    sol = ipopt.solve((0.0, 0.0, 0.0), far, np.empty((0, 2)), (0.0, 0.0, 0.0))
+    assert sol.success, sol.status
+    lower = np.array([LIMITS.vx_min, -LIMITS.vy_max, -LIMITS.omega_max])
+    upper = np.array([LIMITS.vx_max, LIMITS.vy_max, LIMITS.omega_max])
+    assert np.all(sol.controls >= lower - 1e-7) and np.all(sol.controls <= upper + 1e-7)
+    assert np.max(np.abs(sol.controls[:, 1])) > 0.99 * LIMITS.vy_max  # the bound is active
+    # The plan obeys the model (eq. 11).
+    for k in range(N):
+        np.testing.assert_allclose(sol.states[k + 1], model_step(sol.states[k], sol.controls[k], 0.1), atol=1e-6)
+
+
+def model_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    c, s = math.cos(x[2]), math.sin(x[2])
+    return x + dt * np.array([u[0] * c - u[1] * s, u[0] * s + u[1] * c, u[2]])
+
+
+def closed_loop(controller: MpcController, obstacles: np.ndarray, ticks: int) -> tuple[np.ndarray, list[MpcSolution]]:
+    controller.reset()
+    pose, u = np.zeros(3), np.zeros(3)
+    trace, solutions = [], []
+    for _ in range(ticks):
+        sol = controller.solve(pose, STRAIGHT, obstacles, u)
+        solutions.append(sol)
+        u = sol.controls[0] if sol.success else np.zeros(3)
+        pose = integrate(pose, u, 0.1)
+        trace.append(pose.copy())
+    return np.array(trace), solutions
+
+
+def test_closed_loop_passes_an_obstacle_on_the_path_with_clearance(ipopt: MpcController) -> None:
+    obstacle = disc(2.5, 0.05)
+    trace, solutions = closed_loop(ipopt, obstacle, ticks=90)
+    assert all(s.success for s in solutions)
+    clearance = min(np.min(np.hypot(*(obstacle - p[:2]).T)) for p in trace)
+    assert clearance > 0.35
+    assert trace[-1, 0] > 4.0  # it got past, it did not stop in front
+
+
+def test_rti_stays_close_to_ipopt_in_closed_loop(ipopt: MpcController, rti: MpcController) -> None:
+    obstacle = disc(2.5, 0.3)
+    reference, _ = closed_loop(ipopt, obstacle, ticks=60)
+    trace, solutions = closed_loop(rti, obstacle, ticks=60)
+    assert sum(s.status == "rti" for s in solutions) >= 55  # really one SQP step per tick
+    assert np.mean(np.hypot(*(trace[:, :2] - reference[:, :2]).T)) < 0.01
+
+
+def test_rti_falls_back_to_ipopt_on_a_pop_up_obstacle(rti: MpcController) -> None:
+    rti.reset()
+    pose, u = np.zeros(3), np.zeros(3)
+    for _ in range(10):
+        sol = rti.solve(pose, STRAIGHT, np.empty((0, 2)), u)
+        u = sol.controls[0]
+        pose = integrate(pose, u, 0.1)
+    sol = rti.solve(pose, STRAIGHT, disc(pose[0] + 1.2, 0.05), u)
+    assert sol.success and sol.status.startswith("rti->ipopt:residual"), sol.status
+
+
+def test_yaw_error_is_wrapped_near_pi(ipopt: MpcController) -> None:
+    ipopt.reset()
+    # Path heading +pi (towards -x), robot yaw -pi + 0.05: a 0.05 rad error, not 2*pi - 0.05.
+    path = np.array([[0.0, 0.0], [-5.0, 0.0]])
+    sol = ipopt.solve((0.0, 0.0, -math.pi + 0.05), path, np.empty((0, 2)))
+    assert sol.success
+    assert abs(sol.states[-1, 2] - sol.states[0, 2]) < 0.2
+    assert sol.states[-1, 0] < -0.5  # it drives along the path
+
+
+def test_solver_failure_is_reported_not_raised() -> None:
+    controller = MpcController(MpcParams(horizon=N, max_iter=1), LIMITS)
+    sol = controller.solve((0.0, 0.0, 0.0), STRAIGHT, disc(1.0, 0.0))
+    assert not sol.success and "Maximum" in sol.status
+
+
+def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> None:
+    w, p = random_point(ipopt, 5)
+    before = float(ipopt.objective(w, p))
+    ipopt.set_weights({"Q_x": 400.0})
+    try:
+        p_new = p.copy()
+        p_new[-len(TUNABLE_NAMES) + TUNABLE_NAMES.index("Q_x")] = 400.0
+        np.testing.assert_allclose(ipopt.parameters(p[:3], np.zeros((N + 1, 3)), np.zeros((ipopt.m, 2)), p[:3])[-11:],
+                                   p_new[-11:])  # fmt: skip
+        assert float(ipopt.objective(w, p_new)) != pytest.approx(before)
+        with pytest.raises(MpcInputError, match="bounds"):
+            ipopt.set_weights({"Q_x": 1e6})
+        with pytest.raises(MpcInputError, match="unknown"):
+            ipopt.set_weights({"Q_z": 1.0})
+    finally:
+        ipopt.set_weights({"Q_x": MpcParams().Q_x})
+
+
+def test_bad_input_raises_mpc_input_error(ipopt: MpcController) -> None:
+    with pytest.raises(MpcInputError, match="x0"):
+        ipopt.solve((0.0, 0.0), STRAIGHT, np.empty((0, 2)))
+    with pytest.raises(MpcInputError, match="u_prev"):
+        ipopt.solve((0.0, 0.0, 0.0), STRAIGHT, np.empty((0, 2)), (0.0, math.nan, 0.0))
+    with pytest.raises(MpcInputError, match="shape"):
+        ipopt.solve((0.0, 0.0, 0.0), STRAIGHT, np.zeros((3, 5)))
+
+
+def fake_solution(success: bool, n: int = 10) -> MpcSolution:
+    states = np.stack((np.arange(n + 1) * 0.1, np.zeros(n + 1), np.zeros(n + 1)), axis=1)
+    controls = np.tile([1.0, 0.0, 0.0], (n, 1))
+    return MpcSolution(states, controls, 1.0, 1, "x", 0.0, success, states.copy())
+
+
+def test_failure_policy_holds_then_stops_then_recovers() -> None:
+    policy = MpcPolicy(hold_s=0.5, dt=0.1)
+    assert policy.update(fake_solution(False), 0.0) is None and policy.state == "idle"
+    first = policy.update(fake_solution(True), 1.0)
+    assert first is not None and policy.state == "ok"
+    held = policy.update(fake_solution(False), 1.25)
+    assert held is not None and policy.state == "holding" and held.stamp_s == 1.25
+    np.testing.assert_allclose(held.states[0], [0.025, 0.0, 0.0])  # shifted by 0.25 s at 0.1 m/s... x10
+    assert policy.update(fake_solution(False), 1.45) is not None
+    assert policy.update(fake_solution(False), 1.55) is None and policy.state == "stopped"
+    assert policy.update(fake_solution(False), 9.0) is None
+    again = policy.update(fake_solution(True), 9.1)
+    assert again is not None and policy.state == "ok" and again.stamp_s == 9.1
+    policy.reset()
+    assert policy.update(fake_solution(False), 9.2) is None

@@ -1,0 +1,129 @@
+"""Rolling-horizon decision: goal first, the graph only where the grid leads nowhere."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.mapper.grid import OccupancyGrid, build_grid
+from services.planner.astar import path_blocked
+from services.planner.rolling import plan_step
+from shared.params import GridParams, PlannerParams
+
+GRID = GridParams()
+PLANNER = PlannerParams()
+P = GRID.p_thresh
+ROBOT = (0.1, -0.05)
+
+
+def walls(*segments: tuple[float, float, float, float], spacing: float = 0.03) -> np.ndarray:
+    """Dense returns along wall segments (x0, y0, x1, y1), z = 0.5 m."""
+    points = []
+    for x0, y0, x1, y1 in segments:
+        n = max(2, math.ceil(math.hypot(x1 - x0, y1 - y0) / spacing))
+        t = np.linspace(0.0, 1.0, n)
+        points.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0), np.full(n, 0.5)]))
+    return np.vstack(points)
+
+
+def box(cx: float, cy: float, half: float) -> list[tuple[float, float, float, float]]:
+    a, b, c, d = (cx - half, cy - half), (cx + half, cy - half), (cx + half, cy + half), (cx - half, cy + half)
+    return [(*a, *b), (*b, *c), (*c, *d), (*d, *a)]
+
+
+def grid_of(points: np.ndarray, center: tuple[float, float] = ROBOT) -> OccupancyGrid:
+    return build_grid(points, center, GRID)
+
+
+def check_path(result, grid: OccupancyGrid, end: tuple[float, float] | None) -> None:
+    assert result.path is not None
+    np.testing.assert_allclose(result.path[0], ROBOT)
+    if end is not None:
+        np.testing.assert_allclose(result.path[-1], end)
+    steps = np.linalg.norm(np.diff(result.path, axis=0), axis=1)
+    assert np.all(steps <= PLANNER.resample_m + 1e-9)
+    assert not path_blocked(result.path, grid, P)
+
+
+def test_goal_on_the_grid_is_planned_to_directly() -> None:
+    grid = grid_of(walls((2.0, -1.5, 2.0, 1.5)))
+    goal = (3.5, 0.3)
+    result = plan_step(grid, ROBOT, goal, [(-2.0, -2.0)], PLANNER, P)
+    assert result.source == "goal" and result.target_xy == goal
+    check_path(result, grid, goal)
+    assert np.max(np.abs(result.path[:, 1])) > 1.5  # went around the wall
+
+
+def test_distant_goal_gives_the_eq7_boundary_target() -> None:
+    grid = grid_of(np.zeros((0, 3)))
+    goal = (40.0, 12.0)
+    result = plan_step(grid, ROBOT, goal, None, PLANNER, P)
+    assert result.source == "goal"
+    check_path(result, grid, result.target_xy)
+    x_min, y_min, x_max, y_max = grid.bounds
+    tx, ty = result.target_xy
+    assert tx == pytest.approx(x_max - grid.resolution / 2)  # boundary cell centre, one cell inside
+    ray = np.subtract(goal, ROBOT)
+    lateral = abs(ray[0] * (ty - ROBOT[1]) - ray[1] * (tx - ROBOT[0])) / np.linalg.norm(ray)
+    assert lateral <= grid.resolution
+
+
+def test_dead_end_hands_over_to_the_graph() -> None:
+    xs, ys = np.meshgrid(np.arange(1.0, 6.0, 0.1), np.arange(-6.0, 6.0, 0.1))  # a solid block ahead
+    grid = grid_of(np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.5)]))
+    goal = (30.0, 0.0)
+    # Eq. 7 target lies in the block; its free proxy is right in front of the robot: no progress.
+    assert plan_step(grid, ROBOT, goal, None, PLANNER, P).source == "none"
+    route = [(0.4, 0.2), (-3.0, 3.0), (-8.0, 3.0), (30.0, 0.0)]
+    result = plan_step(grid, ROBOT, goal, route, PLANNER, P)
+    assert result.source == "graph" and result.target_xy == (-3.0, 3.0)  # (0.4, 0.2) counts as passed
+    check_path(result, grid, (-3.0, 3.0))
+    assert "dead end" in result.reason
+
+
+def test_enclosed_robot_follows_graph_waypoints_it_can_reach() -> None:
+    grid = grid_of(walls(*box(0.0, 0.0, 2.0)))
+    goal = (20.0, 20.0)
+    assert plan_step(grid, ROBOT, goal, None, PLANNER, P).source == "none"
+    result = plan_step(grid, ROBOT, goal, [(1.2, 1.1), (9.0, 9.0)], PLANNER, P)
+    assert result.source == "graph" and result.target_xy == (1.2, 1.1)
+    check_path(result, grid, (1.2, 1.1))
+    far = plan_step(grid, ROBOT, goal, [(9.0, 9.0)], PLANNER, P)  # clipped to the grid, outside the box
+    assert far.source == "none" and far.path is None and "unreachable" in far.reason
+
+
+def test_unreachable_goal_on_the_grid_uses_the_graph() -> None:
+    grid = grid_of(walls(*box(3.0, 0.0, 0.8)))
+    goal = (3.0, 0.0)  # inside a closed box
+    assert plan_step(grid, ROBOT, goal, None, PLANNER, P).source == "none"
+    result = plan_step(grid, ROBOT, goal, [(-2.5, 1.0)], PLANNER, P)
+    assert result.source == "graph"
+    check_path(result, grid, (-2.5, 1.0))
+
+
+def test_robot_in_an_inflated_cell_still_plans() -> None:
+    grid = grid_of(walls((0.25, -3.0, 0.25, 3.0)))  # wall 0.15 m from the robot
+    ix, iy = grid.world_to_cell(ROBOT)
+    assert grid.blocked[iy, ix]
+    result = plan_step(grid, ROBOT, (-3.0, 1.0), None, PLANNER, P)
+    assert result.source == "goal"
+    np.testing.assert_allclose(result.path[0], ROBOT)
+    np.testing.assert_allclose(result.path[-1], (-3.0, 1.0))
+
+
+def test_reached_waypoints_and_robot_off_the_grid() -> None:
+    grid = grid_of(walls(*box(0.0, 0.0, 2.0)))
+    result = plan_step(grid, ROBOT, (20.0, 0.0), [(0.5, 0.5), (0.2, -0.6)], PLANNER, P)
+    assert result.source == "none" and "within" in result.reason
+    off = plan_step(grid, (30.0, 0.0), (40.0, 0.0), None, PLANNER, P)
+    assert off.source == "none" and off.path is None
+    with pytest.raises(ValueError, match="finite"):
+        plan_step(grid, ROBOT, (math.inf, 0.0), None, PLANNER, P)
+
+
+def test_goal_at_the_robot() -> None:
+    grid = grid_of(np.zeros((0, 3)))
+    result = plan_step(grid, ROBOT, ROBOT, None, PLANNER, P)
+    assert result.source == "goal" and result.path is not None and len(result.path) == 1
