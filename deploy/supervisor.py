@@ -76,9 +76,9 @@ def expand_args(args: list[str], variables: Mapping[str, str]) -> list[str]:
     expanded = []
     for arg in args:
         flag, eq, value = arg.partition("=")
-        if eq and flag.startswith("--") and value.startswith("{") and value.endswith("}"):
-            if not variables.get(value[1:-1], ""):
-                continue
+        optional = eq and flag.startswith("--") and value.startswith("{") and value.endswith("}")
+        if optional and not variables.get(value[1:-1], ""):
+            continue
         try:
             expanded.append(arg.format_map(variables))
         except KeyError as error:
@@ -116,13 +116,22 @@ class Child:
 class Supervisor:
     """Runs one launch profile; use as a context manager or call start/poll/stop."""
 
-    def __init__(self, launch: LaunchFile, variables: Mapping[str, str], log_dir: Path,
-                 start_router: bool = True, echo: bool = False) -> None:
+    def __init__(
+        self,
+        launch: LaunchFile,
+        variables: Mapping[str, str],
+        log_dir: Path,
+        start_router: bool = True,
+        echo: bool = False,
+    ) -> None:
         self.log_dir = log_dir
         self.echo = echo
         self.children = [
-            Child(spec, [sys.executable, "-m", spec.module, *expand_args(spec.args, variables)],
-                  log_dir / f"{spec.name}.log")
+            Child(
+                spec,
+                [sys.executable, "-m", spec.module, *expand_args(spec.args, variables)],
+                log_dir / f"{spec.name}.log",
+            )
             for spec in launch.process
             if start_router or not spec.router
         ]
@@ -137,8 +146,12 @@ class Supervisor:
         if child.log is None:
             child.log = open(child.log_path, "ab")  # noqa: SIM115 - kept open for the child's life
         child.process = subprocess.Popen(
-            child.argv, stdout=child.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            child.argv,
+            stdout=child.log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
         child.started_at = time.monotonic()
         child.restart_at = None

@@ -50,8 +50,11 @@ def _positive_int(text: str) -> int:
 
 
 def _add_zenoh(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--zenoh-listen", default=DEFAULT_ENDPOINT,
-                        help=f"endpoint of the stack's Zenoh router (default {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--zenoh-listen",
+        default=DEFAULT_ENDPOINT,
+        help=f"endpoint of the stack's Zenoh router (default {DEFAULT_ENDPOINT})",
+    )
     parser.add_argument("--namespace", default="nav", help="key prefix of this stack instance (default nav)")
 
 

@@ -8,13 +8,13 @@ table and writes JSON, pictures and an MCAP recording when asked.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,10 +50,8 @@ class Progress:
         self._subscriber = session.declare_subscriber(keys.clock, self._on_clock)
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
-        try:
+        with contextlib.suppress(MessageError):
             self.sim_time = decode(sample.payload.to_bytes(), Clock).t
-        except MessageError:
-            pass
 
     def show(self, text: str, final: bool = False) -> None:
         if self.interactive:
@@ -62,8 +60,14 @@ class Progress:
             print(text, file=sys.stderr, flush=True)
 
 
-def request_episode(session: zenoh.Session, keys: StackKeys, request: EpisodeRequest, timeout_s: float,
-                    progress: Progress | None = None, label: str = "") -> EpisodeResult:
+def request_episode(
+    session: zenoh.Session,
+    keys: StackKeys,
+    request: EpisodeRequest,
+    timeout_s: float,
+    progress: Progress | None = None,
+    label: str = "",
+) -> EpisodeResult:
     """Run one episode on the sim of ``keys`` and wait for its result."""
     replies = session.get(keys.episode_run, payload=encode(request), timeout=timeout_s)
     done = threading.Event()
@@ -76,7 +80,7 @@ def request_episode(session: zenoh.Session, keys: StackKeys, request: EpisodeReq
                     outcome.append(decode(reply.ok.payload.to_bytes(), EpisodeResult, keys.episode_run))
                 except MessageError as error:
                     outcome.append(str(error))
-            else:
+            elif reply.err is not None:
                 outcome.append(reply.err.payload.to_bytes().decode(errors="replace"))
         done.set()
 
@@ -151,11 +155,15 @@ def print_table(runs: list[TaskRun]) -> None:
         r = task_record(run)
         ttg = f"{r['time_to_goal_s']:.1f}" if r["time_to_goal_s"] is not None else "-"
         tsm = f"{r['mpc_solve_ms_mean']:.2f}" if r["mpc_solve_ms_mean"] is not None else "-"
-        print(f"{r['world']:<10} {r['task']:<24} {'yes' if r['success'] else 'NO':<4} "
-              f"{'yes' if r['collision'] else 'no':<5} {ttg:>7} {r['path_length_m']:>7.2f} {tsm:>7} {r['score']:>6.3f}")
+        print(
+            f"{r['world']:<10} {r['task']:<24} {'yes' if r['success'] else 'NO':<4} "
+            f"{'yes' if r['collision'] else 'no':<5} {ttg:>7} {r['path_length_m']:>7.2f} {tsm:>7} {r['score']:>6.3f}"
+        )
     s = summarize(runs)
-    print(f"success {s['success_rate'] * 100:.0f}% of {s['tasks']}, collisions {s['collisions']}, "
-          f"mean score {s['score']:.3f}")
+    print(
+        f"success {s['success_rate'] * 100:.0f}% of {s['tasks']}, collisions {s['collisions']}, "
+        f"mean score {s['score']:.3f}"
+    )
 
 
 def params_toml(params: StackParams) -> str:
@@ -180,8 +188,11 @@ def run(args: argparse.Namespace) -> int:
         watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
         if missing:
-            print(f"navstack run: services not alive after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}; "
-                  f"logs in {args.log_dir / args.namespace}", file=sys.stderr)
+            print(
+                f"navstack run: services not alive after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}; "
+                f"logs in {args.log_dir / args.namespace}",
+                file=sys.stderr,
+            )
             return 1
         if args.record:
             from navstack.record import McapRecorder
@@ -195,20 +206,33 @@ def run(args: argparse.Namespace) -> int:
         progress = Progress(session, keys, sys.stderr.isatty())
         for index, task in enumerate(tasks, 1):
             label = f"[{index}/{len(tasks)}] {world.name}/{task.name}"
-            request = EpisodeRequest(world=args.world, task=task.name, seed=args.seed,
-                                     params_toml=params_toml(params),
-                                     start=task.start if args.goal else None,
-                                     goals=list(task.goals) if args.goal else None)
+            request = EpisodeRequest(
+                world=args.world,
+                task=task.name,
+                seed=args.seed,
+                params_toml=params_toml(params),
+                start=task.start if args.goal else None,
+                goals=list(task.goals) if args.goal else None,
+            )
             if snapshots is not None:
                 snapshots.clear()
-            result = request_episode(session, keys, request, episode_timeout_s(task, args.realtime),
-                                     progress, label)
+            result = request_episode(session, keys, request, episode_timeout_s(task, args.realtime), progress, label)
             score = scenario_score(episode_metrics(result)).score
             runs.append(TaskRun(world, task, result, score))
-            verdict = "success" if result.success else (
-                "COLLISION" if result.collision else result.stack_failure or ("TIMEOUT" if result.timed_out else "FAILED"))
-            progress.show(f"{label}  {verdict}  sim {result.elapsed_s:.1f} s  wall {result.wall_s:.1f} s  "
-                          f"PL {result.path_length_m:.2f} m  score {score:.3f}", final=True)
+            verdict = (
+                "success"
+                if result.success
+                else (
+                    "COLLISION"
+                    if result.collision
+                    else result.stack_failure or ("TIMEOUT" if result.timed_out else "FAILED")
+                )
+            )
+            progress.show(
+                f"{label}  {verdict}  sim {result.elapsed_s:.1f} s  wall {result.wall_s:.1f} s  "
+                f"PL {result.path_length_m:.2f} m  score {score:.3f}",
+                final=True,
+            )
             if snapshots is not None:
                 from navstack.pictures import draw_task
 
@@ -222,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
     print_table(runs)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"tasks": [task_record(r) for r in runs], "summary": summarize(runs)},
-                                        indent=2))
+        args.json.write_text(
+            json.dumps({"tasks": [task_record(r) for r in runs], "summary": summarize(runs)}, indent=2)
+        )
     return 0 if all(r.result.success for r in runs) else 1

@@ -30,8 +30,13 @@ from shared.schemas import (
 class Snapshots:
     """The newest grid, graph, path, plan and cloud of a stack instance (decoded when drawn)."""
 
-    MODELS: dict[str, type] = {"grid": OccupancyGridMsg, "graph": NavGraphMsg, "path": PathMsg,
-                               "plan": MpcPlan, "cloud": PointCloud}
+    MODELS: dict[str, type] = {
+        "grid": OccupancyGridMsg,
+        "graph": NavGraphMsg,
+        "path": PathMsg,
+        "plan": MpcPlan,
+        "cloud": PointCloud,
+    }
 
     def __init__(self, session: zenoh.Session, keys: StackKeys) -> None:
         self._raw: dict[str, bytes] = {}
@@ -51,6 +56,7 @@ class Snapshots:
                     return
             with self._lock:
                 self._raw[name] = sample.payload.to_bytes()
+
         return keep
 
     def clear(self) -> None:
@@ -92,8 +98,12 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
     ax = figure.add_subplot()
     grid: OccupancyGridMsg | None = snapshots.get("grid")
     if grid is not None:
-        extent = (grid.origin_x, grid.origin_x + grid.width * grid.resolution,
-                  grid.origin_y, grid.origin_y + grid.height * grid.resolution)
+        extent = (
+            grid.origin_x,
+            grid.origin_x + grid.width * grid.resolution,
+            grid.origin_y,
+            grid.origin_y + grid.height * grid.resolution,
+        )
         ax.imshow(grid.prob, origin="lower", extent=extent, cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0)
     draw_world(ax, world, task)
     graph: NavGraphMsg | None = snapshots.get("graph")
@@ -104,8 +114,14 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
             if a is not None and b is not None:
                 ax.plot([a.x, b.x], [a.y, b.y], color="tab:cyan", lw=0.6, zorder=2)
         for node in graph.nodes:
-            ax.plot(node.x, node.y, "s" if node.frontier else "o", color="tab:olive" if node.frontier else "tab:cyan",
-                    ms=4, zorder=3)
+            ax.plot(
+                node.x,
+                node.y,
+                "s" if node.frontier else "o",
+                color="tab:olive" if node.frontier else "tab:cyan",
+                ms=4,
+                zorder=3,
+            )
     cloud: PointCloud | None = snapshots.get("cloud")
     if cloud is not None and cloud.count:
         points = cloud.points[:: max(1, cloud.count // 3000)]
@@ -123,8 +139,7 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
         states = np.asarray(plan.states)
         ax.plot(states[:, 0], states[:, 1], color="tab:orange", lw=1.4, zorder=6, label="MPC prediction")
     verdict = "success" if result.success else ("collision" if result.collision else "failed")
-    ax.set_title(f"{world.name} / {task.name}: {verdict}, PL {result.path_length_m:.1f} m, "
-                 f"t {result.elapsed_s:.1f} s")
+    ax.set_title(f"{world.name} / {task.name}: {verdict}, PL {result.path_length_m:.1f} m, t {result.elapsed_s:.1f} s")
     ax.legend(loc="upper right", fontsize=7)
     figure.tight_layout()
     figure.savefig(png, dpi=110)

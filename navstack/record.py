@@ -40,9 +40,17 @@ from shared.schemas import (
 def topic_models(keys: StackKeys) -> dict[str, type[Message]]:
     """The message model of every msgpack key of a stack instance."""
     models: dict[str, type[Message]] = {
-        keys.cloud: PointCloud, keys.odom_raw: Pose2D, keys.pose: Pose2D, keys.grid: OccupancyGridMsg,
-        keys.graph: NavGraphMsg, keys.goal: Goal, keys.path: PathMsg, keys.plan: MpcPlan,
-        keys.cmd_vel: VelocityCommand, keys.clock: Clock, keys.episode_start: EpisodeStart,
+        keys.cloud: PointCloud,
+        keys.odom_raw: Pose2D,
+        keys.pose: Pose2D,
+        keys.grid: OccupancyGridMsg,
+        keys.graph: NavGraphMsg,
+        keys.goal: Goal,
+        keys.path: PathMsg,
+        keys.plan: MpcPlan,
+        keys.cmd_vel: VelocityCommand,
+        keys.clock: Clock,
+        keys.episode_start: EpisodeStart,
         keys.episode_result: EpisodeResult,
     }
     return models
@@ -80,10 +88,11 @@ class McapRecorder:
         if key not in self._channels:
             if model not in self._schemas:
                 self._schemas[model] = self._writer.register_schema(
-                    name=model.__name__, encoding="jsonschema",
-                    data=json.dumps(model.model_json_schema()).encode())
+                    name=model.__name__, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode()
+                )
             self._channels[key] = self._writer.register_channel(
-                topic=key, message_encoding="json", schema_id=self._schemas[model])
+                topic=key, message_encoding="json", schema_id=self._schemas[model]
+            )
         return self._channels[key]
 
     def _drain(self) -> None:
@@ -96,8 +105,12 @@ class McapRecorder:
                 message = decode(payload, model, key)
             except MessageError:
                 continue
-            self._writer.add_message(channel_id=self._channel(key, model), log_time=stamp_ns,
-                                     publish_time=stamp_ns, data=message.model_dump_json().encode())
+            self._writer.add_message(
+                channel_id=self._channel(key, model),
+                log_time=stamp_ns,
+                publish_time=stamp_ns,
+                data=message.model_dump_json().encode(),
+            )
 
     def close(self) -> None:
         self._subscriber.undeclare()

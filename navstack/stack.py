@@ -28,8 +28,9 @@ def connect_endpoint(listen: str) -> str:
     return f"{proto}/{host}:{port}"
 
 
-def launch_variables(namespace: str, zenoh_listen: str, params: Path | None, realtime: bool,
-                     world: str | None = None) -> dict[str, str]:
+def launch_variables(
+    namespace: str, zenoh_listen: str, params: Path | None, realtime: bool, world: str | None = None
+) -> dict[str, str]:
     try:
         check_endpoint(zenoh_listen)
         check_namespace(namespace)
@@ -45,8 +46,9 @@ def launch_variables(namespace: str, zenoh_listen: str, params: Path | None, rea
     }
 
 
-def make_supervisor(profile: str, variables: dict[str, str], log_dir: Path, start_router: bool = True,
-                    echo: bool = False) -> Supervisor:
+def make_supervisor(
+    profile: str, variables: dict[str, str], log_dir: Path, start_router: bool = True, echo: bool = False
+) -> Supervisor:
     return Supervisor(load_launch(profile), variables, log_dir, start_router=start_router, echo=echo)
 
 
@@ -60,7 +62,7 @@ class AliveWatcher:
         self._subscriber = session.liveliness().declare_subscriber(keys.alive_all, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr)[len(self._prefix):]
+        name = str(sample.key_expr)[len(self._prefix) :]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(name)
@@ -72,8 +74,7 @@ class AliveWatcher:
         with self._lock:
             return set(self._alive)
 
-    def wait_for(self, services: Iterable[str], timeout_s: float,
-                 supervisor: Supervisor | None = None) -> set[str]:
+    def wait_for(self, services: Iterable[str], timeout_s: float, supervisor: Supervisor | None = None) -> set[str]:
         """Wait until every service is alive; return those still missing at the timeout."""
         wanted = set(services)
         deadline = time.monotonic() + timeout_s

@@ -40,11 +40,15 @@ def up(args: argparse.Namespace) -> int:
         watcher = AliveWatcher(session, StackKeys(args.namespace))
         missing = watcher.wait_for(expected, 20.0, supervisor)
         if missing:
-            print(f"navstack up: not alive after 20 s: {', '.join(sorted(missing))} (see {args.log_dir})",
-                  file=sys.stderr)
+            print(
+                f"navstack up: not alive after 20 s: {', '.join(sorted(missing))} (see {args.log_dir})", file=sys.stderr
+            )
         else:
-            print(f"navstack up: {', '.join(expected)} alive under {args.namespace}/ on {args.zenoh_listen}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"navstack up: {', '.join(expected)} alive under {args.namespace}/ on {args.zenoh_listen}",
+                file=sys.stderr,
+                flush=True,
+            )
         deadline = time.monotonic() + args.duration if args.duration else float("inf")
         next_status = time.monotonic() + STATUS_PERIOD_S
         while not stop.is_set() and time.monotonic() < deadline:

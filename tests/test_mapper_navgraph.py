@@ -14,7 +14,8 @@ import pytest
 
 from services.mapper.grid import OccupancyGrid, build_grid, filter_cloud
 from services.mapper.navgraph import NavGraph, dijkstra
-from shared.params import GraphParams, GridParams
+from services.planner.rolling import plan_step
+from shared.params import GraphParams, GridParams, PlannerParams
 
 GRID = GridParams()
 GRAPH = GraphParams()
@@ -117,6 +118,41 @@ def test_graph_leads_the_robot_out_of_a_u_shaped_dead_end() -> None:
     assert math.dist(robot, goal) < 0.2, f"stopped at {robot}"
     assert escaped
     assert all(u < v and c > 0 for u, v, c in graph.snapshot().edges)
+
+
+def random_boxes(seed: int, count: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    segments = []
+    for _ in range(count):
+        (cx, cy), (hx, hy) = rng.uniform([3.0, -6.0], [22.0, 8.0]), rng.uniform(0.3, 1.5, 2)
+        corners = [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)]
+        segments += [(*corners[i], *corners[(i + 1) % 4]) for i in range(4)]
+    return np.array(segments)
+
+
+@pytest.mark.parametrize(
+    ("walls", "start", "goal"),
+    [
+        (U_WALLS, (6.0, 0.0), (16.0, 0.0)),  # eq. 7 alone oscillates inside this U for ever
+        (random_boxes(4, 14), (0.0, 0.0), (25.0, 2.0)),  # aiming at graph nodes on the grid flip-flopped here
+        (random_boxes(22, 22), (0.0, 0.0), (25.0, 2.0)),
+    ],
+)
+def test_graph_and_rolling_planner_reach_the_goal(walls: np.ndarray, start, goal) -> None:
+    """The whole chain: scan -> grid -> graph update and route -> plan_step -> walk along the path."""
+    graph, planner = NavGraph(GRAPH), PlannerParams()
+    robot = np.array(start)
+    for _ in range(200):
+        grid = scan_grid(robot, walls)
+        graph.update(robot, grid)
+        result = plan_step(grid, robot, goal, graph.route(robot, goal, grid), planner, GRID.p_thresh)
+        if math.dist(robot, goal) < 0.3:
+            break
+        assert result.path is not None, f"{result.reason} at {robot}"
+        new = walk(robot, [tuple(p) for p in result.path[1:]], 0.5)
+        assert not crosses(robot, new, walls), f"walked through a wall from {robot} to {new}"
+        robot = new
+    assert math.dist(robot, goal) < 0.3, f"stopped at {robot}"
 
 
 def test_goal_near_the_robot_gives_the_goal_not_a_deadlock() -> None:

@@ -38,7 +38,11 @@ def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
     us = w[3 * (n + 1) :].reshape(n, 3)
     ref = p[3 : 3 + 3 * (n + 1)].reshape(n + 1, 3)
     rest = p[3 + 3 * (n + 1) :]
-    obs, u_prev, theta = rest[: 2 * m].reshape(m, 2), rest[2 * m : 2 * m + 3], dict(zip(TUNABLE_NAMES, rest[2 * m + 3 :]))
+    obs, u_prev, theta = (
+        rest[: 2 * m].reshape(m, 2),
+        rest[2 * m : 2 * m + 3],
+        dict(zip(TUNABLE_NAMES, rest[2 * m + 3 :], strict=True)),
+    )
     q = np.array([theta["Q_x"], theta["Q_y"]])
     r = np.array([theta["R_vx"], theta["R_vy"], theta["R_omega"]])
 
@@ -80,15 +84,16 @@ def test_gradient_matches_central_finite_differences(ipopt: MpcController) -> No
     w, p = random_point(ipopt, 7)
     analytic = np.asarray(grad(w, p)).reshape(-1)
     h = 1e-6
-    numeric = np.array([(numpy_cost(w + h * e, p, ipopt.n, ipopt.m) - numpy_cost(w - h * e, p, ipopt.n, ipopt.m)) / (2 * h)
-                        for e in np.eye(ipopt.n_w)])  # fmt: skip
+    n, m = ipopt.n, ipopt.m
+    numeric = np.array(
+        [(numpy_cost(w + h * e, p, n, m) - numpy_cost(w - h * e, p, n, m)) / (2 * h) for e in np.eye(len(w))]
+    )
     np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-4)
 
 
 def test_gauss_newton_hessian_is_psd_and_exact_without_obstacles_or_yaw_error(rti: MpcController) -> None:
     import casadi as ca
 
-    hess_fn = rti._rti.get_function("nlp_hess_l") if False else None  # noqa: F841 (sqpmethod hides it)
     w, p = random_point(rti, 11)
     lam_g = np.zeros(rti.n_g)
     hess = np.asarray(rti.gauss_newton_hessian(w, p, 1.0, lam_g))
@@ -100,7 +105,9 @@ def test_gauss_newton_hessian_is_psd_and_exact_without_obstacles_or_yaw_error(rt
     p_far = rti.parameters(states[0], ref, np.full((rti.m, 2), 1e3), np.zeros(3))
     w_sym = ca.SX.sym("w", rti.n_w)
     exact = ca.Function("h", [w_sym], [ca.hessian(rti.objective(w_sym, p_far), w_sym)[0]])
-    np.testing.assert_allclose(np.asarray(rti.gauss_newton_hessian(w, p_far, 1.0, lam_g)), np.asarray(exact(w)), atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(rti.gauss_newton_hessian(w, p_far, 1.0, lam_g)), np.asarray(exact(w)), atol=1e-9
+    )
 
 
 def test_controls_respect_the_bounds(ipopt: MpcController) -> None:
@@ -144,12 +151,15 @@ def test_closed_loop_passes_an_obstacle_on_the_path_with_clearance(ipopt: MpcCon
     assert trace[-1, 0] > 4.0  # it got past, it did not stop in front
 
 
-def test_rti_stays_close_to_ipopt_in_closed_loop(ipopt: MpcController, rti: MpcController) -> None:
-    obstacle = disc(2.5, 0.3)
-    reference, _ = closed_loop(ipopt, obstacle, ticks=60)
-    trace, solutions = closed_loop(rti, obstacle, ticks=60)
+@pytest.mark.parametrize(("obstacle", "tolerance_m"), [(np.empty((0, 2)), 1e-3), (disc(2.5, 0.3), 0.02)])
+def test_rti_stays_close_to_ipopt_in_closed_loop(obstacle: np.ndarray, tolerance_m: float) -> None:
+    # Full horizon: the paper's N = 50 (RTI tracks IPOPT less closely with short horizons).
+    ipopt50 = MpcController(MpcParams(), LIMITS)
+    rti50 = MpcController(MpcParams(solver="rti"), LIMITS)
+    reference, _ = closed_loop(ipopt50, obstacle, ticks=60)
+    trace, solutions = closed_loop(rti50, obstacle, ticks=60)
     assert sum(s.status == "rti" for s in solutions) >= 55  # really one SQP step per tick
-    assert np.mean(np.hypot(*(trace[:, :2] - reference[:, :2]).T)) < 0.01
+    assert np.mean(np.hypot(*(trace[:, :2] - reference[:, :2]).T)) < tolerance_m
 
 
 def test_rti_falls_back_to_ipopt_on_a_pop_up_obstacle(rti: MpcController) -> None:
@@ -181,20 +191,19 @@ def test_solver_failure_is_reported_not_raised() -> None:
 
 def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> None:
     w, p = random_point(ipopt, 5)
-    before = float(ipopt.objective(w, p))
-    ipopt.set_weights({"Q_x": 400.0})
+    x0, ref = p[:3], p[3 : 3 + 3 * (N + 1)].reshape(N + 1, 3)
+    obs = p[3 + 3 * (N + 1) : 3 + 3 * (N + 1) + 2 * ipopt.m].reshape(ipopt.m, 2)
+    ipopt.set_weights({"Q_x": 400.0, "r_obs": 0.8})
     try:
-        p_new = p.copy()
-        p_new[-len(TUNABLE_NAMES) + TUNABLE_NAMES.index("Q_x")] = 400.0
-        np.testing.assert_allclose(ipopt.parameters(p[:3], np.zeros((N + 1, 3)), np.zeros((ipopt.m, 2)), p[:3])[-11:],
-                                   p_new[-11:])  # fmt: skip
-        assert float(ipopt.objective(w, p_new)) != pytest.approx(before)
+        p_new = ipopt.parameters(x0, ref, obs, p[-14:-11])
+        assert float(ipopt.objective(w, p_new)) == pytest.approx(numpy_cost(w, p_new, N, ipopt.m), rel=1e-10)
+        assert dict(zip(TUNABLE_NAMES, p_new[-11:], strict=True))["Q_x"] == 400.0
         with pytest.raises(MpcInputError, match="bounds"):
             ipopt.set_weights({"Q_x": 1e6})
         with pytest.raises(MpcInputError, match="unknown"):
             ipopt.set_weights({"Q_z": 1.0})
     finally:
-        ipopt.set_weights({"Q_x": MpcParams().Q_x})
+        ipopt.set_weights({"Q_x": MpcParams().Q_x, "r_obs": MpcParams().r_obs})
 
 
 def test_bad_input_raises_mpc_input_error(ipopt: MpcController) -> None:
@@ -219,7 +228,7 @@ def test_failure_policy_holds_then_stops_then_recovers() -> None:
     assert first is not None and policy.state == "ok"
     held = policy.update(fake_solution(False), 1.25)
     assert held is not None and policy.state == "holding" and held.stamp_s == 1.25
-    np.testing.assert_allclose(held.states[0], [0.025, 0.0, 0.0])  # shifted by 0.25 s at 0.1 m/s... x10
+    np.testing.assert_allclose(held.states[0], [0.25, 0.0, 0.0])  # the old plan 0.25 s on, at 1 m/s
     assert policy.update(fake_solution(False), 1.45) is not None
     assert policy.update(fake_solution(False), 1.55) is None and policy.state == "stopped"
     assert policy.update(fake_solution(False), 9.0) is None

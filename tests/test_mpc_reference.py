@@ -50,7 +50,9 @@ def test_yaw_is_unwrapped_next_to_the_robot_yaw_near_pi() -> None:
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=2, max_size=6), st.floats(-6, 6), st.floats(-6, 6))
+@given(
+    st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=2, max_size=6), st.floats(-6, 6), st.floats(-6, 6)
+)
 def test_closest_arc_length_matches_dense_sampling(points: list[tuple[float, float]], px: float, py: float) -> None:
     path = np.array(points)
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)

@@ -70,6 +70,20 @@ def test_distant_goal_gives_the_eq7_boundary_target() -> None:
     assert lateral <= grid.resolution
 
 
+def test_graph_route_leads_when_the_goal_is_off_the_grid() -> None:
+    grid = grid_of(walls(*box(-3.0, 3.0, 0.6)))
+    goal = (40.0, 0.0)
+    route = [(0.6, 0.3), (2.0, 1.5), (4.0, -2.0), (8.0, -3.0), (9.0, 4.0)]
+    result = plan_step(grid, ROBOT, goal, route, PLANNER, P)
+    assert result.source == "graph" and result.target_xy == (4.0, -2.0)  # last one before leaving the grid
+    check_path(result, grid, (4.0, -2.0))
+    off = plan_step(grid, ROBOT, goal, [(0.2, 0.1), (9.0, 4.0)], PLANNER, P)  # next waypoint off the grid
+    assert off.source == "graph"
+    assert off.target_xy[0] == pytest.approx(grid.bounds[2] - grid.resolution / 2)  # eq. 7 clip towards it
+    boxed = plan_step(grid, ROBOT, goal, [(-3.0, 3.0)], PLANNER, P)  # waypoint enclosed: eq. 7 instead
+    assert boxed.source == "goal" and "eq. 7" in boxed.reason
+
+
 def test_dead_end_hands_over_to_the_graph() -> None:
     xs, ys = np.meshgrid(np.arange(1.0, 6.0, 0.1), np.arange(-6.0, 6.0, 0.1))  # a solid block ahead
     grid = grid_of(np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.5)]))

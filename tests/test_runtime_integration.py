@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -24,7 +25,7 @@ def _alive_events(session: zenoh.Session, keys: StackKeys) -> queue.SimpleQueue[
     prefix = keys.alive("")
 
     def on_sample(sample: zenoh.Sample) -> None:
-        events.put((str(sample.key_expr)[len(prefix):], "up" if sample.kind == zenoh.SampleKind.PUT else "down"))
+        events.put((str(sample.key_expr)[len(prefix) :], "up" if sample.kind == zenoh.SampleKind.PUT else "down"))
 
     session._test_alive_sub = session.liveliness().declare_subscriber(keys.alive_all, on_sample, history=True)  # type: ignore[attr-defined]
     return events
@@ -33,10 +34,8 @@ def _alive_events(session: zenoh.Session, keys: StackKeys) -> queue.SimpleQueue[
 def _wait(events: queue.SimpleQueue[tuple[str, str]], wanted: set[tuple[str, str]], timeout: float) -> set:
     deadline = time.monotonic() + timeout
     while wanted and time.monotonic() < deadline:
-        try:
+        with contextlib.suppress(queue.Empty):
             wanted.discard(events.get(timeout=0.2))
-        except queue.Empty:
-            pass
     return wanted
 
 
@@ -52,17 +51,33 @@ def _pid_alive(pid: int) -> bool:
 def test_up_restarts_a_killed_service_and_stops_cleanly(endpoint: str, tmp_path) -> None:
     keys = StackKeys("itest")
     up = subprocess.Popen(
-        [sys.executable, "-m", "navstack.cli", "up", "--profile", "sim", "--namespace", keys.namespace,
-         "--zenoh-listen", endpoint, "--log-dir", str(tmp_path)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "navstack.cli",
+            "up",
+            "--profile",
+            "sim",
+            "--namespace",
+            keys.namespace,
+            "--zenoh-listen",
+            endpoint,
+            "--log-dir",
+            str(tmp_path),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     try:
         time.sleep(1.0)  # the router binds first
         session = peer(endpoint)
         events = _alive_events(session, keys)
         health: dict[str, Health] = {}
-        session.declare_subscriber(keys.health_all, lambda s: health.__setitem__(
-            str(s.key_expr).rsplit("/", 1)[1], decode(s.payload.to_bytes(), Health)))
+        session.declare_subscriber(
+            keys.health_all,
+            lambda s: health.__setitem__(str(s.key_expr).rsplit("/", 1)[1], decode(s.payload.to_bytes(), Health)),
+        )
         poses: queue.SimpleQueue[Pose2D] = queue.SimpleQueue()
         session.declare_subscriber(keys.pose, lambda s: poses.put(decode(s.payload.to_bytes(), Pose2D)))
         assert _wait(events, {(name, "up") for name in SERVICES}, 60.0) == set()
@@ -73,8 +88,11 @@ def test_up_restarts_a_killed_service_and_stops_cleanly(endpoint: str, tmp_path)
         pose = poses.get(timeout=10.0)
         assert (pose.x, pose.y) == (1.0, 2.0) and -3.1416 < pose.psi <= 3.1416
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and health.get("odom_bridge", None) is None or (
-                health["odom_bridge"].bad_messages < 1 and time.monotonic() < deadline):
+        while (
+            time.monotonic() < deadline
+            and health.get("odom_bridge") is None
+            or (health["odom_bridge"].bad_messages < 1 and time.monotonic() < deadline)
+        ):
             time.sleep(0.1)
         assert health["odom_bridge"].bad_messages >= 1
         assert "not msgpack" in health["odom_bridge"].last_error
@@ -102,11 +120,14 @@ def test_up_restarts_a_killed_service_and_stops_cleanly(endpoint: str, tmp_path)
 
 
 def test_cli_rejects_bad_input_in_one_line() -> None:
-    for argv, needle in ((["run", "--world", "no-such-world.toml"], "no-such-world"),
-                         (["up", "--profile", "nope"], "no launch profile"),
-                         (["run", "--world", "E1", "--seed", "x"], "integer")):
-        proc = subprocess.run([sys.executable, "-m", "navstack.cli", *argv], cwd=REPO, capture_output=True,
-                              text=True, timeout=60)
+    for argv, needle in (
+        (["run", "--world", "no-such-world.toml"], "no-such-world"),
+        (["up", "--profile", "nope"], "no launch profile"),
+        (["run", "--world", "E1", "--seed", "x"], "integer"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "navstack.cli", *argv], cwd=REPO, capture_output=True, text=True, timeout=60
+        )
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], proc.stderr
@@ -114,7 +135,8 @@ def test_cli_rejects_bad_input_in_one_line() -> None:
 
 
 def test_help_lists_the_seven_subcommands() -> None:
-    proc = subprocess.run([sys.executable, "-m", "navstack.cli", "--help"], cwd=REPO, capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "navstack.cli", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
     for command in ("up", "run", "tune", "worker", "eval", "bench", "world"):
         assert command in proc.stdout

@@ -56,18 +56,40 @@ def test_cloud_rejects_nan_and_wrong_size() -> None:
 
 def test_grid_round_trip_and_range_check() -> None:
     prob = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
-    grid = OccupancyGridMsg(header=Header(stamp=0.0), origin_x=-1.0, origin_y=2.0, resolution=0.25,
-                            width=4, height=3, data=array_to_bytes(prob))
+    grid = OccupancyGridMsg(
+        header=Header(stamp=0.0),
+        origin_x=-1.0,
+        origin_y=2.0,
+        resolution=0.25,
+        width=4,
+        height=3,
+        data=array_to_bytes(prob),
+    )
     np.testing.assert_array_equal(decode(encode(grid), OccupancyGridMsg).prob, prob)
     with pytest.raises(ValueError, match="outside"):
-        OccupancyGridMsg(header=Header(stamp=0.0), origin_x=0, origin_y=0, resolution=1, width=4, height=3,
-                         data=array_to_bytes(prob * 2))
+        OccupancyGridMsg(
+            header=Header(stamp=0.0),
+            origin_x=0,
+            origin_y=0,
+            resolution=1,
+            width=4,
+            height=3,
+            data=array_to_bytes(prob * 2),
+        )
 
 
 def test_plan_round_trip() -> None:
-    plan = MpcPlan(header=Header(stamp=0.1, tick=2), dt=0.1, states=[(0, 0, 0), (0.1, 0, 0)],
-                   controls=[(1, 0, 0)], solve_ms=4.2, iterations=7, status="Solve_Succeeded", cost=3.0,
-                   success=True)
+    plan = MpcPlan(
+        header=Header(stamp=0.1, tick=2),
+        dt=0.1,
+        states=[(0, 0, 0), (0.1, 0, 0)],
+        controls=[(1, 0, 0)],
+        solve_ms=4.2,
+        iterations=7,
+        status="Solve_Succeeded",
+        cost=3.0,
+        success=True,
+    )
     assert decode(encode(plan), MpcPlan) == plan
 
 

@@ -20,8 +20,15 @@ from shared.schemas.messages import GraphEdge, GraphNode, array_to_bytes
 
 def grid_message(grid: OccupancyGrid, header: Header) -> OccupancyGridMsg:
     height, width = grid.prob.shape
-    return OccupancyGridMsg(header=header, origin_x=grid.origin_xy[0], origin_y=grid.origin_xy[1],
-                            resolution=grid.resolution, width=width, height=height, data=array_to_bytes(grid.prob))
+    return OccupancyGridMsg(
+        header=header,
+        origin_x=grid.origin_xy[0],
+        origin_y=grid.origin_xy[1],
+        resolution=grid.resolution,
+        width=width,
+        height=height,
+        data=array_to_bytes(grid.prob),
+    )
 
 
 class MapperNode:
@@ -66,12 +73,15 @@ class MapperNode:
         goal: Goal | None = self.shell.latest("goal")
         route = self.graph.route(robot, (goal.x, goal.y), grid) if goal is not None else None
         snapshot = self.graph.snapshot()
-        self.shell.publish(self.shell.keys.graph, NavGraphMsg(
-            header=header,
-            nodes=[GraphNode(id=i, x=x, y=y, frontier=f) for i, x, y, f in snapshot.nodes],
-            edges=[GraphEdge(u=u, v=v, cost=c) for u, v, c in snapshot.edges],
-            route=route or [],
-        ))
+        self.shell.publish(
+            self.shell.keys.graph,
+            NavGraphMsg(
+                header=header,
+                nodes=[GraphNode(id=i, x=x, y=y, frontier=f) for i, x, y, f in snapshot.nodes],
+                edges=[GraphEdge(u=u, v=v, cost=c) for u, v, c in snapshot.edges],
+                route=route or [],
+            ),
+        )
 
 
 def main() -> int:

@@ -8,7 +8,10 @@ Problem (built once per controller, in SX; each tick only parameter values chang
 
 with u_{-1} the previously applied command, J_obs the sigmoid barrier in its tanh form
 W/2 (1 - tanh(alpha/2 (d - r))) over the M nearest LiDAR points (eq. 14), and every weight a
-parameter, so a tuner can change theta without a rebuild.
+parameter, so a tuner can change theta without a rebuild. The reference (eq. 15) starts where
+the previous tick's reference expected to be, at most ``ref_max_lead_m`` ahead of the closest
+path point (``reference.advancing_start``; re-anchoring every tick stalled the robot in front
+of obstacles beside the path).
 
 Yaw error: the quadratic term on e_psi uses the smooth periodic 2 (1 - cos e_psi) instead of
 e_psi^2. It equals e_psi^2 to fourth order, has no 2*pi jump at +-pi (the reference code's bug)
@@ -17,7 +20,7 @@ and, unlike atan2(sin e, cos e)^2, no kink at e = +-pi for a Newton method to tr
 Solvers (``MpcParams.solver``), behind the same ``solve``:
 - "ipopt": full solve; MUMPS, shifted primal and dual warm start (lam_x0, lam_g0 with
   warm_start_init_point and a small mu_init), adaptive mu, no NLP scaling, no MUMPS scaling:
-  each chosen by closed-loop measurement (about 2.5x faster than IPOPT's defaults here).
+  each chosen by closed-loop measurement (median 12 -> 4 ms against plain warm-started IPOPT).
 - "rti": real-time iteration, one SQP step per tick (sqpmethod, max_iter 1, no line search).
   The Hessian is a convex generalised Gauss-Newton model built here (see ``_barrier_curvature``)
   rather than CasADi's convexify: "regularize" shifts the whole Hessian by a Gershgorin bound
@@ -220,14 +223,14 @@ class MpcController:
             hess[i + 2, i + 2] += stage_weight[k] * th["Q_psi"] * 2 * ca.cos(yaw_error[k] / 2) ** 2
             hess[i : i + 2, i : i + 2] += _barrier_curvature(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", self.n_g)
-        hess_lag = ca.Function(
+        self.gauss_newton_hessian = ca.Function(
             "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
         )
 
         self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, {**IPOPT_OPTIONS, "ipopt.max_iter": params.max_iter})
         self._rti = None
         if params.solver == "rti":
-            self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, {**RTI_OPTIONS, "hess_lag": hess_lag})
+            self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, {**RTI_OPTIONS, "hess_lag": self.gauss_newton_hessian})
         self._theta = np.array([params.theta()[name] for name in TUNABLE_NAMES])
         self._warm: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (w, lam_x, lam_g)
         self._expected: FloatArray | None = None  # last reference's state 1 (x, y) [m]
@@ -253,7 +256,9 @@ class MpcController:
 
     # -- numeric helpers -------------------------------------------------------------------
 
-    def parameters(self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray) -> FloatArray:
+    def parameters(
+        self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray
+    ) -> FloatArray:
         """The NLP parameter vector for these inputs and the current weights."""
         return np.concatenate((x0, reference.reshape(-1), obstacles.reshape(-1), u_prev, self._theta))
 
@@ -277,9 +282,7 @@ class MpcController:
 
     # -- solve -----------------------------------------------------------------------------
 
-    def solve(
-        self, x0: object, path: object, obstacle_points: object, u_prev: object = (0.0, 0.0, 0.0)
-    ) -> MpcSolution:
+    def solve(self, x0: object, path: object, obstacle_points: object, u_prev: object = (0.0, 0.0, 0.0)) -> MpcSolution:
         """One MPC tick. All inputs in the world frame: x0 (x, y, psi), path (K, 2), points (P, 2|3).
 
         ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1}).
@@ -338,9 +341,7 @@ class MpcController:
     def _ipopt_solve(self, guess: tuple[FloatArray, ...], p: FloatArray) -> tuple[dict[str, Any], float, int, str]:
         w0, lam_x0, lam_g0 = guess
         start = time.perf_counter()
-        result = self._ipopt(
-            x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0
-        )
+        result = self._ipopt(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
         elapsed = (time.perf_counter() - start) * 1e3
         stats = self._ipopt.stats()
         return result, elapsed, int(stats.get("iter_count", 0)), str(stats.get("return_status", "unknown"))

@@ -39,8 +39,9 @@ class MpcNode:
         shell.input("path", shell.keys.path, PathMsg)
         shell.on_episode(self.on_episode)
         period = ticks(shell.params.mpc.dt)
-        shell.add_loop(Loop("mpc", period, shell.params.mpc.dt, {"pose": 1, "cloud": period, "path": period},
-                            self.step))
+        shell.add_loop(
+            Loop("mpc", period, shell.params.mpc.dt, {"pose": 1, "cloud": period, "path": period}, self.step)
+        )
 
     def _build(self, params: StackParams) -> None:
         self.params = params
@@ -63,8 +64,12 @@ class MpcNode:
     def _u_prev(self, pose: Pose2D, now: float) -> np.ndarray:
         """The command applied since the last tick: the last plan at this time, else the measured velocity."""
         if self.last_plan is not None and self.last_plan.success:
-            _, control = sample_plan(np.array(self.last_plan.states), np.array(self.last_plan.controls),
-                                     self.last_plan.dt, now - self.last_plan.header.stamp)
+            _, control = sample_plan(
+                np.array(self.last_plan.states),
+                np.array(self.last_plan.controls),
+                self.last_plan.dt,
+                now - self.last_plan.header.stamp,
+            )
             return control
         return np.array([pose.vx, pose.vy, pose.omega])
 
@@ -96,12 +101,18 @@ class MpcNode:
             self._publish_stop(header, f"solver failed: {solution.status}", scan_age, solution.solve_ms)
             return
         message = MpcPlan(
-            header=header, dt=plan.dt, states=[tuple(s) for s in plan.states.tolist()],
+            header=header,
+            dt=plan.dt,
+            states=[tuple(s) for s in plan.states.tolist()],
             controls=[tuple(u) for u in plan.controls.tolist()],
             reference=[tuple(r) for r in solution.reference.tolist()],
-            solve_ms=solution.solve_ms, iterations=solution.iterations, status=solution.status,
-            cost=solution.cost if math.isfinite(solution.cost) else 0.0, success=True,
-            held=not solution.success, scan_age_s=min(scan_age, 1e6),
+            solve_ms=solution.solve_ms,
+            iterations=solution.iterations,
+            status=solution.status,
+            cost=solution.cost if math.isfinite(solution.cost) else 0.0,
+            success=True,
+            held=not solution.success,
+            scan_age_s=min(scan_age, 1e6),
         )
         self.last_plan = message
         self.shell.publish(self.shell.keys.plan, message)
@@ -109,9 +120,21 @@ class MpcNode:
     def _publish_stop(self, header: Header, reason: str, scan_age: float, solve_ms: float = 0.0) -> None:
         """A plan with success False: the tracker commands zero on it, and downstream sees why."""
         self.last_plan = None
-        self.shell.publish(self.shell.keys.plan, MpcPlan(
-            header=header, dt=self.params.mpc.dt, states=[], controls=[], solve_ms=solve_ms, iterations=0,
-            status=reason, cost=0.0, success=False, scan_age_s=min(scan_age, 1e6)))
+        self.shell.publish(
+            self.shell.keys.plan,
+            MpcPlan(
+                header=header,
+                dt=self.params.mpc.dt,
+                states=[],
+                controls=[],
+                solve_ms=solve_ms,
+                iterations=0,
+                status=reason,
+                cost=0.0,
+                success=False,
+                scan_age_s=min(scan_age, 1e6),
+            ),
+        )
 
 
 def main() -> int:

@@ -27,8 +27,15 @@ class TrackerNode:
         shell.input("pose", shell.keys.pose, Pose2D)
         shell.input("plan", shell.keys.plan, MpcPlan)
         params = shell.params
-        shell.add_loop(Loop("tracker", ticks(params.tracker.period_s), params.tracker.period_s,
-                            {"pose": 1, "plan": ticks(params.mpc.dt)}, self.step))
+        shell.add_loop(
+            Loop(
+                "tracker",
+                ticks(params.tracker.period_s),
+                params.tracker.period_s,
+                {"pose": 1, "plan": ticks(params.mpc.dt)},
+                self.step,
+            )
+        )
 
     def _ages(self, tick: int, pose: Pose2D | None, plan: MpcPlan | None) -> tuple[float, float, float]:
         """(plan age, pose age, scan age) [s]."""
@@ -48,9 +55,16 @@ class TrackerNode:
         plan_age, pose_age, scan_age = self._ages(tick, pose, plan)
         usable = plan is not None and plan.success and pose is not None
         command = command_or_stop(
-            plan.states if usable and plan else None, plan.controls if usable and plan else None,
-            plan.dt if plan else params.mpc.dt, plan_age, (pose.x, pose.y, pose.psi) if pose else None,
-            pose_age, scan_age, params.limits, params.tracker)
+            plan.states if usable and plan else None,
+            plan.controls if usable and plan else None,
+            plan.dt if plan else params.mpc.dt,
+            plan_age,
+            (pose.x, pose.y, pose.psi) if pose else None,
+            pose_age,
+            scan_age,
+            params.limits,
+            params.tracker,
+        )
         reason = ""
         if command == ZERO_COMMAND:
             if plan is None or pose is None:
@@ -64,9 +78,16 @@ class TrackerNode:
         self.stopped = bool(reason)
         stamp = tick_time(tick) if tick >= 0 else time.time()
         self.shell.count("stops" if reason else "commands")
-        self.shell.publish(self.shell.keys.cmd_vel, VelocityCommand(
-            header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
-            vx=command[0], vy=command[1], omega=command[2], reason=reason))
+        self.shell.publish(
+            self.shell.keys.cmd_vel,
+            VelocityCommand(
+                header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
+                vx=command[0],
+                vy=command[1],
+                omega=command[2],
+                reason=reason,
+            ),
+        )
 
 
 def main() -> int:

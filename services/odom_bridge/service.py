@@ -15,15 +15,17 @@ from shared.schemas import Header, Pose2D
 
 
 def normalized(raw: Pose2D) -> Pose2D:
-    return raw.model_copy(update={"psi": wrap_angle(raw.psi), "header": raw.header.model_copy(
-        update={"frame_id": "odom"})})
+    return raw.model_copy(
+        update={"psi": wrap_angle(raw.psi), "header": raw.header.model_copy(update={"frame_id": "odom"})}
+    )
 
 
 def build(shell: ServiceShell) -> None:
     source = shell.options.extra.get("source", "sim")
     if source == "sim":
-        shell.input("odom", shell.keys.odom_raw, Pose2D,
-                    on_message=lambda raw: shell.publish(shell.keys.pose, normalized(raw)))
+        shell.input(
+            "odom", shell.keys.odom_raw, Pose2D, on_message=lambda raw: shell.publish(shell.keys.pose, normalized(raw))
+        )
         return
     from services.ros2_adapter.cdr import CdrError, decode_odometry
 
@@ -37,8 +39,15 @@ def build(shell: ServiceShell) -> None:
             shell.count("bad_messages")
             shell.report_error(f"{key_expr}: {error}")
             return
-        pose = Pose2D(header=Header(stamp=frame.stamp_s, frame_id="odom"), x=frame.x, y=frame.y,
-                      psi=wrap_angle(frame.yaw), vx=frame.vx, vy=frame.vy, omega=frame.omega)
+        pose = Pose2D(
+            header=Header(stamp=frame.stamp_s, frame_id="odom"),
+            x=frame.x,
+            y=frame.y,
+            psi=wrap_angle(frame.yaw),
+            vx=frame.vx,
+            vy=frame.vy,
+            omega=frame.omega,
+        )
         shell.count("in_odom")
         shell.publish(shell.keys.pose, pose)
 

@@ -4,17 +4,27 @@
 go in, one smoothed world-frame path comes out. The choices, in order:
 
 1. Goal on the grid: A* to the goal cell (a free proxy by BFS if it is blocked). If it is
-   reached the path goes to the goal and any graph waypoints are ignored for this tick: the
-   graph never overrides a goal that the grid can reach.
-2. Goal off the grid: A* to the eq. 7 target, the robot-to-goal ray clipped to the grid. This
-   counts as progress only if the target (after the BFS proxy) is more than
+   reached the path goes to the goal and the graph's waypoints are ignored: the graph never
+   overrides a goal that the grid can reach (the authors' waypoints overrode it for good).
+2. Otherwise, if the graph offers a route: leading waypoints within ``waypoint_reached_m`` of
+   the robot count as passed (it does not turn back to a node it stands near). A* then plans
+   to the last waypoint of the run that is still on the grid (the eq. 7 clip towards the next
+   one when that run is empty), falling back to earlier ones if it is unreachable. Intermediate
+   nodes on the grid add nothing that A* does not see itself, and aiming at them made the robot
+   flip between "go to the node behind me" and "go round the obstacle" in tests.
+3. Otherwise, goal off the grid: A* to the eq. 7 target, the robot-to-goal ray clipped to the
+   grid. It counts only if the target (after the BFS proxy) is farther than
    ``waypoint_reached_m`` from the robot: a target pressed against the far wall of a dead end
    is reachable but leads nowhere.
-3. Otherwise (goal unreachable, no progress), if the graph offers a route: A* to its first
-   waypoint that is farther than ``waypoint_reached_m`` from the robot (the eq. 7 clip towards
-   it when it lies off the grid). Earlier waypoints are taken as passed, so the robot does not
-   turn back to a node it stands near.
-4. Nothing reachable: source "none", no path; the service keeps the robot still and asks again.
+4. Nothing reachable: source "none", no path; the service holds the robot and asks again.
+
+Why the graph comes before eq. 7 when the goal is off the grid: eq. 7 has no memory. In a dead
+end deeper than the grid's half width the clipped target flips between "behind the far wall"
+(unreachable, so the robot turns back) and "inside the dead end" (reachable, so it turns in
+again) every few metres, and the robot never leaves. The graph's frontiers carry the memory of
+what has been seen, so its route leads out. In the open, the graph's best frontier (cost to it
+plus straight-line distance to the goal) lies next to the eq. 7 target anyway, and without a
+graph route eq. 7 works alone.
 
 Both ends are handled the same way: a blocked robot cell starts A* from the nearest free cell.
 The path starts at the robot's exact position and, when the target is a point (the goal, a
@@ -27,6 +37,7 @@ window is narrowed (5, 3, then 1 = resampling only), so that a fresh plan never 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -56,9 +67,9 @@ def _xy(value: ArrayLike, name: str) -> tuple[float, float]:
     return float(xy[0]), float(xy[1])
 
 
-def _clear(grid: OccupancyGrid, a: tuple[float, float], b: tuple[float, float]) -> bool:
+def _clear(grid: OccupancyGrid, a: tuple[float, float], b: tuple[float, float], p_thresh: float) -> bool:
     cells, _ = grid.segment_cells(a, b)
-    return not bool(np.any(grid.blocked[cells[:, 1], cells[:, 0]]))
+    return not bool(np.any(grid.prob[cells[:, 1], cells[:, 0]] >= p_thresh))
 
 
 def _plan_to(
@@ -82,9 +93,9 @@ def _plan_to(
     # lies in one cell or joins neighbouring free centres. The start (end) centre is left out
     # where the robot (end) shares its cell and the shortcut past it is clear too.
     raw = [robot, *(grid.cell_to_world(cell) for cell in cells), end]
-    if grid.world_to_cell(robot) == cells[0] and _clear(grid, raw[0], raw[2]):
+    if grid.world_to_cell(robot) == cells[0] and _clear(grid, raw[0], raw[2], p_thresh):
         del raw[1]
-    if len(raw) > 2 and grid.world_to_cell(end) == cells[-1] and _clear(grid, raw[-3], raw[-1]):
+    if len(raw) > 2 and grid.world_to_cell(end) == cells[-1] and _clear(grid, raw[-3], raw[-1], p_thresh):
         del raw[-2]
     for width in range(params.smooth_width, 0, -2):
         path = resample_and_smooth(raw, params.resample_m, width)
@@ -111,24 +122,30 @@ def plan_step(
     reach = params.waypoint_reached_m
 
     goal_inside = grid.contains(goal)
-    direct = _plan_to(grid, robot, goal, params, p_thresh)
-    if direct is not None:
-        path, end = direct
-        if goal_inside:
-            return PlanResult(path, end, "goal", "goal on the grid and reachable")
-        if math.dist(end, robot) > reach:
-            return PlanResult(path, end, "goal", "towards the goal through the grid boundary (eq. 7)")
-        why = "the eq. 7 target gives no progress (dead end)"
+    if goal_inside:
+        direct = _plan_to(grid, robot, goal, params, p_thresh)
+        if direct is not None:
+            return PlanResult(direct[0], direct[1], "goal", "goal on the grid and reachable")
+        notes = ["goal on the grid but unreachable"]
     else:
-        why = "goal unreachable on the grid" if goal_inside else "eq. 7 target unreachable on the grid"
+        notes = ["goal off the grid"]
 
-    if not graph_route:
-        return PlanResult(None, None, "none", f"{why}; no graph route")
-    waypoint = next((_xy(w, "graph waypoint") for w in graph_route if math.dist(w, robot) > reach), None)
-    if waypoint is None:
-        return PlanResult(None, None, "none", f"{why}; every graph waypoint is within {reach} m")
-    via = _plan_to(grid, robot, waypoint, params, p_thresh)
-    if via is None:
-        return PlanResult(None, None, "none", f"{why}; graph waypoint {waypoint} unreachable too")
-    path, end = via
-    return PlanResult(path, end, "graph", f"{why}; following the graph towards {waypoint}")
+    if graph_route:
+        waypoints = [_xy(w, "graph waypoint") for w in graph_route]
+        while waypoints and math.dist(waypoints[0], robot) <= reach:
+            del waypoints[0]  # passed
+        on_grid = list(itertools.takewhile(grid.contains, waypoints))
+        for waypoint in reversed(on_grid or waypoints[:1]):
+            via = _plan_to(grid, robot, waypoint, params, p_thresh)
+            if via is not None:
+                return PlanResult(via[0], via[1], "graph", f"{notes[0]}; following the graph towards {waypoint}")
+        notes.append("graph waypoints unreachable" if waypoints else f"every graph waypoint within {reach} m")
+    else:
+        notes.append("no graph route")
+
+    if not goal_inside:
+        direct = _plan_to(grid, robot, goal, params, p_thresh)
+        if direct is not None and math.dist(direct[1], robot) > reach:
+            return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
+        notes.append("eq. 7 target unreachable" if direct is None else "eq. 7 target gives no progress (dead end)")
+    return PlanResult(None, None, "none", "; ".join(notes))

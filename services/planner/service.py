@@ -22,8 +22,12 @@ from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGri
 
 
 def grid_from_message(message: OccupancyGridMsg, p_thresh: float) -> OccupancyGrid:
-    return OccupancyGrid(origin_xy=(message.origin_x, message.origin_y), resolution=message.resolution,
-                         prob=message.prob, p_thresh=p_thresh)
+    return OccupancyGrid(
+        origin_xy=(message.origin_x, message.origin_y),
+        resolution=message.resolution,
+        prob=message.prob,
+        p_thresh=p_thresh,
+    )
 
 
 class PlannerNode:
@@ -38,8 +42,15 @@ class PlannerNode:
         shell.input("goal", shell.keys.goal, Goal)
         shell.on_episode(self.on_episode)
         grid_ticks = ticks(0.1)
-        shell.add_loop(Loop("planner", grid_ticks, 0.1,
-                            {"pose": 1, "grid": grid_ticks, "graph": ticks(shell.params.graph.period_s)}, self.step))
+        shell.add_loop(
+            Loop(
+                "planner",
+                grid_ticks,
+                0.1,
+                {"pose": 1, "grid": grid_ticks, "graph": ticks(shell.params.graph.period_s)},
+                self.step,
+            )
+        )
 
     def on_episode(self, _: EpisodeStart) -> None:
         self.path = None
@@ -57,23 +68,35 @@ class PlannerNode:
         now = grid_msg.header.stamp
         header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
         if goal is None:
-            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none",
-                                                             reason="no goal"))
+            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason="no goal"))
             return
         grid = grid_from_message(grid_msg, params.grid.p_thresh)
         stale = now - self.planned_at >= params.planner.period_s - 1e-9
         changed = goal.goal_id != self.goal_id
-        blocked = self.path is not None and bool(self.path.points) and path_blocked(
-            np.array(self.path.points), grid, params.grid.p_thresh)
+        blocked = (
+            self.path is not None
+            and bool(self.path.points)
+            and path_blocked(np.array(self.path.points), grid, params.grid.p_thresh)
+        )
         if stale or changed or blocked or self.path is None or not self.path.points:
             self.shell.count("replans_blocked" if blocked and not stale else "replans")
-            result = plan_step(grid, (pose.x, pose.y), (goal.x, goal.y), graph.route if graph else None,
-                               params.planner, params.grid.p_thresh)
+            result = plan_step(
+                grid,
+                (pose.x, pose.y),
+                (goal.x, goal.y),
+                graph.route if graph else None,
+                params.planner,
+                params.grid.p_thresh,
+            )
             self.planned_at = now
             self.goal_id = goal.goal_id
             self.path = PathMsg(
-                header=header, points=[tuple(p) for p in result.path.tolist()] if result.path is not None else [],
-                target=result.target_xy, source=result.source, reason=result.reason)
+                header=header,
+                points=[tuple(p) for p in result.path.tolist()] if result.path is not None else [],
+                target=result.target_xy,
+                source=result.source,
+                reason=result.reason,
+            )
         self.shell.publish(self.shell.keys.path, self.path.model_copy(update={"header": header}))
 
 

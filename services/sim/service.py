@@ -24,7 +24,6 @@ import queue
 import sys
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
 
 import numpy as np
 import zenoh
@@ -52,7 +51,6 @@ from shared.schemas import (
 )
 from shared.schemas.keys import STACK_SERVICES
 
-M = TypeVar("M")
 READY_TIMEOUT_S = 20.0
 REALTIME_CMD_TIMEOUT_S = 0.5
 
@@ -132,7 +130,9 @@ class SimNode:
             try:
                 ready = decode(self._ready.get(timeout=max(0.0, deadline - time.monotonic())), Ready)
             except queue.Empty:
-                raise StackFailure(f"no Ready from {', '.join(sorted(waiting))} within {READY_TIMEOUT_S:.0f} s")
+                raise StackFailure(
+                    f"no Ready from {', '.join(sorted(waiting))} within {READY_TIMEOUT_S:.0f} s"
+                ) from None
             except MessageError as error:
                 self.shell.report_error(str(error))
                 continue
@@ -175,7 +175,7 @@ class SimNode:
                 self.shell.report_error(str(error))
 
     def _solve_times(self, episode: int) -> list[float]:
-        times = []
+        times: list[float] = []
         while True:
             try:
                 plan = decode(self._plans.get_nowait(), MpcPlan)
@@ -203,9 +203,20 @@ class SimNode:
         for target in (self._commands, self._ready, self._plans):
             self._drain(target)
         keys = self.shell.keys
-        self.shell.publish(keys.episode_start, EpisodeStart(
-            episode=episode, world=request.world, task=task.name, seed=request.seed, lockstep=lockstep, dt=TICK_S,
-            start=task.start, goals=list(task.goals), params_toml=request.params_toml))
+        self.shell.publish(
+            keys.episode_start,
+            EpisodeStart(
+                episode=episode,
+                world=request.world,
+                task=task.name,
+                seed=request.seed,
+                lockstep=lockstep,
+                dt=TICK_S,
+                start=task.start,
+                goals=list(task.goals),
+                params_toml=request.params_toml,
+            ),
+        )
         failure = ""
         solve_ms: list[float] = []
         try:
@@ -218,20 +229,31 @@ class SimNode:
         outcome = tracker.outcome()
         self.shell.count("episodes")
         return EpisodeResult(
-            episode=episode, world=request.world, task=task.name, seed=request.seed,
-            success=outcome.success and not failure, collision=outcome.collision, timed_out=outcome.timed_out,
-            stack_failure=failure, goals_reached=outcome.goals_reached, goal_count=len(task.goals),
+            episode=episode,
+            world=request.world,
+            task=task.name,
+            seed=request.seed,
+            success=outcome.success and not failure,
+            collision=outcome.collision,
+            timed_out=outcome.timed_out,
+            stack_failure=failure,
+            goals_reached=outcome.goals_reached,
+            goal_count=len(task.goals),
             time_to_goal_s=outcome.time_to_goal_s if not failure else None,
-            path_length_m=outcome.path_length_m, elapsed_s=outcome.elapsed_s, d0=outcome.d0,
+            path_length_m=outcome.path_length_m,
+            elapsed_s=outcome.elapsed_s,
+            d0=outcome.d0,
             d_remaining=outcome.d_remaining,
             commands=[tuple(c) for c in np.asarray(outcome.commands).tolist()],
             scan_min_distances=[min(float(d), 1e6) for d in outcome.scan_min_distances],
-            mpc_solve_ms=solve_ms, wall_s=time.monotonic() - wall_start,
+            mpc_solve_ms=solve_ms,
+            wall_s=time.monotonic() - wall_start,
             trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
         )
 
-    def _run_ticks(self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool,
-                   solve_ms: list[float]) -> None:
+    def _run_ticks(
+        self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, solve_ms: list[float]
+    ) -> None:
         keys = self.shell.keys
         cloud_every = ticks(0.1)
         goal_sent = -1
@@ -248,17 +270,28 @@ class SimNode:
             if tracker.goal_index != goal_sent and tracker.current_goal is not None:
                 goal_sent = tracker.goal_index
                 gx, gy = tracker.current_goal
-                self.shell.publish(keys.goal, Goal(header=header.model_copy(update={"frame_id": "map"}),
-                                                   goal_id=goal_sent, x=gx, y=gy, tolerance_m=tracker.tolerance_m))
+                self.shell.publish(
+                    keys.goal,
+                    Goal(
+                        header=header.model_copy(update={"frame_id": "map"}),
+                        goal_id=goal_sent,
+                        x=gx,
+                        y=gy,
+                        tolerance_m=tracker.tolerance_m,
+                    ),
+                )
             odom = sim.odometry()
-            self.shell.publish(keys.odom_raw, Pose2D(header=header, x=odom[0], y=odom[1], psi=odom[2],
-                                                     vx=odom[3], vy=odom[4], omega=odom[5]))
+            self.shell.publish(
+                keys.odom_raw,
+                Pose2D(header=header, x=odom[0], y=odom[1], psi=odom[2], vx=odom[3], vy=odom[4], omega=odom[5]),
+            )
             scan_min: float | None = None
             if tick % cloud_every == 0:
                 points = sim.scan()
                 scan_min = tracker.scan_clearance(points, sim.state)
-                self.shell.publish(keys.cloud, PointCloud.from_points(
-                    header.model_copy(update={"frame_id": "map"}), points))
+                self.shell.publish(
+                    keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), points)
+                )
             self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
             if lockstep:
                 command = self._await_command(tick, episode)
@@ -277,16 +310,13 @@ class SimNode:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", help="world to preload (name or file)")
-    parser.add_argument("--stall-timeout", type=float, default=5.0,
-                        help="lock-step: seconds of wall clock to wait for a tick's cmd_vel")
-
-
-def build(shell: ServiceShell) -> Any:
-    return SimNode(shell)
+    parser.add_argument(
+        "--stall-timeout", type=float, default=5.0, help="lock-step: seconds of wall clock to wait for a tick's cmd_vel"
+    )
 
 
 def main() -> int:
-    return main_for("sim", __doc__ or "", build, add_arguments=add_arguments)
+    return main_for("sim", __doc__ or "", SimNode, add_arguments=add_arguments)
 
 
 if __name__ == "__main__":

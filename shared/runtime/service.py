@@ -35,6 +35,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from shared.params import ParamsError, StackParams, load_params, parse_params
+from shared.runtime.zenoh_config import DEFAULT_ENDPOINT, ConfigError, open_session
 from shared.schemas import (
     EpisodeStart,
     Health,
@@ -46,7 +47,6 @@ from shared.schemas import (
     encode,
 )
 from shared.schemas.keys import DEFAULT_NAMESPACE
-from shared.runtime.zenoh_config import DEFAULT_ENDPOINT, ConfigError, open_session
 
 M = TypeVar("M", bound=Message)
 HEALTH_PERIOD_S = 1.0
@@ -358,8 +358,9 @@ class ServiceShell:
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
         threading.Thread(target=self._health_thread, name="health", daemon=True).start()
-        self.log.info("%s up under %s/ (%s)", self.name, self.keys.namespace,
-                      "lock-step" if self.lockstep else "real time")
+        self.log.info(
+            "%s up under %s/ (%s)", self.name, self.keys.namespace, "lock-step" if self.lockstep else "real time"
+        )
         try:
             while not self._stop.is_set():
                 wait = 0.1 if self.lockstep else self._run_due_wall_loops()
@@ -376,16 +377,21 @@ class ServiceShell:
             self.log.debug("close: %s", error)
 
 
-def main_for(name: str, description: str, build: Callable[[ServiceShell], None],
-             argv: Sequence[str] | None = None,
-             add_arguments: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
+def main_for(
+    name: str,
+    description: str,
+    build: Callable[[ServiceShell], object],
+    argv: Sequence[str] | None = None,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> int:
     """Entry point of a service process: parse flags, build the shell, wire the core, serve."""
     parser = service_parser(name, description)
     if add_arguments is not None:
         add_arguments(parser)
     options = parse_service_args(parser, argv)
-    logging.basicConfig(level=options.log_level, stream=sys.stderr,
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=options.log_level, stream=sys.stderr, format=f"%(asctime)s {name} %(levelname)s %(message)s"
+    )
     try:
         shell = ServiceShell(name, options)
     except (ParamsError, ConfigError, ValueError) as error:

@@ -1,0 +1,260 @@
+"""ros2_adapter service: the stack's side of zenoh-bridge-ros2dds on a Unitree Go2.
+
+The bridge carries ROS 2 messages over Zenoh as raw CDR, on keys that are the ROS 2 names
+without the leading ``/`` (prefixed by the bridge's namespace, ``--ros-namespace``). This
+process turns them into the stack's messages and back:
+
+* ``utlidar/robot_odom`` (nav_msgs/Odometry) feeds a :class:`PoseHistory` (the pose itself
+  reaches the stack through ``odom_bridge --source go2``);
+* ``utlidar/cloud`` (sensor_msgs/PointCloud2, sensor frame) is moved into the odometry frame
+  through the LiDAR extrinsic and the odometry pose *at the cloud's stamp*, then published as
+  a ``PointCloud`` on ``<ns>/sensors/cloud`` stamped with the cloud's stamp. A cloud newer than
+  the newest odometry waits (the newest one only) until odometry passes its stamp;
+* ``goal_pose`` (geometry_msgs/PoseStamped, as RViz and Foxglove send it) becomes a ``Goal`` on
+  ``<ns>/goal`` with a new ``goal_id``;
+* ``<ns>/control/cmd_vel`` (our ``VelocityCommand``) is clipped per axis to the params' robot
+  limits, the last line of defence, and sent as geometry_msgs/Twist on ``cmd_vel`` on a
+  real-time, express publisher that drops rather than queues under congestion; with
+  ``--sport-api`` also as a Go2 sport Move request (StopMove for a zero command) on
+  ``api/sport/request``.
+
+Cloud z is the height above the ground: the extrinsic is taken to the body's ground projection
+by adding ``--base-height``, so the mapper's ground and height filters apply as in the sim.
+A malformed payload is counted in health (``bad_messages``) and reported, never fatal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+
+import zenoh
+
+from services.ros2_adapter.cdr import (
+    CdrError,
+    decode_odometry,
+    decode_pointcloud2,
+    decode_pose_stamped,
+    encode_sport_move,
+    encode_sport_stop,
+    encode_twist,
+)
+from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, PoseHistory, SensorExtrinsic, cloud_to_odom
+from shared.params import RobotLimits
+from shared.runtime.service import ServiceShell, main_for
+from shared.schemas import Goal, Header, PointCloud, VelocityCommand
+from shared.schemas.keys import check_namespace
+
+NAME = "ros2_adapter"
+# base_link of a standing Go2 above the ground, APPROXIMATE (check on the robot: the floor of
+# the transformed cloud must lie at z = 0) [m]
+GO2_BASE_HEIGHT_M = 0.32
+CLOUD_KEY = "utlidar/cloud"
+ODOM_KEY = "utlidar/robot_odom"
+GOAL_KEY = "goal_pose"
+CMD_VEL_KEY = "cmd_vel"
+SPORT_KEY = "api/sport/request"
+ODOM_MAX_GAP_S = 0.25  # a cloud further than this from odometry samples is dropped [s]
+
+
+def ros_key(ros_namespace: str, name: str) -> str:
+    """Zenoh key of a ROS 2 name as zenoh-bridge-ros2dds maps it (``/bot1`` + ``cmd_vel`` -> ``bot1/cmd_vel``)."""
+    prefix = ros_namespace.strip("/")
+    key = f"{prefix}/{name.strip('/')}" if prefix else name.strip("/")
+    try:
+        return check_namespace(key)
+    except ValueError:
+        raise ValueError(f"bad ROS key {key!r} (namespace {ros_namespace!r}, name {name!r})") from None
+
+
+def ground_extrinsic(lidar_in_body: SensorExtrinsic, base_height_m: float) -> SensorExtrinsic:
+    """The LiDAR pose relative to the body's ground projection (base_footprint), not base_link.
+
+    Planar odometry drops the body's height, so without this the cloud's z would be relative
+    to base_link and the floor would sit at -base_height instead of 0.
+    """
+    return dataclasses.replace(lidar_in_body, z=lidar_in_body.z + base_height_m)
+
+
+def clip_command(vx: float, vy: float, omega: float, limits: RobotLimits) -> tuple[float, float, float]:
+    """Each axis clipped to the robot's velocity box (as the tracker clips), [m/s] and [rad/s]."""
+    return (
+        min(max(vx, limits.vx_min), limits.vx_max),
+        min(max(vy, -limits.vy_max), limits.vy_max),
+        min(max(omega, -limits.omega_max), limits.omega_max),
+    )
+
+
+def parse_extrinsic(text: str) -> SensorExtrinsic:
+    """``x,y,z,roll,pitch,yaw`` ([m], [rad]) for ``--extrinsic``."""
+    try:
+        values = [float(v) for v in text.split(",")]
+        if len(values) != 6:
+            raise ValueError
+        return SensorExtrinsic(*values)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected six finite numbers x,y,z,roll,pitch,yaw, got {text!r}") from None
+
+
+class Ros2Adapter:
+    """CDR <-> stack messages for one robot; handlers run on the shell's main thread."""
+
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        extra = shell.options.extra
+        ros_ns: str = extra.get("ros_namespace") or ""
+        self.extrinsic = ground_extrinsic(extra.get("extrinsic") or GO2_L1_EXTRINSIC, extra.get("base_height", 0.0))
+        self.goal_tolerance_m: float = extra.get("goal_tolerance") or 0.5
+        self.history = PoseHistory(max_gap_s=ODOM_MAX_GAP_S)
+        self.odom_frame = ""
+        self.newest_odom_s = -math.inf
+        self.pending: tuple[float, object] | None = None  # (stamp [s], CloudFrame) waiting for odometry
+        # Goal and request ids start from the wall clock, so they stay new across restarts.
+        self.next_goal_id = time.time_ns() // 1_000_000
+        self.next_request_id = self.next_goal_id
+        session = shell.session
+        realtime = {
+            "priority": zenoh.Priority.REAL_TIME,
+            "express": True,
+            "congestion_control": zenoh.CongestionControl.DROP,
+        }
+        self.twist_pub = session.declare_publisher(ros_key(ros_ns, extra.get("cmd_vel_key") or CMD_VEL_KEY), **realtime)
+        self.sport_pub = (
+            session.declare_publisher(ros_key(ros_ns, extra.get("sport_key") or SPORT_KEY), **realtime)
+            if extra.get("sport_api")
+            else None
+        )
+        shell.subscribe_raw(ros_key(ros_ns, extra.get("odom_key") or ODOM_KEY), self.on_odometry)
+        shell.subscribe_raw(ros_key(ros_ns, extra.get("cloud_key") or CLOUD_KEY), self.on_cloud)
+        shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
+        shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
+
+    def _bad(self, key: str, error: CdrError) -> None:
+        self.shell.bad_messages += 1
+        self.shell.count("bad_messages")
+        self.shell.report_error(f"{key}: {error}")
+
+    # --- robot -> stack ---------------------------------------------------------------------
+
+    def on_odometry(self, payload: bytes, key: str) -> None:
+        try:
+            odom = decode_odometry(payload)
+        except CdrError as error:
+            self._bad(key, error)
+            return
+        if not self.history.push(odom.stamp_s, odom.x, odom.y, odom.yaw):
+            self.shell.count("odom_out_of_order")
+            return
+        self.shell.count("in_odom")
+        self.odom_frame = odom.frame_id
+        self.newest_odom_s = odom.stamp_s
+        if self.pending is not None and self.pending[0] <= odom.stamp_s:
+            _, cloud = self.pending
+            self.pending = None
+            self._publish_cloud(cloud)
+
+    def on_cloud(self, payload: bytes, key: str) -> None:
+        try:
+            cloud = decode_pointcloud2(payload)
+        except CdrError as error:
+            self._bad(key, error)
+            return
+        self.shell.count("in_cloud")
+        if self.newest_odom_s < cloud.stamp_s <= self.newest_odom_s + ODOM_MAX_GAP_S:
+            if self.pending is not None:
+                self.shell.count("cloud_superseded")
+            self.pending = (cloud.stamp_s, cloud)
+            return
+        self._publish_cloud(cloud)
+
+    def _publish_cloud(self, cloud: object) -> None:
+        from services.ros2_adapter.cdr import CloudFrame
+
+        assert isinstance(cloud, CloudFrame)
+        pose = self.history.pose_at(cloud.stamp_s)
+        if pose is None:
+            self.shell.count("cloud_no_pose")
+            self.shell.report_error(
+                f"cloud stamped {cloud.stamp_s:.3f} s has no odometry within {ODOM_MAX_GAP_S} s "
+                f"(newest odometry {self.newest_odom_s:.3f} s): dropped"
+            )
+            return
+        points = cloud_to_odom(cloud.points, self.extrinsic, pose)
+        header = Header(stamp=cloud.stamp_s, tick=-1, episode=self.shell.episode, frame_id=self.odom_frame or "odom")
+        self.shell.publish(self.shell.keys.cloud, PointCloud.from_points(header, points))
+        self.shell.count("clouds")
+
+    def on_goal(self, payload: bytes, key: str) -> None:
+        try:
+            goal = decode_pose_stamped(payload)
+        except CdrError as error:
+            self._bad(key, error)
+            return
+        if self.odom_frame and goal.frame_id not in ("", self.odom_frame):
+            # No TF here: a goal is taken in the odometry frame whatever it says.
+            self.shell.report_error(f"{key}: goal in frame {goal.frame_id!r} taken as odometry frame {self.odom_frame!r}")
+        stamp = goal.stamp_s if goal.stamp_s > 0.0 else time.time()  # `ros2 topic pub` leaves the stamp 0
+        self.shell.publish(
+            self.shell.keys.goal,
+            Goal(
+                header=Header(stamp=stamp, frame_id=self.odom_frame or "odom"),
+                goal_id=self.next_goal_id,
+                x=goal.x,
+                y=goal.y,
+                tolerance_m=self.goal_tolerance_m,
+            ),
+        )
+        self.next_goal_id += 1
+        self.shell.count("goals")
+
+    # --- stack -> robot ---------------------------------------------------------------------
+
+    def on_command(self, command: VelocityCommand) -> None:
+        vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.shell.params.limits)
+        if (vx, vy, omega) != (command.vx, command.vy, command.omega):
+            self.shell.count("clipped")
+        self.twist_pub.put(encode_twist(vx, vy, omega))
+        self.shell.count("twists")
+        if self.sport_pub is None:
+            return
+        self.next_request_id += 1
+        if vx == 0.0 and vy == 0.0 and omega == 0.0:
+            self.sport_pub.put(encode_sport_stop(self.next_request_id))
+            self.shell.count("sport_stops")
+        else:
+            self.sport_pub.put(encode_sport_move(vx, vy, omega, self.next_request_id))
+            self.shell.count("sport_moves")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ros-namespace", default="", help="namespace of the bridge (e.g. /bot1); prefixes every ROS key")
+    parser.add_argument("--cloud-key", default=CLOUD_KEY, help=f"PointCloud2 key (default {CLOUD_KEY})")
+    parser.add_argument("--odom-key", default=ODOM_KEY, help=f"Odometry key (default {ODOM_KEY})")
+    parser.add_argument("--goal-key", default=GOAL_KEY, help=f"PoseStamped goal key (default {GOAL_KEY})")
+    parser.add_argument("--cmd-vel-key", default=CMD_VEL_KEY, help=f"Twist output key (default {CMD_VEL_KEY})")
+    parser.add_argument("--sport-api", action="store_true", help="also send Go2 sport Move/StopMove requests")
+    parser.add_argument("--sport-key", default=SPORT_KEY, help=f"sport request key (default {SPORT_KEY})")
+    parser.add_argument(
+        "--extrinsic",
+        type=parse_extrinsic,
+        default=GO2_L1_EXTRINSIC,
+        help="LiDAR pose in base_link: x,y,z,roll,pitch,yaw [m, rad] (default: the Go2 L1 mount, approximate)",
+    )
+    parser.add_argument(
+        "--base-height",
+        type=float,
+        default=GO2_BASE_HEIGHT_M,
+        help=f"base_link above the ground [m] (default {GO2_BASE_HEIGHT_M}, a standing Go2)",
+    )
+    parser.add_argument("--goal-tolerance", type=float, default=0.5, help="tolerance of goals from goal_pose [m]")
+
+
+def main() -> int:
+    return main_for(NAME, __doc__ or "", Ros2Adapter, add_arguments=add_arguments)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

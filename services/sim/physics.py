@@ -1,0 +1,373 @@
+"""Kinematic simulator of a Go2-sized holonomic base in pybullet (DIRECT mode, no dynamics).
+
+Each step turns the body-frame command (vx, vy, omega) into the base velocity through a
+saturation, an optional first-order lag (tau_v, tau_w; the 6-state model of the reference MPC)
+and acceleration limits, then integrates the pose exactly on SE(2) (constant twist over the
+step), in sub-steps of at most ``max_substep_m`` / ``max_substep_rad`` so the robot cannot jump
+through a thin wall. After each sub-step the robot box is placed with
+``resetBasePositionAndOrientation`` and checked with ``getClosestPoints`` against the obstacles
+near it; touching or penetrating one is a collision: the robot stays at the last free pose with
+zero velocity and ``step`` returns True.
+
+Bodies live in three collision-filter groups: the static solids as separate primitive bodies
+(exact boxes and cylinders, used for the robot's contact and clearance queries), the same
+solids merged into one concave triangle mesh (used by the LiDAR, about three times faster to ray
+cast), and the dynamic obstacles (one body each, used by both). Each Simulator has its own
+pybullet client, so several can live in one process. All randomness (odometry errors, LiDAR
+noise and dropout, pattern rotation) comes from ``np.random.default_rng([seed, episode])``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from types import TracebackType
+
+import numpy as np
+import pybullet as p
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.sim.lidar import Lidar, LidarConfig
+from services.sim.world import Box, Cylinder, DynamicObstacle, Solid, Task, World
+
+GROUP_MESH = 1  # merged static mesh: LiDAR target
+GROUP_PRIMITIVES = 2  # static solids as primitive bodies: contact and clearance target
+GROUP_DYNAMIC = 4  # moving obstacles: both
+GROUP_ROBOT = 8
+ALL_GROUPS = 0xFF
+MESH_MAX_VERTICES = 65536  # per mesh body; pybullet refuses meshes of ~131k vertices
+PARKED_Z = -1000.0  # [m] where a dynamic obstacle waits before it appears
+
+
+class SimError(RuntimeError):
+    """Misuse of the simulator (stepping before reset, a non-finite command, a closed client)."""
+
+
+class RobotConfig(BaseModel):
+    """Footprint, motion response and odometry errors of the simulated robot."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    length_m: float = Field(0.70, gt=0.0, description="footprint along body x [m]")
+    width_m: float = Field(0.31, gt=0.0, description="footprint along body y [m]")
+    height_m: float = Field(0.40, gt=0.0, description="body box height from the ground [m]")
+    vx_max: float = Field(1.5, gt=0.0, description="|vx| saturation [m/s]")
+    vy_max: float = Field(1.0, gt=0.0, description="|vy| saturation [m/s]")
+    omega_max: float = Field(2.5, gt=0.0, description="|omega| saturation [rad/s]")
+    accel_max: float = Field(2.0, gt=0.0, description="per-axis linear acceleration limit [m/s^2]")
+    alpha_max: float = Field(4.0, gt=0.0, description="yaw acceleration limit [rad/s^2]")
+    tau_v_s: float = Field(0.12, ge=0.0, description="first-order lag of vx, vy (0: none) [s]")
+    tau_w_s: float = Field(0.10, ge=0.0, description="first-order lag of omega (0: none) [s]")
+    max_substep_m: float = Field(0.05, gt=0.0, description="longest translation per collision check [m]")
+    max_substep_rad: float = Field(0.05, gt=0.0, description="largest rotation per collision check [rad]")
+    clearance_cap_m: float = Field(3.0, gt=0.0, description="clearance() never reports more [m]")
+    odom_velocity_noise: float = Field(0.0, ge=0.0, description="white noise on measured vx, vy [m/s], omega [rad/s]")
+    odom_scale_error: float = Field(0.0, ge=0.0, description="sigma of a per-episode speed scale error [-]")
+    odom_yaw_drift: float = Field(0.0, ge=0.0, description="sigma of a per-episode yaw-rate bias [rad/s]")
+
+    @property
+    def noisy_odometry(self) -> bool:
+        return self.odom_velocity_noise > 0 or self.odom_scale_error > 0 or self.odom_yaw_drift > 0
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """Pose in the world frame and velocity in the body frame at sim time ``t``."""
+
+    t: float  # [s]
+    x: float  # [m]
+    y: float  # [m]
+    yaw: float  # [rad], wrapped to (-pi, pi]
+    vx: float  # [m/s]
+    vy: float  # [m/s]
+    omega: float  # [rad/s]
+
+
+def wrap_angle(angle: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    wrapped = math.remainder(angle, 2.0 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+def se2_integrate(x: float, y: float, yaw: float, vx: float, vy: float, omega: float, dt: float) -> tuple[float, float, float]:
+    """Exact pose after ``dt`` at a constant body twist (vx, vy, omega)."""
+    th = omega * dt
+    if abs(th) < 1e-9:
+        a, b = 1.0 - th * th / 6.0, th / 2.0  # sin(th)/th, (1 - cos th)/th to second order
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th
+    dxb, dyb = (a * vx - b * vy) * dt, (b * vx + a * vy) * dt
+    c, s = math.cos(yaw), math.sin(yaw)
+    return x + c * dxb - s * dyb, y + s * dxb + c * dyb, wrap_angle(yaw + th)
+
+
+def _quat_yaw(yaw: float) -> list[float]:
+    return [0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)]
+
+
+def _quat_rpy(solid: Solid) -> list[float]:
+    return list(p.getQuaternionFromEuler([solid.roll, solid.pitch, solid.yaw]))
+
+
+class Simulator:
+    """One world in its own pybullet client; see the module docstring for the model."""
+
+    def __init__(
+        self, world: World, robot: RobotConfig | None = None, lidar: LidarConfig | None = None, seed: int = 0
+    ) -> None:
+        self.world = world
+        self.robot = robot or RobotConfig()
+        self.lidar_config = lidar or LidarConfig()
+        self.seed = int(seed)
+        self.client = p.connect(p.DIRECT)
+        self._episode = 0
+        self._rng = np.random.default_rng([self.seed, self._episode])
+        self._lidar = Lidar(self.lidar_config, self.client, self._rng)
+        solids = world.solids()
+        self._static_bodies = [self._primitive_body(s, GROUP_PRIMITIVES) for s in solids]
+        self._static_aabbs = np.array([s.aabb() for s in solids]).reshape(-1, 6)
+        self.mesh_triangles = self._build_mesh(solids)
+        half = [self.robot.length_m / 2, self.robot.width_m / 2, self.robot.height_m / 2]
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
+        self._robot_body = p.createMultiBody(0, shape, physicsClientId=self.client)
+        self._set_group(self._robot_body, GROUP_ROBOT)
+        self._dynamic: list[tuple[DynamicObstacle, int]] = []
+        self._task: Task | None = None
+        self._state = RobotState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._odom = self._state
+        self._odom_scale = 1.0
+        self._odom_bias = 0.0
+        self._robot_xy = (0.0, 0.0)
+        self._place_robot(0.0, 0.0, 0.0)
+
+    # --- construction ----------------------------------------------------------------------
+
+    def _set_group(self, body: int, group: int) -> None:
+        p.setCollisionFilterGroupMask(body, -1, group, ALL_GROUPS, physicsClientId=self.client)
+
+    def _primitive_body(self, solid: Solid, group: int) -> int:
+        if isinstance(solid, Box):
+            half = [v / 2.0 for v in solid.size]
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
+        else:
+            assert isinstance(solid, Cylinder)
+            shape = p.createCollisionShape(
+                p.GEOM_CYLINDER, radius=solid.radius, height=solid.height, physicsClientId=self.client
+            )
+        body = p.createMultiBody(
+            0, shape, basePosition=list(solid.center), baseOrientation=_quat_rpy(solid), physicsClientId=self.client
+        )
+        self._set_group(body, group)
+        return body
+
+    def _build_mesh(self, solids: tuple[Solid, ...]) -> int:
+        """Merge all static solids into concave trimesh bodies; returns the triangle count."""
+        meshes = [s.mesh() for s in solids]
+        triangles = 0
+        chunk_v: list[np.ndarray] = []
+        chunk_t: list[np.ndarray] = []
+        count = 0
+        for k, (vertices, tris) in enumerate(meshes):
+            chunk_t.append(tris + count)
+            chunk_v.append(vertices)
+            count += len(vertices)
+            last = k == len(meshes) - 1
+            if last or count + len(meshes[k + 1][0]) > MESH_MAX_VERTICES:
+                v, t = np.vstack(chunk_v), np.vstack(chunk_t)
+                shape = p.createCollisionShape(
+                    p.GEOM_MESH,
+                    vertices=v.tolist(),
+                    indices=t.ravel().tolist(),
+                    flags=p.GEOM_FORCE_CONCAVE_TRIMESH,
+                    physicsClientId=self.client,
+                )
+                self._set_group(p.createMultiBody(0, shape, physicsClientId=self.client), GROUP_MESH)
+                triangles += len(t)
+                chunk_v, chunk_t, count = [], [], 0
+        return triangles
+
+    # --- episode ----------------------------------------------------------------------------
+
+    def reset(self, task: Task) -> RobotState:
+        """Start an episode of ``task``: robot at its start at rest, t = 0, its dynamic obstacles."""
+        self._check_open()
+        for _, body in self._dynamic:
+            p.removeBody(body, physicsClientId=self.client)
+        self._dynamic = []
+        for obstacle in (*self.world.dynamic, *task.dynamic):
+            body = self._primitive_body(obstacle.solid_at(obstacle.waypoints[0]), GROUP_DYNAMIC)
+            self._dynamic.append((obstacle, body))
+        self._rng = np.random.default_rng([self.seed, self._episode])
+        self._episode += 1
+        self._lidar.rng = self._rng
+        cfg = self.robot
+        self._odom_scale = 1.0 + (self._rng.normal(0.0, cfg.odom_scale_error) if cfg.odom_scale_error else 0.0)
+        self._odom_bias = self._rng.normal(0.0, cfg.odom_yaw_drift) if cfg.odom_yaw_drift else 0.0
+        x, y, yaw = task.start
+        self._task = task
+        self._state = RobotState(0.0, float(x), float(y), wrap_angle(float(yaw)), 0.0, 0.0, 0.0)
+        self._odom = self._state
+        self._place_robot(self._state.x, self._state.y, self._state.yaw)
+        self._move_dynamic(0.0)
+        return self._state
+
+    @property
+    def state(self) -> RobotState:
+        """Ground truth."""
+        return self._state
+
+    @property
+    def time(self) -> float:
+        return self._state.t
+
+    def odometry(self) -> RobotState:
+        """Odometry estimate: ground truth unless RobotConfig sets odometry errors.
+
+        The estimate starts at the true start pose and integrates the measured body velocity
+        (true velocity times a per-episode scale error, plus white noise and a yaw-rate bias).
+        """
+        return self._odom if self.robot.noisy_odometry else self._state
+
+    def step(self, cmd: tuple[float, float, float], dt: float) -> bool:
+        """Advance ``dt`` seconds under body command (vx, vy, omega); True when the robot collided."""
+        self._check_open()
+        if self._task is None:
+            raise SimError("call reset(task) before step()")
+        if len(cmd) != 3 or not all(math.isfinite(float(c)) for c in cmd):
+            raise SimError(f"command must be three finite numbers (vx, vy, omega), got {cmd!r}")
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise SimError(f"dt must be a positive number of seconds, got {dt!r}")
+        s, cfg = self._state, self.robot
+        vx, vy, omega = self._respond((s.vx, s.vy, s.omega), tuple(float(c) for c in cmd), dt)
+        n = max(1, math.ceil(max(math.hypot(vx, vy) * dt / cfg.max_substep_m, abs(omega) * dt / cfg.max_substep_rad)))
+        h = dt / n
+        x, y, yaw = s.x, s.y, s.yaw
+        for k in range(1, n + 1):
+            nx, ny, nyaw = se2_integrate(x, y, yaw, vx, vy, omega, h)
+            self._move_dynamic(s.t + k * h)
+            self._place_robot(nx, ny, nyaw)
+            if self._in_contact():
+                self._place_robot(x, y, yaw)
+                self._state = RobotState(s.t + k * h, x, y, yaw, 0.0, 0.0, 0.0)
+                self._advance_odometry(vx, vy, omega, (k - 1) * h, self._state)
+                return True
+            x, y, yaw = nx, ny, nyaw
+        self._state = RobotState(s.t + dt, x, y, yaw, vx, vy, omega)
+        self._advance_odometry(vx, vy, omega, dt, self._state)
+        return False
+
+    def _respond(
+        self, v: tuple[float, float, float], cmd: tuple[float, ...], dt: float
+    ) -> tuple[float, float, float]:
+        """Velocity after ``dt``: saturation, first-order lag, then acceleration limits."""
+        cfg = self.robot
+        limits = (cfg.vx_max, cfg.vy_max, cfg.omega_max)
+        taus = (cfg.tau_v_s, cfg.tau_v_s, cfg.tau_w_s)
+        accels = (cfg.accel_max, cfg.accel_max, cfg.alpha_max)
+        out = []
+        for v0, c, vmax, tau, amax in zip(v, cmd, limits, taus, accels, strict=True):
+            target = min(max(c, -vmax), vmax)
+            desired = target if tau == 0.0 else v0 + (target - v0) * (1.0 - math.exp(-dt / tau))
+            out.append(v0 + min(max(desired - v0, -amax * dt), amax * dt))
+        return out[0], out[1], out[2]
+
+    def _advance_odometry(self, vx: float, vy: float, omega: float, dt: float, truth: RobotState) -> None:
+        if not self.robot.noisy_odometry:
+            return
+        sigma = self.robot.odom_velocity_noise
+        noise = self._rng.normal(0.0, sigma, 3) if sigma > 0 else np.zeros(3)
+        mx, my = vx * self._odom_scale + noise[0], vy * self._odom_scale + noise[1]
+        mw = omega * self._odom_scale + self._odom_bias + noise[2]
+        o = self._odom
+        x, y, yaw = se2_integrate(o.x, o.y, o.yaw, mx, my, mw, dt) if dt > 0 else (o.x, o.y, o.yaw)
+        self._odom = RobotState(truth.t, x, y, yaw, mx, my, mw)
+
+    # --- geometry queries -------------------------------------------------------------------
+
+    def _place_robot(self, x: float, y: float, yaw: float) -> None:
+        p.resetBasePositionAndOrientation(
+            self._robot_body, [x, y, self.robot.height_m / 2.0], _quat_yaw(yaw), physicsClientId=self.client
+        )
+        self._robot_xy = (x, y)
+
+    def _move_dynamic(self, t: float) -> None:
+        for obstacle, body in self._dynamic:
+            pos = obstacle.position(t)
+            where = [pos[0], pos[1], obstacle.height / 2.0] if pos is not None else [0.0, 0.0, PARKED_Z]
+            p.resetBasePositionAndOrientation(body, where, _quat_yaw(obstacle.yaw), physicsClientId=self.client)
+
+    def _nearby_bodies(self, margin: float) -> list[int]:
+        """Static bodies whose AABB lies within ``margin`` of the robot's circumscribed disc, plus dynamic."""
+        reach = math.hypot(self.robot.length_m, self.robot.width_m) / 2.0 + margin
+        x, y = self._robot_xy
+        a = self._static_aabbs
+        near = (a[:, 0] <= x + reach) & (a[:, 3] >= x - reach) & (a[:, 1] <= y + reach) & (a[:, 4] >= y - reach)
+        return [self._static_bodies[i] for i in np.nonzero(near)[0]] + [b for _, b in self._dynamic]
+
+    def _in_contact(self) -> bool:
+        for body in self._nearby_bodies(0.01):
+            if p.getClosestPoints(self._robot_body, body, 0.0, physicsClientId=self.client):
+                return True
+        return False
+
+    def clearance(self) -> float:
+        """Ground-truth distance from the robot box to the nearest obstacle [m], capped at clearance_cap_m."""
+        self._check_open()
+        cap = self.robot.clearance_cap_m
+        best = cap
+        for body in self._nearby_bodies(cap):
+            points = p.getClosestPoints(self._robot_body, body, cap, physicsClientId=self.client)
+            if points:
+                best = min(best, min(pt[8] for pt in points))
+        return max(best, 0.0)
+
+    def scan(self, target: str = "mesh", num_threads: int | None = None) -> np.ndarray:
+        """One LiDAR scan at the current pose: world-frame returns (M, 3) float32.
+
+        ``target`` "primitives" casts against the separate bodies instead of the merged mesh (same
+        hits, slower; for benchmarks); ``num_threads`` overrides LidarConfig.num_threads.
+        """
+        self._check_open()
+        if self._task is None:
+            raise SimError("call reset(task) before scan()")
+        groups = {"mesh": GROUP_MESH, "primitives": GROUP_PRIMITIVES}
+        if target not in groups:
+            raise SimError(f"scan target must be 'mesh' or 'primitives', got {target!r}")
+        s = self._state
+        return self._lidar.scan(s.x, s.y, s.yaw, groups[target] | GROUP_DYNAMIC, num_threads)
+
+    def dynamic_positions(self) -> dict[str, tuple[float, float] | None]:
+        """Current ground position of each dynamic obstacle (None before it appears)."""
+        return {f"{o.name or k}": o.position(self.time) for k, (o, _) in enumerate(self._dynamic)}
+
+    def teleport(self, x: float, y: float, yaw: float) -> RobotState:
+        """Place the robot at a pose at rest (tests and tools); odometry follows."""
+        self._check_open()
+        self._state = replace(self._state, x=x, y=y, yaw=wrap_angle(yaw), vx=0.0, vy=0.0, omega=0.0)
+        self._odom = self._state
+        self._place_robot(x, y, self._state.yaw)
+        return self._state
+
+    # --- lifetime ---------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self.client < 0:
+            raise SimError("simulator is closed")
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self.client >= 0:
+            p.disconnect(physicsClientId=self.client)
+            self.client = -1
+
+    def __enter__(self) -> Simulator:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: pybullet may already be gone
+            pass
