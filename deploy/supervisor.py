@@ -2,8 +2,10 @@
 
 A launch file (``deploy/launch/<profile>.toml``) lists processes, each a Python module run as its
 own OS process with its own log file. Arguments may hold ``{variable}`` placeholders; an argument
-of the form ``--flag={variable}`` is dropped when the variable is empty. Crashed processes are
-restarted with exponential backoff (0.5 s doubling to 10 s, reset after 30 s of good running).
+of the form ``--flag={variable}`` is dropped when the variable is empty. A profile's
+``default_params`` (a params file under the repository root) fills ``{params}`` when none is
+given. Crashed processes are restarted with exponential backoff (0.5 s doubling to 10 s, reset
+after 30 s of good running).
 Children get PR_SET_PDEATHSIG, so even a SIGKILLed supervisor takes its services with it; a
 normal stop sends SIGTERM, waits, then SIGKILLs what is left.
 """
@@ -25,6 +27,7 @@ from typing import IO
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 LAUNCH_DIR = Path(__file__).resolve().parent / "launch"
+REPO_ROOT = LAUNCH_DIR.parents[1]
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
@@ -47,7 +50,16 @@ class ProcessSpec(BaseModel):
 class LaunchFile(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     description: str = ""
+    default_params: str = Field(
+        "", description="params file relative to the repository root, the {params} used when none is given"
+    )
     process: list[ProcessSpec]
+
+    def with_default_params(self, variables: Mapping[str, str]) -> dict[str, str]:
+        """``variables`` with ``params`` set to this profile's default when it is empty."""
+        if variables.get("params") or not self.default_params:
+            return dict(variables)
+        return {**variables, "params": str(REPO_ROOT / self.default_params)}
 
 
 def profile_path(profile: str) -> Path:
@@ -64,12 +76,15 @@ def profile_path(profile: str) -> Path:
 def load_launch(profile: str) -> LaunchFile:
     path = profile_path(profile)
     try:
-        return LaunchFile.model_validate(tomllib.loads(path.read_text()))
+        launch = LaunchFile.model_validate(tomllib.loads(path.read_text()))
     except (tomllib.TOMLDecodeError, OSError) as error:
         raise LaunchError(f"{path}: {error}") from None
     except ValidationError as error:
         first = error.errors()[0]
         raise LaunchError(f"{path}: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    if launch.default_params and not (REPO_ROOT / launch.default_params).is_file():
+        raise LaunchError(f"{path}: default_params {launch.default_params!r} is not a file under {REPO_ROOT}")
+    return launch
 
 
 def expand_args(args: list[str], variables: Mapping[str, str]) -> list[str]:
@@ -126,6 +141,7 @@ class Supervisor:
     ) -> None:
         self.log_dir = log_dir
         self.echo = echo
+        variables = launch.with_default_params(variables)
         self.children = [
             Child(
                 spec,

@@ -46,7 +46,9 @@ def scan_grid(robot: np.ndarray, walls: np.ndarray) -> OccupancyGrid:
 
 def crosses(a: np.ndarray, b: np.ndarray, walls: np.ndarray) -> bool:
     def orient(p, q, r):
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return np.sign(
+            (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+        )
 
     p, q = walls[:, :2], walls[:, 2:]
     return bool(np.any((orient(a, b, p) != orient(a, b, q)) & (orient(p, q, a) != orient(p, q, b))))

@@ -89,12 +89,12 @@ def test_dead_end_hands_over_to_the_graph() -> None:
     grid = grid_of(np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.5)]))
     goal = (30.0, 0.0)
     # Eq. 7 target lies in the block; its free proxy is right in front of the robot: no progress.
-    assert plan_step(grid, ROBOT, goal, None, PLANNER, P).source == "none"
+    alone = plan_step(grid, ROBOT, goal, None, PLANNER, P)
+    assert alone.source == "none" and "dead end" in alone.reason
     route = [(0.4, 0.2), (-3.0, 3.0), (-8.0, 3.0), (30.0, 0.0)]
     result = plan_step(grid, ROBOT, goal, route, PLANNER, P)
     assert result.source == "graph" and result.target_xy == (-3.0, 3.0)  # (0.4, 0.2) counts as passed
     check_path(result, grid, (-3.0, 3.0))
-    assert "dead end" in result.reason
 
 
 def test_enclosed_robot_follows_graph_waypoints_it_can_reach() -> None:

@@ -200,17 +200,25 @@ def grid_geometry(center_xy: ArrayLike, params: GridParams) -> tuple[tuple[float
     return origin, n
 
 
-def nearest_return_distance(centers: FloatArray, points_xy: FloatArray) -> FloatArray:
-    """2-D distance from each centre (K, 2) to its nearest point in (M, 2), by KD-tree; inf if M = 0."""
+def nearest_return_distance(centers: FloatArray, points_xy: FloatArray, upper_bound: float = math.inf) -> FloatArray:
+    """2-D distance from each centre (K, 2) to its nearest point in (M, 2), by KD-tree.
+
+    inf where no point lies within ``upper_bound`` [m] (or M = 0); a finite bound lets the tree
+    give up early on cells far from every return, which is most of them.
+    """
     if len(points_xy) == 0:
         return np.full(len(centers), np.inf)
-    distance, _ = cKDTree(points_xy, balanced_tree=False).query(centers, k=1)
+    distance, _ = cKDTree(points_xy, balanced_tree=False).query(centers, k=1, distance_upper_bound=upper_bound)
     return np.asarray(distance, dtype=float)
+
+
+def _contact_radius(params: GridParams) -> float:
+    return max(params.inflation_m, params.resolution_m / math.sqrt(2.0))
 
 
 def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArray:
     """P = 2 * (1 - Phi(max(0, d - r_c) / sigma)); see the module docstring for why not eq. 6 as printed."""
-    contact = max(params.inflation_m, params.resolution_m / math.sqrt(2.0))
+    contact = _contact_radius(params)
     excess = np.maximum(np.asarray(distance, dtype=float) - contact, 0.0)
     return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
 
@@ -228,6 +236,7 @@ def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> O
     ix, iy = np.meshgrid(index, index)  # (ny, nx) each, row = iy
     cells = np.column_stack([ix.ravel(), iy.ravel()])
     centers = _centers(origin, params.resolution_m, cells)
-    distance = nearest_return_distance(centers, cloud[:, :2])
+    # Beyond r_c + 8 sigma, P = 2 * (1 - Phi(8)) < 1e-15: treated as no return at all.
+    distance = nearest_return_distance(centers, cloud[:, :2], _contact_radius(params) + 8.0 * params.sigma_m)
     prob = occupancy_from_distance(distance, params).reshape(n, n).astype(np.float32)
     return OccupancyGrid(origin_xy=origin, resolution=params.resolution_m, prob=prob, p_thresh=params.p_thresh)

@@ -157,9 +157,7 @@ class NavGraph:
 
     def _next_to_unexplored(self, key: tuple[int, int]) -> bool:
         gx, gy = key
-        return any(
-            (gx + dx, gy + dy) not in self._explored for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy
-        )
+        return any((gx + dx, gy + dy) not in self._explored for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy)
 
     # -- graph editing ------------------------------------------------------------------------
 
@@ -225,8 +223,8 @@ class NavGraph:
         return robot_node
 
     def _robot_node(self, grid: OccupancyGrid, robot: XY) -> int:
-        """The nearest visited node the robot sees within node_spacing_m (a new one if none),
-        joined to every node within edge_radius_m that it sees."""
+        """The nearest visited node in line of sight within node_spacing_m (a new one if none),
+        its edges to the nodes on the grid within edge_radius_m made or re-judged."""
         node = next(
             (
                 near
@@ -239,7 +237,7 @@ class NavGraph:
             node = self._add_node(robot, frontier=False)
         xy = self._nodes[node]
         for _, other in self._near_nodes(xy, self._params.edge_radius_m, frontiers=True):
-            if other != node:
+            if other != node and grid.contains(self._nodes[other]):  # off the grid: nothing to judge by
                 self._set_edge(node, other, self._edge_cost(grid, xy, self._nodes[other]))
         return node
 
@@ -344,9 +342,6 @@ class NavGraph:
     def snapshot(self) -> GraphSnapshot:
         nodes = [(node, x, y, node in self._frontiers) for node, (x, y) in sorted(self._nodes.items())]
         edges = [
-            (u, v, cost)
-            for u in sorted(self._adjacency)
-            for v, cost in sorted(self._adjacency[u].items())
-            if u < v
+            (u, v, cost) for u in sorted(self._adjacency) for v, cost in sorted(self._adjacency[u].items()) if u < v
         ]
         return GraphSnapshot(nodes=nodes, edges=edges)

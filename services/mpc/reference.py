@@ -21,15 +21,12 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.geometry import wrap_angle
+
 FloatArray = NDArray[np.float64]
 
 # Sentinel offset of unused obstacle slots [m]: the barrier is exactly 0 there (tanh saturates).
 FAR_SENTINEL_M = 1.0e3
-
-
-def wrap_angle(angle: float) -> float:
-    """Angle wrapped into [-pi, pi) [rad]."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _as_pose(x0: object) -> FloatArray:

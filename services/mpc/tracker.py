@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from services.mpc.reference import wrap_angle
+from shared.geometry import wrap_angle
 from shared.params import RobotLimits, TrackerParams
 
 FloatArray = NDArray[np.float64]

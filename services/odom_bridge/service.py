@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.odom_bridge.pose import wrap_angle
+from shared.geometry import wrap_angle
 from shared.runtime.service import ServiceShell, main_for
 from shared.schemas import Header, Pose2D
 
@@ -28,8 +28,10 @@ def build(shell: ServiceShell) -> None:
         )
         return
     from services.ros2_adapter.cdr import CdrError, decode_odometry
+    from services.ros2_adapter.service import ODOM_KEY, ros_key
 
-    key = shell.options.extra.get("odom_key") or "utlidar/robot_odom"
+    extra = shell.options.extra
+    key = ros_key(extra.get("ros_namespace") or "", extra.get("odom_key") or ODOM_KEY)
 
     def on_cdr(sample_payload: bytes, key_expr: str) -> None:
         try:
@@ -56,7 +58,8 @@ def build(shell: ServiceShell) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", choices=("sim", "go2"), default="sim", help="odometry source")
-    parser.add_argument("--odom-key", help="Zenoh key of the CDR odometry (go2 source)")
+    parser.add_argument("--odom-key", help="Zenoh key of the CDR odometry (go2 source; default utlidar/robot_odom)")
+    parser.add_argument("--ros-namespace", default="", help="namespace of zenoh-bridge-ros2dds, prefixes --odom-key")
 
 
 def main() -> int:

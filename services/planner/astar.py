@@ -151,7 +151,7 @@ def astar(grid: OccupancyGrid, start: Cell, goal: Cell, w_obs: float, p_thresh: 
     prob = np.zeros((ny + 2, width))
     prob[1:-1, 1:-1] = grid.prob
     enter = (res * (1.0 + w_obs * prob)).ravel().tolist()  # cardinal cost of entering a cell
-    rows, cols = np.mgrid[0 : ny + 2, 0 : width]
+    rows, cols = np.mgrid[0 : ny + 2, 0:width]
     heuristic = (res * np.hypot(cols - (gx + 1), rows - (gy + 1))).ravel().tolist()
     open_ok = padded_free.ravel().tolist()
     offsets = [(dy * width + dx, c) for dx, dy, c in _MOVES]

@@ -31,7 +31,7 @@ The path starts at the robot's exact position and, when the target is a point (t
 waypoint) whose cell was not replaced by a proxy, ends exactly on it; it is then resampled every
 ``resample_m`` and smoothed over ``smooth_width`` samples. A moving average cuts corners, by up
 to a cell where A* hugs an obstacle; if the smoothed path would enter a hard-obstacle cell the
-window is narrowed (5, 3, then 1 = resampling only), so that a fresh plan never trips
+window is narrowed (5, 3, then 1 = resampling only), so that a fresh plan does not trip
 ``path_blocked`` and the service's early replanning cannot fire on its own output.
 """
 

@@ -35,6 +35,7 @@ import zenoh
 
 from services.ros2_adapter.cdr import (
     CdrError,
+    CloudFrame,
     decode_odometry,
     decode_pointcloud2,
     decode_pose_stamped,
@@ -88,6 +89,31 @@ def clip_command(vx: float, vy: float, omega: float, limits: RobotLimits) -> tup
     )
 
 
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _finite(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def parse_key(text: str) -> str:
+    """A ROS key or namespace flag: plain key segments, a leading ``/`` dropped ("" and "/": none)."""
+    try:
+        return ros_key("", text) if text.strip("/") else ""
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def parse_extrinsic(text: str) -> SensorExtrinsic:
     """``x,y,z,roll,pitch,yaw`` ([m], [rad]) for ``--extrinsic``."""
     try:
@@ -106,31 +132,31 @@ class Ros2Adapter:
         self.shell = shell
         extra = shell.options.extra
         ros_ns: str = extra.get("ros_namespace") or ""
-        self.extrinsic = ground_extrinsic(extra.get("extrinsic") or GO2_L1_EXTRINSIC, extra.get("base_height", 0.0))
-        self.goal_tolerance_m: float = extra.get("goal_tolerance") or 0.5
+        self.extrinsic = ground_extrinsic(
+            extra.get("extrinsic", GO2_L1_EXTRINSIC), extra.get("base_height", GO2_BASE_HEIGHT_M)
+        )
+        self.goal_tolerance_m: float = extra.get("goal_tolerance", 0.5)
         self.history = PoseHistory(max_gap_s=ODOM_MAX_GAP_S)
         self.odom_frame = ""
         self.newest_odom_s = -math.inf
-        self.pending: tuple[float, object] | None = None  # (stamp [s], CloudFrame) waiting for odometry
+        self.pending: CloudFrame | None = None  # the newest cloud waiting for odometry to pass its stamp
         # Goal and request ids start from the wall clock, so they stay new across restarts.
         self.next_goal_id = time.time_ns() // 1_000_000
         self.next_request_id = self.next_goal_id
-        session = shell.session
-        realtime = {
-            "priority": zenoh.Priority.REAL_TIME,
-            "express": True,
-            "congestion_control": zenoh.CongestionControl.DROP,
-        }
-        self.twist_pub = session.declare_publisher(ros_key(ros_ns, extra.get("cmd_vel_key") or CMD_VEL_KEY), **realtime)
-        self.sport_pub = (
-            session.declare_publisher(ros_key(ros_ns, extra.get("sport_key") or SPORT_KEY), **realtime)
-            if extra.get("sport_api")
-            else None
-        )
+        self.twist_pub = self._realtime_publisher(ros_key(ros_ns, extra.get("cmd_vel_key") or CMD_VEL_KEY))
+        sport_key = ros_key(ros_ns, extra.get("sport_key") or SPORT_KEY)
+        self.sport_pub = self._realtime_publisher(sport_key) if extra.get("sport_api") else None
         shell.subscribe_raw(ros_key(ros_ns, extra.get("odom_key") or ODOM_KEY), self.on_odometry)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("cloud_key") or CLOUD_KEY), self.on_cloud)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
         shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
+
+    def _realtime_publisher(self, key: str) -> zenoh.Publisher:
+        """Highest priority, sent at once (no batching), dropped rather than queued when congested:
+        a late velocity command is worse than a missing one."""
+        return self.shell.session.declare_publisher(
+            key, priority=zenoh.Priority.REAL_TIME, express=True, congestion_control=zenoh.CongestionControl.DROP
+        )
 
     def _bad(self, key: str, error: CdrError) -> None:
         self.shell.bad_messages += 1
@@ -151,9 +177,8 @@ class Ros2Adapter:
         self.shell.count("in_odom")
         self.odom_frame = odom.frame_id
         self.newest_odom_s = odom.stamp_s
-        if self.pending is not None and self.pending[0] <= odom.stamp_s:
-            _, cloud = self.pending
-            self.pending = None
+        if self.pending is not None and self.pending.stamp_s <= odom.stamp_s:
+            cloud, self.pending = self.pending, None
             self._publish_cloud(cloud)
 
     def on_cloud(self, payload: bytes, key: str) -> None:
@@ -166,14 +191,11 @@ class Ros2Adapter:
         if self.newest_odom_s < cloud.stamp_s <= self.newest_odom_s + ODOM_MAX_GAP_S:
             if self.pending is not None:
                 self.shell.count("cloud_superseded")
-            self.pending = (cloud.stamp_s, cloud)
+            self.pending = cloud
             return
         self._publish_cloud(cloud)
 
-    def _publish_cloud(self, cloud: object) -> None:
-        from services.ros2_adapter.cdr import CloudFrame
-
-        assert isinstance(cloud, CloudFrame)
+    def _publish_cloud(self, cloud: CloudFrame) -> None:
         pose = self.history.pose_at(cloud.stamp_s)
         if pose is None:
             self.shell.count("cloud_no_pose")
@@ -195,7 +217,9 @@ class Ros2Adapter:
             return
         if self.odom_frame and goal.frame_id not in ("", self.odom_frame):
             # No TF here: a goal is taken in the odometry frame whatever it says.
-            self.shell.report_error(f"{key}: goal in frame {goal.frame_id!r} taken as odometry frame {self.odom_frame!r}")
+            self.shell.report_error(
+                f"{key}: goal in frame {goal.frame_id!r} taken as odometry frame {self.odom_frame!r}"
+            )
         stamp = goal.stamp_s if goal.stamp_s > 0.0 else time.time()  # `ros2 topic pub` leaves the stamp 0
         self.shell.publish(
             self.shell.keys.goal,
@@ -230,13 +254,24 @@ class Ros2Adapter:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ros-namespace", default="", help="namespace of the bridge (e.g. /bot1); prefixes every ROS key")
-    parser.add_argument("--cloud-key", default=CLOUD_KEY, help=f"PointCloud2 key (default {CLOUD_KEY})")
-    parser.add_argument("--odom-key", default=ODOM_KEY, help=f"Odometry key (default {ODOM_KEY})")
-    parser.add_argument("--goal-key", default=GOAL_KEY, help=f"PoseStamped goal key (default {GOAL_KEY})")
-    parser.add_argument("--cmd-vel-key", default=CMD_VEL_KEY, help=f"Twist output key (default {CMD_VEL_KEY})")
+    parser.add_argument(
+        "--ros-namespace",
+        type=parse_key,
+        default="",
+        help="namespace of the bridge (e.g. /bot1); prefixes every ROS key",
+    )
+    parser.add_argument("--cloud-key", type=parse_key, default=CLOUD_KEY, help=f"PointCloud2 key (default {CLOUD_KEY})")
+    parser.add_argument("--odom-key", type=parse_key, default=ODOM_KEY, help=f"Odometry key (default {ODOM_KEY})")
+    parser.add_argument(
+        "--goal-key", type=parse_key, default=GOAL_KEY, help=f"PoseStamped goal key (default {GOAL_KEY})"
+    )
+    parser.add_argument(
+        "--cmd-vel-key", type=parse_key, default=CMD_VEL_KEY, help=f"Twist output key (default {CMD_VEL_KEY})"
+    )
     parser.add_argument("--sport-api", action="store_true", help="also send Go2 sport Move/StopMove requests")
-    parser.add_argument("--sport-key", default=SPORT_KEY, help=f"sport request key (default {SPORT_KEY})")
+    parser.add_argument(
+        "--sport-key", type=parse_key, default=SPORT_KEY, help=f"sport request key (default {SPORT_KEY})"
+    )
     parser.add_argument(
         "--extrinsic",
         type=parse_extrinsic,
@@ -245,11 +280,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--base-height",
-        type=float,
+        type=_finite,
         default=GO2_BASE_HEIGHT_M,
         help=f"base_link above the ground [m] (default {GO2_BASE_HEIGHT_M}, a standing Go2)",
     )
-    parser.add_argument("--goal-tolerance", type=float, default=0.5, help="tolerance of goals from goal_pose [m]")
+    parser.add_argument("--goal-tolerance", type=_positive, default=0.5, help="tolerance of goals from goal_pose [m]")
 
 
 def main() -> int:

@@ -9,12 +9,12 @@ through a thin wall. After each sub-step the robot box is placed with
 near it; touching or penetrating one is a collision: the robot stays at the last free pose with
 zero velocity and ``step`` returns True.
 
-Bodies live in three collision-filter groups: the static solids as separate primitive bodies
-(exact boxes and cylinders, used for the robot's contact and clearance queries), the same
-solids merged into one concave triangle mesh (used by the LiDAR, about three times faster to ray
-cast), and the dynamic obstacles (one body each, used by both). Each Simulator has its own
-pybullet client, so several can live in one process. All randomness (odometry errors, LiDAR
-noise and dropout, pattern rotation) comes from ``np.random.default_rng([seed, episode])``.
+Each Simulator holds two pybullet clients (so several Simulators can live in one process): a
+contact client with the static solids as exact primitive bodies, the dynamic obstacles and the
+robot box, for the contact and clearance queries; and a ray client with the static solids merged
+into one concave triangle mesh plus the dynamic obstacles, for the LiDAR (see
+:mod:`services.sim.lidar` for why). All randomness (odometry errors, LiDAR noise and dropout,
+pattern rotation) comes from ``np.random.default_rng([seed, episode])``.
 """
 
 from __future__ import annotations
@@ -27,15 +27,9 @@ import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.sim.lidar import Lidar, LidarConfig
-from services.sim.world import Box, Cylinder, DynamicObstacle, Solid, Task, World
+from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
+from services.sim.world import DynamicObstacle, Task, World
 
-GROUP_MESH = 1  # merged static mesh: LiDAR target
-GROUP_PRIMITIVES = 2  # static solids as primitive bodies: contact and clearance target
-GROUP_DYNAMIC = 4  # moving obstacles: both
-GROUP_ROBOT = 8
-ALL_GROUPS = 0xFF
-MESH_MAX_VERTICES = 65536  # per mesh body; pybullet refuses meshes of ~131k vertices
 PARKED_Z = -1000.0  # [m] where a dynamic obstacle waits before it appears
 
 
@@ -105,10 +99,6 @@ def _quat_yaw(yaw: float) -> list[float]:
     return [0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)]
 
 
-def _quat_rpy(solid: Solid) -> list[float]:
-    return list(p.getQuaternionFromEuler([solid.roll, solid.pitch, solid.yaw]))
-
-
 class Simulator:
     """One world in its own pybullet client; see the module docstring for the model."""
 
@@ -119,19 +109,19 @@ class Simulator:
         self.robot = robot or RobotConfig()
         self.lidar_config = lidar or LidarConfig()
         self.seed = int(seed)
-        self.client = p.connect(p.DIRECT)
+        self.client = p.connect(p.DIRECT)  # contact client
+        self.ray_client = p.connect(p.DIRECT)
         self._episode = 0
         self._rng = np.random.default_rng([self.seed, self._episode])
-        self._lidar = Lidar(self.lidar_config, self.client, self._rng)
+        self._lidar = Lidar(self.lidar_config, self.ray_client, self._rng)
         solids = world.solids()
-        self._static_bodies = [self._primitive_body(s, GROUP_PRIMITIVES) for s in solids]
+        self._static_bodies = [primitive_body(self.client, s) for s in solids]
         self._static_aabbs = np.array([s.aabb() for s in solids]).reshape(-1, 6)
-        self.mesh_triangles = self._build_mesh(solids)
+        self.mesh_triangles = add_merged_mesh(self.ray_client, solids)
         half = [self.robot.length_m / 2, self.robot.width_m / 2, self.robot.height_m / 2]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
         self._robot_body = p.createMultiBody(0, shape, physicsClientId=self.client)
-        self._set_group(self._robot_body, GROUP_ROBOT)
-        self._dynamic: list[tuple[DynamicObstacle, int]] = []
+        self._dynamic: list[tuple[DynamicObstacle, int, int]] = []  # (obstacle, contact body, ray body)
         self._task: Task | None = None
         self._state = RobotState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._odom = self._state
@@ -140,63 +130,19 @@ class Simulator:
         self._robot_xy = (0.0, 0.0)
         self._place_robot(0.0, 0.0, 0.0)
 
-    # --- construction ----------------------------------------------------------------------
-
-    def _set_group(self, body: int, group: int) -> None:
-        p.setCollisionFilterGroupMask(body, -1, group, ALL_GROUPS, physicsClientId=self.client)
-
-    def _primitive_body(self, solid: Solid, group: int) -> int:
-        if isinstance(solid, Box):
-            half = [v / 2.0 for v in solid.size]
-            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
-        else:
-            assert isinstance(solid, Cylinder)
-            shape = p.createCollisionShape(
-                p.GEOM_CYLINDER, radius=solid.radius, height=solid.height, physicsClientId=self.client
-            )
-        body = p.createMultiBody(
-            0, shape, basePosition=list(solid.center), baseOrientation=_quat_rpy(solid), physicsClientId=self.client
-        )
-        self._set_group(body, group)
-        return body
-
-    def _build_mesh(self, solids: tuple[Solid, ...]) -> int:
-        """Merge all static solids into concave trimesh bodies; returns the triangle count."""
-        meshes = [s.mesh() for s in solids]
-        triangles = 0
-        chunk_v: list[np.ndarray] = []
-        chunk_t: list[np.ndarray] = []
-        count = 0
-        for k, (vertices, tris) in enumerate(meshes):
-            chunk_t.append(tris + count)
-            chunk_v.append(vertices)
-            count += len(vertices)
-            last = k == len(meshes) - 1
-            if last or count + len(meshes[k + 1][0]) > MESH_MAX_VERTICES:
-                v, t = np.vstack(chunk_v), np.vstack(chunk_t)
-                shape = p.createCollisionShape(
-                    p.GEOM_MESH,
-                    vertices=v.tolist(),
-                    indices=t.ravel().tolist(),
-                    flags=p.GEOM_FORCE_CONCAVE_TRIMESH,
-                    physicsClientId=self.client,
-                )
-                self._set_group(p.createMultiBody(0, shape, physicsClientId=self.client), GROUP_MESH)
-                triangles += len(t)
-                chunk_v, chunk_t, count = [], [], 0
-        return triangles
-
     # --- episode ----------------------------------------------------------------------------
 
     def reset(self, task: Task) -> RobotState:
         """Start an episode of ``task``: robot at its start at rest, t = 0, its dynamic obstacles."""
         self._check_open()
-        for _, body in self._dynamic:
-            p.removeBody(body, physicsClientId=self.client)
+        for _, contact_body, ray_body in self._dynamic:
+            p.removeBody(contact_body, physicsClientId=self.client)
+            p.removeBody(ray_body, physicsClientId=self.ray_client)
         self._dynamic = []
         for obstacle in (*self.world.dynamic, *task.dynamic):
-            body = self._primitive_body(obstacle.solid_at(obstacle.waypoints[0]), GROUP_DYNAMIC)
-            self._dynamic.append((obstacle, body))
+            solid = obstacle.solid_at(obstacle.waypoints[0])
+            bodies = primitive_body(self.client, solid), primitive_body(self.ray_client, solid)
+            self._dynamic.append((obstacle, *bodies))
         self._rng = np.random.default_rng([self.seed, self._episode])
         self._episode += 1
         self._lidar.rng = self._rng
@@ -291,10 +237,11 @@ class Simulator:
         self._robot_xy = (x, y)
 
     def _move_dynamic(self, t: float) -> None:
-        for obstacle, body in self._dynamic:
+        for obstacle, contact_body, ray_body in self._dynamic:
             pos = obstacle.position(t)
             where = [pos[0], pos[1], obstacle.height / 2.0] if pos is not None else [0.0, 0.0, PARKED_Z]
-            p.resetBasePositionAndOrientation(body, where, _quat_yaw(obstacle.yaw), physicsClientId=self.client)
+            for client, body in ((self.client, contact_body), (self.ray_client, ray_body)):
+                p.resetBasePositionAndOrientation(body, where, _quat_yaw(obstacle.yaw), physicsClientId=client)
 
     def _nearby_bodies(self, margin: float) -> list[int]:
         """Static bodies whose AABB lies within ``margin`` of the robot's circumscribed disc, plus dynamic."""
@@ -302,7 +249,7 @@ class Simulator:
         x, y = self._robot_xy
         a = self._static_aabbs
         near = (a[:, 0] <= x + reach) & (a[:, 3] >= x - reach) & (a[:, 1] <= y + reach) & (a[:, 4] >= y - reach)
-        return [self._static_bodies[i] for i in np.nonzero(near)[0]] + [b for _, b in self._dynamic]
+        return [self._static_bodies[i] for i in np.nonzero(near)[0]] + [b for _, b, _ in self._dynamic]
 
     def _in_contact(self) -> bool:
         for body in self._nearby_bodies(0.01):
@@ -321,24 +268,20 @@ class Simulator:
                 best = min(best, min(pt[8] for pt in points))
         return max(best, 0.0)
 
-    def scan(self, target: str = "mesh", num_threads: int | None = None) -> np.ndarray:
+    def scan(self, num_threads: int | None = None) -> np.ndarray:
         """One LiDAR scan at the current pose: world-frame returns (M, 3) float32.
 
-        ``target`` "primitives" casts against the separate bodies instead of the merged mesh (same
-        hits, slower; for benchmarks); ``num_threads`` overrides LidarConfig.num_threads.
+        ``num_threads`` overrides LidarConfig.num_threads (benchmarks).
         """
         self._check_open()
         if self._task is None:
             raise SimError("call reset(task) before scan()")
-        groups = {"mesh": GROUP_MESH, "primitives": GROUP_PRIMITIVES}
-        if target not in groups:
-            raise SimError(f"scan target must be 'mesh' or 'primitives', got {target!r}")
         s = self._state
-        return self._lidar.scan(s.x, s.y, s.yaw, groups[target] | GROUP_DYNAMIC, num_threads)
+        return self._lidar.scan(s.x, s.y, s.yaw, num_threads)
 
     def dynamic_positions(self) -> dict[str, tuple[float, float] | None]:
         """Current ground position of each dynamic obstacle (None before it appears)."""
-        return {f"{o.name or k}": o.position(self.time) for k, (o, _) in enumerate(self._dynamic)}
+        return {o.name or str(k): o.position(self.time) for k, (o, _, _) in enumerate(self._dynamic)}
 
     def teleport(self, x: float, y: float, yaw: float) -> RobotState:
         """Place the robot at a pose at rest (tests and tools); odometry follows."""
@@ -358,6 +301,7 @@ class Simulator:
         """Disconnect the pybullet client (idempotent)."""
         if self.client >= 0:
             p.disconnect(physicsClientId=self.client)
+            p.disconnect(physicsClientId=self.ray_client)
             self.client = -1
 
     def __enter__(self) -> Simulator:

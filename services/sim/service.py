@@ -283,7 +283,7 @@ class SimNode:
             odom = sim.odometry()
             self.shell.publish(
                 keys.odom_raw,
-                Pose2D(header=header, x=odom[0], y=odom[1], psi=odom[2], vx=odom[3], vy=odom[4], omega=odom[5]),
+                Pose2D(header=header, x=odom.x, y=odom.y, psi=odom.yaw, vx=odom.vx, vy=odom.vy, omega=odom.omega),
             )
             scan_min: float | None = None
             if tick % cloud_every == 0:

@@ -250,16 +250,18 @@ def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt
     """Time LiDAR scans and sim stepping on a world's first task (no stack, a scripted command).
 
     The robot drives a slow arc (reset on collision) for ``seconds`` of sim time at ``dt`` with a
-    scan every 0.1 s (10 Hz). Also times the same scans against the separate primitive bodies
-    instead of the merged mesh, and single- against multi-threaded ray casting.
+    scan every 0.1 s (10 Hz): ``real_time_factor`` is sim time over wall time of that loop. The
+    same pattern is then cast from the start pose against the merged mesh and against the solids
+    as separate primitive bodies (a client of their own, no mask), with 0 (all cores) and 1 threads.
     """
-    from services.sim.lidar import LidarConfig
+    import pybullet as p
+
+    from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
     from services.sim.physics import RobotConfig, Simulator
 
     w = load_world(world)
     task = w.tasks[0] if w.tasks else w.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
     lidar = LidarConfig()
-    results: dict[str, Any] = {"world": w.name, "task": task.name, "lidar_rays": lidar.n_rays, "dt_s": dt}
     with Simulator(w, RobotConfig(), lidar, seed=seed) as sim:
         sim.reset(task)
         scan_times: list[float] = []
@@ -278,36 +280,48 @@ def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt
                 points.append(len(sim.scan()))
                 scan_times.append(time.perf_counter() - t0)
         wall = time.perf_counter() - wall0
-        variants = {}
-        for label, kwargs in {
-            "merged_mesh_threads0": {"target": "mesh", "num_threads": 0},
-            "merged_mesh_threads1": {"target": "mesh", "num_threads": 1},
-            "separate_bodies_threads0": {"target": "primitives", "num_threads": 0},
-            "separate_bodies_threads1": {"target": "primitives", "num_threads": 1},
-        }.items():
-            samples = []
-            for _ in range(20):
-                t0 = time.perf_counter()
-                sim.scan(**kwargs)  # type: ignore[arg-type]
-                samples.append(time.perf_counter() - t0)
-            variants[label] = {"median_ms": _percentile_ms(samples, 50), "p90_ms": _percentile_ms(samples, 90)}
         clearance_times = []
         for _ in range(50):
             t0 = time.perf_counter()
             sim.clearance()
             clearance_times.append(time.perf_counter() - t0)
-    results.update(
-        {
-            "scan_ms_median": _percentile_ms(scan_times, 50),
-            "scan_ms_p90": _percentile_ms(scan_times, 90),
-            "points_per_scan_median": statistics.median(points),
-            "step_ms_median": _percentile_ms(step_times, 50),
-            "clearance_ms_median": _percentile_ms(clearance_times, 50),
-            "sim_seconds": steps * dt,
-            "wall_seconds": round(wall, 3),
-            "real_time_factor": round(steps * dt / wall, 2),
-            "scan_variants": variants,
-            "mesh_triangles": sim.mesh_triangles,
-        }
-    )
-    return results
+        triangles = sim.mesh_triangles
+    variants: dict[str, dict[str, float]] = {}
+    for scene in ("merged_mesh", "separate_bodies"):
+        client = p.connect(p.DIRECT)
+        try:
+            if scene == "merged_mesh":
+                add_merged_mesh(client, w.solids())
+            else:
+                for solid in w.solids():
+                    primitive_body(client, solid)
+            caster = Lidar(lidar, client, np.random.default_rng(seed))
+            for threads in (0, 1):
+                samples = []
+                for _ in range(20):
+                    t0 = time.perf_counter()
+                    caster.scan(*task.start, num_threads=threads)
+                    samples.append(time.perf_counter() - t0)
+                variants[f"{scene}_threads{threads}"] = {
+                    "median_ms": _percentile_ms(samples, 50),
+                    "p90_ms": _percentile_ms(samples, 90),
+                }
+        finally:
+            p.disconnect(physicsClientId=client)
+    return {
+        "world": w.name,
+        "task": task.name,
+        "lidar_rays": lidar.n_rays,
+        "static_solids": len(w.solids()),
+        "mesh_triangles": triangles,
+        "dt_s": dt,
+        "scan_ms_median": _percentile_ms(scan_times, 50),
+        "scan_ms_p90": _percentile_ms(scan_times, 90),
+        "points_per_scan_median": statistics.median(points),
+        "step_ms_median": _percentile_ms(step_times, 50),
+        "clearance_ms_median": _percentile_ms(clearance_times, 50),
+        "sim_seconds": round(steps * dt, 6),
+        "wall_seconds": round(wall, 3),
+        "real_time_factor": round(steps * dt / wall, 2),
+        "scan_variants": variants,
+    }

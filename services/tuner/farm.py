@@ -1,0 +1,235 @@
+"""The tuning farm's protocol: key layout, job bookkeeping and the dispatcher state machine.
+
+A *job* is one trial on one scenario (a world and a task). The tuner puts jobs in a queue and
+hands each to an idle *slot* (one sim+stack instance of a worker). Slots announce themselves
+with liveliness tokens ``farm/workers/<id>/<slot>``; a worker's own token is
+``farm/workers/<id>``. A slot's queryable ``farm/jobs/<id>/<slot>`` takes a ``TuningJob`` and
+replies a ``JobResult``.
+
+:class:`Dispatcher` is the scheduling core of the tuner, free of Zenoh and Optuna so that its
+rules can be tested directly:
+
+* a job goes to at most one slot at a time; every hand-over is an *attempt* with its own id;
+* a slot whose token disappears (its worker was killed) gives its job back to the front of the
+  queue, and a late answer of that attempt is ignored (the attempt is stale);
+* a failed attempt (error reply, stack failure, timeout) requeues the job until it has had
+  ``max_attempts`` attempts; then the job, and so its trial, has failed.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.tuner.score import ScenarioMetrics
+from shared.schemas.keys import FARM_WORKERS, farm_slot_jobs
+from shared.schemas.messages import EpisodeResult
+
+DEFAULT_FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # the farm router (the tuner), beside the stack's 7447
+FARM_WORKERS_ALL = f"{FARM_WORKERS}/**"  # liveliness of every worker and slot
+MAX_ATTEMPTS = 4  # hand-overs of one job before its trial counts as failed
+EPISODE_GRACE_S = 60.0  # [s] a worker waits this long beyond a task's time budget for the sim
+DISPATCH_GRACE_S = 90.0  # [s] the tuner waits longer than the worker, so the worker's error comes first
+_WORKER_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class FarmError(ValueError):
+    """A farm that cannot run as asked (bad id, unreachable router, mismatched study); one line."""
+
+
+def check_worker_id(worker_id: str) -> str:
+    """Worker ids are one key segment, so ``farm/workers/<id>/<slot>`` parses back unambiguously."""
+    if not _WORKER_ID.match(worker_id):
+        raise FarmError(f"bad worker id {worker_id!r}: use letters, digits, '_' and '-'")
+    return worker_id
+
+
+def worker_token(worker_id: str) -> str:
+    return f"{FARM_WORKERS}/{check_worker_id(worker_id)}"
+
+
+def slot_token(worker_id: str, slot: int) -> str:
+    return f"{worker_token(worker_id)}/{slot}"
+
+
+def slot_jobs_key(worker_id: str, slot: int) -> str:
+    return farm_slot_jobs(check_worker_id(worker_id), slot)
+
+
+def slot_namespace(worker_id: str, slot: int) -> str:
+    """Namespace of a slot's stack instance; under ``farm/slots/`` so it never meets farm keys."""
+    return f"farm/slots/{check_worker_id(worker_id)}/{slot}"
+
+
+SlotId = tuple[str, int]  # (worker id, slot index)
+
+
+def parse_farm_token(key: str) -> tuple[str, int | None] | None:
+    """``(worker, slot)`` of a slot token, ``(worker, None)`` of a worker token, else None."""
+    parts = key.split("/")
+    if parts[:2] != FARM_WORKERS.split("/") or len(parts) not in (3, 4) or not _WORKER_ID.match(parts[2]):
+        return None
+    if len(parts) == 3:
+        return parts[2], None
+    return (parts[2], int(parts[3])) if parts[3].isdigit() else None
+
+
+def scenario_metrics(result: EpisodeResult) -> ScenarioMetrics:
+    """The score inputs of one episode; a reached goal counts the time to the goal, else all of it."""
+    elapsed = result.time_to_goal_s if result.success and result.time_to_goal_s is not None else result.elapsed_s
+    return ScenarioMetrics(
+        reached=result.success,
+        collision=result.collision,
+        d0=result.d0,
+        d_final=result.d_remaining,
+        path_length=result.path_length_m,
+        commands=np.asarray(result.commands, dtype=np.float64).reshape(-1, 3),
+        scan_min_distances=np.asarray(result.scan_min_distances, dtype=np.float64),
+        elapsed_s=elapsed,
+    )
+
+
+def suite_weights(weights: Sequence[float]) -> list[float]:
+    """Scenario weights w_s of eq. 16; a suite whose weights are all zero (``smoke``) weighs equally."""
+    values = [float(w) for w in weights]
+    if values and sum(values) <= 0.0:
+        return [1.0] * len(values)
+    return values
+
+
+@dataclass(frozen=True)
+class JobKey:
+    """Which trial on which scenario."""
+
+    trial: int
+    world: str
+    task: str
+
+    @property
+    def scenario(self) -> str:
+        return f"{self.world}/{self.task}"
+
+
+@dataclass
+class Job:
+    key: JobKey
+    attempts: int = 0  # hand-overs so far
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """One hand-over of ``job`` to ``slot``; answers carry ``attempt`` back."""
+
+    attempt: str
+    slot: SlotId
+    job: Job
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A failed attempt: the job went back to the queue (``retried``) or has given up."""
+
+    job: Job
+    retried: bool
+
+
+class Dispatcher:
+    """Queue of jobs, idle and busy slots, and the attempts in flight (single-threaded)."""
+
+    def __init__(self, max_attempts: int = MAX_ATTEMPTS) -> None:
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+        self.max_attempts = max_attempts
+        self._queue: deque[Job] = deque()
+        self._slots: dict[SlotId, str | None] = {}  # slot -> attempt running there, None when idle
+        self._flight: dict[str, Assignment] = {}
+        self._counter = 0
+
+    # --- slots -------------------------------------------------------------------------------------
+
+    def add_slot(self, slot: SlotId) -> None:
+        self._slots.setdefault(slot, None)
+
+    def remove_slot(self, slot: SlotId) -> list[str]:
+        """Forget a slot; its attempt (if any) is abandoned and its job goes to the queue's front."""
+        attempt = self._slots.pop(slot, None)
+        if attempt is None:
+            return []
+        assignment = self._flight.pop(attempt)
+        assignment.job.errors.append(f"worker slot {slot[0]}/{slot[1]} vanished")
+        self._queue.appendleft(assignment.job)
+        return [attempt]
+
+    # --- jobs --------------------------------------------------------------------------------------
+
+    def submit(self, job: Job) -> None:
+        self._queue.append(job)
+
+    def assign(self) -> list[Assignment]:
+        """Pair idle slots with queued jobs, oldest job first; slots in sorted order (deterministic)."""
+        out = []
+        for slot in sorted(s for s, attempt in self._slots.items() if attempt is None):
+            if not self._queue:
+                break
+            job = self._queue.popleft()
+            job.attempts += 1
+            self._counter += 1
+            assignment = Assignment(f"{job.key.trial}:{job.key.scenario}#{self._counter}", slot, job)
+            self._slots[slot] = assignment.attempt
+            self._flight[assignment.attempt] = assignment
+            out.append(assignment)
+        return out
+
+    def _release(self, attempt: str) -> Assignment | None:
+        assignment = self._flight.pop(attempt, None)
+        if assignment is not None and self._slots.get(assignment.slot) == attempt:
+            self._slots[assignment.slot] = None
+        return assignment
+
+    def complete(self, attempt: str) -> Job | None:
+        """The attempt answered; its job is done. None for a stale attempt (already given up on)."""
+        assignment = self._release(attempt)
+        return assignment.job if assignment is not None else None
+
+    def fail(self, attempt: str, error: str) -> Failure | None:
+        """The attempt failed: requeue its job, or give up after ``max_attempts``. None when stale."""
+        assignment = self._release(attempt)
+        if assignment is None:
+            return None
+        job = assignment.job
+        job.errors.append(error)
+        if job.attempts >= self.max_attempts:
+            return Failure(job, retried=False)
+        self._queue.appendleft(job)
+        return Failure(job, retried=True)
+
+    def drop_trial(self, trial: int) -> list[str]:
+        """Remove every queued job of ``trial`` and abandon its attempts; returns those attempt ids."""
+        self._queue = deque(job for job in self._queue if job.key.trial != trial)
+        dropped = [a for a, assignment in self._flight.items() if assignment.job.key.trial == trial]
+        for attempt in dropped:
+            self._release(attempt)
+        return dropped
+
+    # --- counts ------------------------------------------------------------------------------------
+
+    @property
+    def slots(self) -> int:
+        return len(self._slots)
+
+    @property
+    def idle_slots(self) -> int:
+        return sum(attempt is None for attempt in self._slots.values())
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._flight)
+
+    @property
+    def queued(self) -> int:
+        return len(self._queue)

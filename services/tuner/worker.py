@@ -1,0 +1,262 @@
+"""Farm worker: K sim+stack slots serving tuning jobs over Zenoh (``navstack worker``).
+
+Layout of one worker process:
+
+* a *farm session* (Zenoh client mode) to the farm router, the tuner, with the credentials and
+  TLS settings of ``--zenoh-config``. It holds the worker's liveliness token
+  ``farm/workers/<id>``, one token per ready slot and the slots' job queryables;
+* a *local router* (a second session, router mode, on a free loopback port) that only this
+  worker's stack services connect to. Stack traffic (clouds, grids, the lock-step handshakes)
+  therefore never crosses the network and the stack services need no farm credentials: Zenoh's
+  user/password authentication applies to every link of a session, so the slots could not share
+  the authenticated session anyway;
+* per slot, a :class:`deploy.supervisor.Supervisor` running the ``sim`` launch profile under the
+  namespace ``farm/slots/<id>/<slot>`` (children die with the worker: PR_SET_PDEATHSIG).
+
+A slot's token exists only while all its services hold their liveliness tokens, so the tuner
+never sends a job to a slot that is starting or restarting a service. A job becomes an
+``EpisodeRequest`` with the base params plus the job's theta; the worker does not score, it
+replies the ``EpisodeResult`` (or the error) as a ``JobResult``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import tomllib
+from functools import lru_cache
+from pathlib import Path
+
+import tomli_w
+import zenoh
+
+from deploy.supervisor import LaunchError, Supervisor, load_launch
+from navstack.stack import AliveWatcher, launch_variables
+from services.tuner.farm import (
+    EPISODE_GRACE_S,
+    FarmError,
+    check_worker_id,
+    slot_jobs_key,
+    slot_namespace,
+    slot_token,
+    worker_token,
+)
+from shared.params import ParamsError, StackParams, parse_params
+from shared.runtime.zenoh_config import ConfigError, open_session
+from shared.schemas import EpisodeRequest, EpisodeResult, JobResult, MessageError, StackKeys, decode, encode
+from shared.schemas.messages import TuningJob
+
+log = logging.getLogger("navstack.worker")
+READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted
+CONNECT_RETRY_S = 1.0  # [s] between attempts to reach the farm router
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (for the worker's local router)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float) -> zenoh.Session:
+    """Client session to the farm router, retried until ``timeout_s`` (the tuner may start later)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_session("client", connect=[endpoint], config_file=config_file)
+        except ConfigError as error:
+            raise FarmError(str(error)) from None
+        except Exception as error:  # zenoh's ZError: refused, unreachable or not authenticated
+            if time.monotonic() >= deadline:
+                raise FarmError(
+                    f"cannot join the farm router at {endpoint} within {timeout_s:.0f} s "
+                    f"(not running, or credentials/TLS refused): {str(error).split(' at ')[0]}"
+                ) from None
+        time.sleep(CONNECT_RETRY_S)
+
+
+@lru_cache(maxsize=64)
+def _time_budget_s(world: str, task: str) -> float:
+    from services.sim.world import load_world
+
+    return float(load_world(world).task(task).time_budget_s)
+
+
+@lru_cache(maxsize=8)
+def _base_params(toml_text: str) -> StackParams:
+    return parse_params(tomllib.loads(toml_text), "job base params") if toml_text else StackParams()
+
+
+def episode_request(job: TuningJob) -> EpisodeRequest:
+    """The episode a job stands for: base params (the job's, else the defaults) with the job's theta."""
+    try:
+        params = _base_params(job.base_params_toml).with_theta(job.theta)
+    except (ParamsError, tomllib.TOMLDecodeError) as error:
+        raise FarmError(f"job {job.job_id}: {error}") from None
+    return EpisodeRequest(
+        world=job.world,
+        task=job.task,
+        seed=job.seed,
+        params_toml=tomli_w.dumps(params.model_dump()),
+        record_trace=False,
+    )
+
+
+class Slot:
+    """One sim+stack instance of the worker, its token and the thread that runs its jobs."""
+
+    def __init__(self, worker: Worker, index: int, expected: list[str]) -> None:
+        self.worker = worker
+        self.index = index
+        self.keys = StackKeys(slot_namespace(worker.worker_id, index))
+        self.supervisor = worker.make_supervisor(index)
+        self.expected = expected
+        self.watcher = AliveWatcher(worker.local, self.keys)
+        self.token: zenoh.LivelinessToken | None = None
+        self.started_at = 0.0
+        self.queryable = worker.farm.declare_queryable(slot_jobs_key(worker.worker_id, index))
+        self.thread = threading.Thread(target=self._serve, name=f"slot-{index}", daemon=True)
+
+    @property
+    def name(self) -> str:
+        return f"{self.worker.worker_id}/{self.index}"
+
+    def start(self) -> None:
+        self.supervisor.start()
+        self.started_at = time.monotonic()
+        self.thread.start()
+
+    def watch(self) -> None:
+        """Main thread, every few 100 ms: restart crashed services, keep the token in step."""
+        for event in self.supervisor.poll():
+            log.info("slot %s: %s", self.name, event)
+        ready = not (set(self.expected) - self.watcher.alive)
+        if ready and self.token is None:
+            self.token = self.worker.farm.liveliness().declare_token(slot_token(self.worker.worker_id, self.index))
+            log.info("slot %s: ready after %.1f s", self.name, time.monotonic() - self.started_at)
+        elif not ready and self.token is not None:
+            self.token.undeclare()
+            self.token = None
+            self.started_at = time.monotonic()
+            log.warning("slot %s: not ready (missing %s)", self.name, sorted(set(self.expected) - self.watcher.alive))
+        elif not ready and time.monotonic() - self.started_at > READY_TIMEOUT_S:
+            log.warning("slot %s: not alive after %.0f s; restarting its services", self.name, READY_TIMEOUT_S)
+            self.supervisor.stop()
+            self.supervisor = self.worker.make_supervisor(self.index)
+            self.supervisor.start()
+            self.started_at = time.monotonic()
+
+    def _serve(self) -> None:
+        """Slot thread: answer job queries one at a time (the FIFO keeps any second one waiting)."""
+        for query in self.queryable:
+            reply = self._run(query.payload.to_bytes() if query.payload else b"")
+            query.reply(slot_jobs_key(self.worker.worker_id, self.index), encode(reply))
+
+    def _run(self, payload: bytes) -> JobResult:
+        try:
+            job = decode(payload, TuningJob, "job")
+        except MessageError as error:
+            return JobResult(job_id="", worker=self.name, error=str(error))
+        log.info("slot %s: job %s started (%s/%s)", self.name, job.job_id, job.world, job.task)
+        started = time.monotonic()
+        try:
+            request = episode_request(job)
+            timeout = _time_budget_s(job.world, job.task) + EPISODE_GRACE_S
+        except Exception as error:  # WorldError, FarmError: the job itself is bad
+            return JobResult(job_id=job.job_id, worker=self.name, error=str(error))
+        result = self._episode(request, timeout)
+        if isinstance(result, str):
+            log.warning("slot %s: job %s failed: %s", self.name, job.job_id, result)
+            return JobResult(job_id=job.job_id, worker=self.name, error=result)
+        log.info("slot %s: job %s done in %.1f s", self.name, job.job_id, time.monotonic() - started)
+        return JobResult(job_id=job.job_id, worker=self.name, result=result)
+
+    def _episode(self, request: EpisodeRequest, timeout_s: float) -> EpisodeResult | str:
+        """Run the episode on this slot's sim; the result, or why there is none."""
+        replies = list(self.worker.local.get(self.keys.episode_run, payload=encode(request), timeout=timeout_s))
+        if not replies:
+            return f"no episode result from {self.keys.episode_run} within {timeout_s:.0f} s"
+        reply = replies[0]
+        if reply.ok is None:
+            return f"sim refused the episode: {reply.err.payload.to_bytes().decode(errors='replace')}"
+        try:
+            return decode(reply.ok.payload.to_bytes(), EpisodeResult, self.keys.episode_run)
+        except MessageError as error:
+            return str(error)
+
+
+class Worker:
+    """A farm worker; ``run`` blocks until SIGTERM/SIGINT (or ``stop``)."""
+
+    def __init__(self, connect: str, slots: int, worker_id: str, zenoh_config: Path | None,
+                 log_dir: Path, profile: str = "sim", connect_timeout_s: float = 30.0) -> None:
+        if slots < 1:
+            raise FarmError(f"--slots must be >= 1, got {slots}")
+        self.worker_id = check_worker_id(worker_id)
+        self.log_dir = log_dir
+        try:
+            self.launch = load_launch(profile)
+        except LaunchError as error:
+            raise FarmError(str(error)) from None
+        self.local_endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        self.farm = open_farm_session(connect, zenoh_config, connect_timeout_s)
+        self.local = open_session("router", listen=[self.local_endpoint])
+        self.token = self.farm.liveliness().declare_token(worker_token(self.worker_id))
+        expected = [p.name for p in self.launch.process if not p.router]
+        self.slots = [Slot(self, i, expected) for i in range(slots)]
+        self._stop = threading.Event()
+
+    def make_supervisor(self, slot: int) -> Supervisor:
+        """The services of ``slot``, dialing the local router (which this process already runs)."""
+        variables = launch_variables(slot_namespace(self.worker_id, slot), self.local_endpoint, None, realtime=False)
+        return Supervisor(self.launch, variables, self.log_dir / str(slot), start_router=False)
+
+    def stop(self, *_: object) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        log.info("worker %s: %d slot(s), local router %s, logs in %s",
+                 self.worker_id, len(self.slots), self.local_endpoint, self.log_dir)
+        try:
+            for slot in self.slots:
+                slot.start()
+            while not self._stop.wait(0.2):
+                for slot in self.slots:
+                    slot.watch()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for slot in self.slots:
+            if slot.token is not None:
+                slot.token.undeclare()
+            slot.queryable.undeclare()
+        self.token.undeclare()
+        for slot in self.slots:
+            slot.supervisor.stop()
+        self.local.close()
+        self.farm.close()
+
+
+def worker_command(args: argparse.Namespace) -> int:
+    """``navstack worker``: join the farm at ``--connect`` and serve jobs until SIGTERM/SIGINT."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s worker: %(message)s", stream=sys.stderr)
+    worker_id = args.id or default_worker_id()
+    worker = Worker(args.connect, args.slots, worker_id, args.zenoh_config, args.log_dir / worker_id,
+                    args.profile, args.connect_timeout)
+    signal.signal(signal.SIGTERM, worker.stop)
+    signal.signal(signal.SIGINT, worker.stop)
+    worker.run()
+    return 0
+
