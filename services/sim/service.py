@@ -28,7 +28,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from services.sim.episode import EpisodeTracker
+from services.sim.episode import EpisodeTracker, scan_min_distance
 from services.sim.physics import Simulator
 from services.sim.world import World, WorldError, load_world
 from shared.runtime.clock import TICK_S, tick_time, ticks
@@ -277,7 +277,7 @@ class SimNode:
                         goal_id=goal_sent,
                         x=gx,
                         y=gy,
-                        tolerance_m=tracker.tolerance_m,
+                        tolerance_m=tracker.task.tolerance_m,
                     ),
                 )
             odom = sim.odometry()
@@ -288,7 +288,7 @@ class SimNode:
             scan_min: float | None = None
             if tick % cloud_every == 0:
                 points = sim.scan()
-                scan_min = tracker.scan_clearance(points, sim.state)
+                scan_min = scan_min_distance(points, sim.state, sim.robot.length_m, sim.robot.width_m)
                 self.shell.publish(
                     keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), points)
                 )
