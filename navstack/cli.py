@@ -15,6 +15,8 @@ from typing import NoReturn
 from navstack.errors import UsageError
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
 
+FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # services.tuner.farm.DEFAULT_FARM_ENDPOINT
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
@@ -47,6 +49,21 @@ def _positive_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
     return value
+
+
+def _slot_count(text: str) -> int:
+    value = _positive_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError("expected at least 1")
+    return value
+
+
+def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
+    parser.add_argument("--study", required=required, help="Optuna study name")
+    parser.add_argument("--storage", default="sqlite:///study.db",
+                        help="Optuna storage URL: sqlite:///FILE or postgresql://USER:PW@HOST/DB")
+    parser.add_argument("--base-params", type=_existing_file,
+                        help="params TOML the tuned theta replaces values in (default: built-in baseline)")
 
 
 def _add_zenoh(parser: argparse.ArgumentParser) -> None:
@@ -86,10 +103,38 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh(run)
 
     tune = sub.add_parser("tune", help="Bayesian tuning of the MPC weights over a farm of sim+stack workers")
-    tune.add_argument("rest", nargs=argparse.REMAINDER)
+    _add_study(tune, required=False)  # required by the tuning run, checked there (report has its own)
+    tune.add_argument("--trials", type=_positive_int, help="finish when the study holds this many COMPLETE trials")
+    tune.add_argument("--suite", default="train", help="task suite of the worlds (default train: E1+E2)")
+    tune.add_argument("--world", help="one world instead of the tuning worlds E1+E2")
+    tune.add_argument("--seed", type=_positive_int, default=0, help="sampler and episode seed (default 0)")
+    tune.add_argument("--workers", type=_positive_int, default=1,
+                      help="local worker processes to start (default 1; 0: only remote workers)")
+    tune.add_argument("--slots", type=_slot_count, default=1, help="sim+stack slots per local worker (default 1)")
+    farm = tune.add_mutually_exclusive_group()
+    farm.add_argument("--listen", default=FARM_ENDPOINT,
+                      help=f"be the farm router, listening here (default {FARM_ENDPOINT})")
+    farm.add_argument("--connect", help="join an existing farm router instead")
+    tune.add_argument("--zenoh-config", type=_existing_file,
+                      help="Zenoh JSON5 config of the tuner's session (deploy/farm/router-auth.json5)")
+    tune.add_argument("--worker-config", type=_existing_file,
+                      help="Zenoh JSON5 config for the local workers (deploy/farm/worker-auth.json5)")
+    tune.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="local workers' logs")
+    tune_sub = tune.add_subparsers(dest="tune_command", parser_class=_Parser)
+    report = tune_sub.add_parser("report", help="convergence and sensitivity plots, best params file")
+    _add_study(report)
+    report.add_argument("--out", type=Path, required=True, help="folder for the report")
 
     worker = sub.add_parser("worker", help="serve tuning jobs with K sim+stack slots")
-    worker.add_argument("rest", nargs=argparse.REMAINDER)
+    worker.add_argument("--connect", default=FARM_ENDPOINT, help=f"farm router endpoint (default {FARM_ENDPOINT})")
+    worker.add_argument("--slots", type=_slot_count, default=1, help="sim+stack instances (default 1)")
+    worker.add_argument("--id", help="worker id, one key segment (default <host>-<pid>)")
+    worker.add_argument("--zenoh-config", type=_existing_file,
+                        help="Zenoh JSON5 config of the farm link (credentials, TLS CA)")
+    worker.add_argument("--connect-timeout", type=float, default=30.0,
+                        help="seconds to keep trying to reach the farm router (default 30)")
+    worker.add_argument("--profile", default="sim", help="launch profile of a slot (default sim)")
+    worker.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="slot logs go to DIR/<id>/<slot>")
 
     evaluate = sub.add_parser("eval", help="compare params sets on worlds (Table I)")
     evaluate.add_argument("rest", nargs=argparse.REMAINDER)
@@ -121,6 +166,19 @@ def _not_yet(issue: int, what: str) -> Callable[[argparse.Namespace], int]:
     return handler
 
 
+def _farm(handler: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """The farm's own error type (one line) as a usage error."""
+    from services.tuner.farm import FarmError
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return handler(args)
+        except FarmError as error:
+            raise UsageError(str(error)) from None
+
+    return run
+
+
 def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
     if args.command == "up":
         from navstack.up import up
@@ -139,9 +197,13 @@ def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
 
         return bench
     if args.command == "tune":
-        return _not_yet(6, "navstack tune")
+        from services.tuner.tuner import tune_command
+
+        return _farm(tune_command)
     if args.command == "worker":
-        return _not_yet(6, "navstack worker")
+        from services.tuner.worker import worker_command
+
+        return _farm(worker_command)
     return _not_yet(7, "navstack eval")
 
 

@@ -51,11 +51,13 @@ NESTED = """<?xml version="1.0"?>
     <link name="l">
       <pose>0.5 0 0 0 0 0</pose>
       <visual name="v"><geometry><mesh><uri>x.dae</uri></mesh></geometry></visual>
-      <collision name="c"><pose>0 0 0.25 0.1 0.2 0.3</pose><geometry><box><size>1 2 0.5</size></box></geometry></collision>
+      <collision name="c"><pose>0 0 0.25 0.1 0.2 0.3</pose>
+        <geometry><box><size>1 2 0.5</size></box></geometry></collision>
     </link>
     <link name="l2">
       <pose relative_to="f">1 0 0 0 0 0</pose>
-      <collision name="cyl"><geometry><cylinder><radius>0.2</radius><length>1.0</length></cylinder></geometry></collision>
+      <collision name="cyl">
+        <geometry><cylinder><radius>0.2</radius><length>1.0</length></cylinder></geometry></collision>
     </link>
     <model name="inner">
       <pose>0 1 0 0 0 -0.5</pose>
@@ -79,7 +81,9 @@ CRATE_SDF = """<?xml version="1.0"?>
 def _write_models(tmp_path: Path) -> Path:
     models = tmp_path / "models"
     (models / "crate").mkdir(parents=True)
-    (models / "crate" / "model.config").write_text("<model><name>crate</name><sdf version='1.8'>crate.sdf</sdf></model>")
+    (models / "crate" / "model.config").write_text(
+        "<model><name>crate</name><sdf version='1.8'>crate.sdf</sdf></model>"
+    )
     (models / "crate" / "crate.sdf").write_text(CRATE_SDF)
     return models
 
@@ -119,8 +123,10 @@ def test_unsupported_geometry_and_missing_include(tmp_path: Path) -> None:
     path.write_text("<sdf version='1.8'><world name='w'><include><uri>model://crate</uri></include></world></sdf>")
     with pytest.raises(SdfError, match="'model://crate': model not found"):
         parse_sdf(path, [tmp_path])
-    path.write_text("<sdf version='1.8'><world name='w'><model name='m'><link name='l'><collision name='c'>"
-                    "<geometry><box><size>1 2</size></box></geometry></collision></link></model></world></sdf>")
+    path.write_text(
+        "<sdf version='1.8'><world name='w'><model name='m'><link name='l'><collision name='c'>"
+        "<geometry><box><size>1 2</size></box></geometry></collision></link></model></world></sdf>"
+    )
     with pytest.raises(SdfError, match="m/l/c <box><size>: expected 3 numbers"):
         parse_sdf(path, [])
     path.write_text("<sdf><world")
@@ -136,8 +142,8 @@ def test_degrees_and_quaternion_poses(tmp_path: Path) -> None:
         "<model name='a'><pose degrees='true'>1 0 0 0 0 90</pose><link name='l'><collision name='c'>"
         "<geometry><box><size>1 1 1</size></box></geometry></collision></link></model>"
         f"<model name='b'><pose rotation_format='quat_xyzw'>0 1 0 {q[0]} {q[1]} {q[2]} {q[3]}</pose>"
-        "<link name='l'><collision name='c'><geometry><box><size>1 1 1</size></box></geometry></collision></link></model>"
-        "</world></sdf>"
+        "<link name='l'><collision name='c'><geometry><box><size>1 1 1</size></box></geometry></collision>"
+        "</link></model></world></sdf>"
     )
     a, b = parse_sdf(path, []).solids
     assert a.yaw == pytest.approx(math.pi / 2)

@@ -84,7 +84,7 @@ def test_minimal_world_parses_with_walls_as_boxes_and_defaults() -> None:
         (lambda d: d["task"][0].update(kind="flying"), "task[0] (name=go).kind"),
     ],
 )
-def test_malformed_world_names_file_and_key(edit, fragment) -> None:  # type: ignore[no-untyped-def]
+def test_malformed_world_names_file_and_key(edit, fragment) -> None:
     data = tomllib.loads(MINIMAL)
     edit(data)
     with pytest.raises(WorldError) as info:

@@ -100,10 +100,14 @@ def primitive_body(client: int, solid: Solid) -> int:
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=client)
     else:
         assert isinstance(solid, Cylinder)
-        shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=solid.radius, height=solid.height, physicsClientId=client)
+        shape = p.createCollisionShape(
+            p.GEOM_CYLINDER, radius=solid.radius, height=solid.height, physicsClientId=client
+        )
     orientation = p.getQuaternionFromEuler([solid.roll, solid.pitch, solid.yaw])
     return int(
-        p.createMultiBody(0, shape, basePosition=list(solid.center), baseOrientation=orientation, physicsClientId=client)
+        p.createMultiBody(
+            0, shape, basePosition=list(solid.center), baseOrientation=orientation, physicsClientId=client
+        )
     )
 
 

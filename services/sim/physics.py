@@ -14,12 +14,15 @@ contact client with the static solids as exact primitive bodies, the dynamic obs
 robot box, for the contact and clearance queries; and a ray client with the static solids merged
 into one concave triangle mesh plus the dynamic obstacles, for the LiDAR (see
 :mod:`services.sim.lidar` for why). All randomness (odometry errors, LiDAR noise and dropout,
-pattern rotation) comes from ``np.random.default_rng([seed, episode])``.
+pattern rotation) comes from ``np.random.default_rng([seed, episode])``, or from
+``[reset seed, crc32(task name)]`` when ``reset`` is given a seed (an episode that replays exactly).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import zlib
 from dataclasses import dataclass, replace
 from types import TracebackType
 
@@ -29,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
 from services.sim.world import DynamicObstacle, Task, World
+from shared.geometry import wrap_angle
 
 PARKED_Z = -1000.0  # [m] where a dynamic obstacle waits before it appears
 
@@ -77,13 +81,9 @@ class RobotState:
     omega: float  # [rad/s]
 
 
-def wrap_angle(angle: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    wrapped = math.remainder(angle, 2.0 * math.pi)
-    return math.pi if wrapped == -math.pi else wrapped
-
-
-def se2_integrate(x: float, y: float, yaw: float, vx: float, vy: float, omega: float, dt: float) -> tuple[float, float, float]:
+def se2_integrate(
+    x: float, y: float, yaw: float, vx: float, vy: float, omega: float, dt: float
+) -> tuple[float, float, float]:
     """Exact pose after ``dt`` at a constant body twist (vx, vy, omega)."""
     th = omega * dt
     if abs(th) < 1e-9:
@@ -100,7 +100,7 @@ def _quat_yaw(yaw: float) -> list[float]:
 
 
 class Simulator:
-    """One world in its own pybullet client; see the module docstring for the model."""
+    """One world in two pybullet clients of its own (contact and rays); see the module docstring."""
 
     def __init__(
         self, world: World, robot: RobotConfig | None = None, lidar: LidarConfig | None = None, seed: int = 0
@@ -132,7 +132,7 @@ class Simulator:
 
     # --- episode ----------------------------------------------------------------------------
 
-    def reset(self, task: Task) -> RobotState:
+    def reset(self, task: Task, seed: int | None = None) -> RobotState:
         """Start an episode of ``task``: robot at its start at rest, t = 0, its dynamic obstacles."""
         self._check_open()
         for _, contact_body, ray_body in self._dynamic:
@@ -143,7 +143,9 @@ class Simulator:
             solid = obstacle.solid_at(obstacle.waypoints[0])
             bodies = primitive_body(self.client, solid), primitive_body(self.ray_client, solid)
             self._dynamic.append((obstacle, *bodies))
-        self._rng = np.random.default_rng([self.seed, self._episode])
+        # Seeded by (seed, task) when a seed is given: the same episode replays exactly, whatever ran before.
+        stream = [self.seed, self._episode] if seed is None else [int(seed), zlib.crc32(task.name.encode())]
+        self._rng = np.random.default_rng(stream)
         self._episode += 1
         self._lidar.rng = self._rng
         cfg = self.robot
@@ -193,8 +195,10 @@ class Simulator:
             self._move_dynamic(s.t + k * h)
             self._place_robot(nx, ny, nyaw)
             if self._in_contact():
+                # stay at the last free pose for the rest of the step; the clock still advances dt
+                self._move_dynamic(s.t + dt)
                 self._place_robot(x, y, yaw)
-                self._state = RobotState(s.t + k * h, x, y, yaw, 0.0, 0.0, 0.0)
+                self._state = RobotState(s.t + dt, x, y, yaw, 0.0, 0.0, 0.0)
                 self._advance_odometry(vx, vy, omega, (k - 1) * h, self._state)
                 return True
             x, y, yaw = nx, ny, nyaw
@@ -202,9 +206,7 @@ class Simulator:
         self._advance_odometry(vx, vy, omega, dt, self._state)
         return False
 
-    def _respond(
-        self, v: tuple[float, float, float], cmd: tuple[float, ...], dt: float
-    ) -> tuple[float, float, float]:
+    def _respond(self, v: tuple[float, float, float], cmd: tuple[float, ...], dt: float) -> tuple[float, float, float]:
         """Velocity after ``dt``: saturation, first-order lag, then acceleration limits."""
         cfg = self.robot
         limits = (cfg.vx_max, cfg.vy_max, cfg.omega_max)
@@ -307,11 +309,11 @@ class Simulator:
     def __enter__(self) -> Simulator:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # interpreter shutdown: pybullet may already be gone
             self.close()
-        except Exception:  # interpreter shutdown: pybullet may already be gone
-            pass

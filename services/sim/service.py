@@ -12,6 +12,10 @@ EpisodeResult back, also published on ``<ns>/sim/result``). Per episode:
    Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
    than 0.5 s).
 
+With ``--bridge`` (real time only) the sim speaks as a Go2 behind zenoh-bridge-ros2dds instead:
+raw CDR odometry, clouds and goals on the bridge's keys, Twist commands from ``cmd_vel``, and no
+EpisodeStart, Ready or clock (``services.sim.bridge_io``).
+
 The queues for commands, readiness and plans are fed straight from Zenoh callbacks, because an
 episode runs on the main thread from start to end.
 """
@@ -28,6 +32,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from services.sim.bridge_io import BridgeIO
 from services.sim.episode import EpisodeTracker, scan_min_distance
 from services.sim.physics import Simulator
 from services.sim.world import World, WorldError, load_world
@@ -66,14 +71,18 @@ class SimNode:
         self.episode = 0
         self._worlds: dict[str, World] = {}
         self._sim: Simulator | None = None
-        self._sim_key: tuple[str, int] | None = None
+        self._sim_key: str | None = None
         self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._ready: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._plans: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         session = shell.session
         keys = shell.keys
+        self._bridge = BridgeIO(session) if shell.options.extra.get("bridge") else None
+        if self._bridge is not None:
+            shell.lockstep = False  # a robot has no lock-step
+        command_key = self._bridge.cmd_vel_key if self._bridge is not None else keys.cmd_vel
         self._subs = [
-            session.declare_subscriber(keys.cmd_vel, self._feeder(self._commands)),
+            session.declare_subscriber(command_key, self._feeder(self._commands)),
             session.declare_subscriber(keys.ready_all, self._feeder(self._ready)),
             session.declare_subscriber(keys.plan, self._feeder(self._plans)),
         ]
@@ -91,12 +100,12 @@ class SimNode:
             self._worlds[ref] = load_world(ref)
         return self._worlds[ref]
 
-    def _simulator(self, world: World, seed: int) -> Simulator:
-        key = (world.source or world.name, seed)
+    def _simulator(self, world: World) -> Simulator:
+        key = world.source or world.name
         if self._sim is None or self._sim_key != key:
             if self._sim is not None:
                 self._sim.close()
-            self._sim = Simulator(world, seed=seed)
+            self._sim = Simulator(world)
             self._sim_key = key
         return self._sim
 
@@ -168,7 +177,10 @@ class SimNode:
             except queue.Empty:
                 return current
             try:
-                current = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
+                if self._bridge is not None:
+                    current = self._bridge.command(payload)
+                else:
+                    current = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
                 self._command_arrival = time.monotonic()
             except MessageError as error:
                 self.shell.bad_messages += 1
@@ -197,30 +209,32 @@ class SimNode:
         episode = self.episode
         lockstep = self.shell.lockstep
         wall_start = time.monotonic()
-        sim = self._simulator(world, request.seed)
-        sim.reset(task)
+        sim = self._simulator(world)
+        sim.reset(task, seed=request.seed)
         tracker = EpisodeTracker(task)
         for target in (self._commands, self._ready, self._plans):
             self._drain(target)
         keys = self.shell.keys
-        self.shell.publish(
-            keys.episode_start,
-            EpisodeStart(
-                episode=episode,
-                world=request.world,
-                task=task.name,
-                seed=request.seed,
-                lockstep=lockstep,
-                dt=TICK_S,
-                start=task.start,
-                goals=list(task.goals),
-                params_toml=request.params_toml,
-            ),
-        )
+        if self._bridge is None:  # a robot behind the bridge gets no EpisodeStart
+            self.shell.publish(
+                keys.episode_start,
+                EpisodeStart(
+                    episode=episode,
+                    world=request.world,
+                    task=task.name,
+                    seed=request.seed,
+                    lockstep=lockstep,
+                    dt=TICK_S,
+                    start=task.start,
+                    goals=list(task.goals),
+                    params_toml=request.params_toml,
+                ),
+            )
         failure = ""
         solve_ms: list[float] = []
         try:
-            self._await_ready(episode)
+            if self._bridge is None:
+                self._await_ready(episode)
             self._run_ticks(sim, tracker, episode, lockstep, solve_ms)
         except StackFailure as error:
             failure = str(error)
@@ -260,6 +274,9 @@ class SimNode:
         command: VelocityCommand | None = None
         self._command_arrival = -math.inf
         wall0 = time.monotonic()
+        bridge = self._bridge
+        if bridge is not None:
+            bridge.start(wall0)
         tick = 0
         while not tracker.done:
             if self.shell.stopping:
@@ -270,33 +287,46 @@ class SimNode:
             if tracker.goal_index != goal_sent and tracker.current_goal is not None:
                 goal_sent = tracker.goal_index
                 gx, gy = tracker.current_goal
-                self.shell.publish(
-                    keys.goal,
-                    Goal(
-                        header=header.model_copy(update={"frame_id": "map"}),
-                        goal_id=goal_sent,
-                        x=gx,
-                        y=gy,
-                        tolerance_m=tracker.task.tolerance_m,
-                    ),
-                )
+                if bridge is not None:
+                    bridge.publish_goal(gx, gy, t)
+                else:
+                    self.shell.publish(
+                        keys.goal,
+                        Goal(
+                            header=header.model_copy(update={"frame_id": "map"}),
+                            goal_id=goal_sent,
+                            x=gx,
+                            y=gy,
+                            tolerance_m=tracker.task.tolerance_m,
+                        ),
+                    )
             odom = sim.odometry()
-            self.shell.publish(
-                keys.odom_raw,
-                Pose2D(header=header, x=odom.x, y=odom.y, psi=odom.yaw, vx=odom.vx, vy=odom.vy, omega=odom.omega),
-            )
+            if bridge is not None:
+                bridge.publish_odometry(odom, t)
+            else:
+                self.shell.publish(
+                    keys.odom_raw,
+                    Pose2D(header=header, x=odom.x, y=odom.y, psi=odom.yaw, vx=odom.vx, vy=odom.vy, omega=odom.omega),
+                )
             scan_min: float | None = None
             if tick % cloud_every == 0:
                 points = sim.scan()
                 scan_min = scan_min_distance(points, sim.state, sim.robot.length_m, sim.robot.width_m)
-                self.shell.publish(
-                    keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), points)
-                )
-            self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
+                if bridge is not None:
+                    bridge.publish_cloud(points, sim.state, t)
+                else:
+                    self.shell.publish(
+                        keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), points)
+                    )
+            if bridge is None:
+                self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
             if lockstep:
                 command = self._await_command(tick, episode)
             else:
-                time.sleep(max(0.0, wall0 + t + TICK_S - time.monotonic()))
+                if bridge is not None:
+                    bridge.wait(odom, t, t + TICK_S)  # 50 Hz odometry meanwhile
+                else:
+                    time.sleep(max(0.0, wall0 + t + TICK_S - time.monotonic()))
                 command = self._newest_command(command)
                 if time.monotonic() - self._command_arrival > REALTIME_CMD_TIMEOUT_S:
                     command = None
@@ -310,6 +340,7 @@ class SimNode:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", help="world to preload (name or file)")
+    parser.add_argument("--bridge", action="store_true", help="speak as a Go2 behind zenoh-bridge-ros2dds (real time)")
     parser.add_argument(
         "--stall-timeout", type=float, default=5.0, help="lock-step: seconds of wall clock to wait for a tick's cmd_vel"
     )

@@ -69,7 +69,9 @@ def polygon_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.where(inside, 0.0, d)
 
 
-def blocking_footprints(world: World, task: Task | None = None, robot_height: float = ROBOT_HEIGHT_M) -> list[np.ndarray]:
+def blocking_footprints(
+    world: World, task: Task | None = None, robot_height: float = ROBOT_HEIGHT_M
+) -> list[np.ndarray]:
     """Footprints of the static solids below ``robot_height`` plus never-moving dynamic obstacles."""
     solids = [s for s in world.solids() if s.aabb()[2] < robot_height]
     standing = [d for d in (*world.dynamic, *(task.dynamic if task else ())) if d.is_static]
@@ -132,7 +134,7 @@ def _connected(free: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool
 
 def task_bottleneck(cmap: ClearanceMap, task: Task) -> float:
     """Smallest bottleneck clearance over the legs start -> g1 -> g2 -> ... of ``task`` [m]."""
-    points = [tuple(task.start[:2]), *[tuple(g) for g in task.goals]]
+    points: list[tuple[float, float]] = [(task.start[0], task.start[1]), *task.goals]
     return min(bottleneck_clearance(cmap, p, q) for p, q in zip(points[:-1], points[1:], strict=True))
 
 
@@ -140,10 +142,13 @@ def world_info(ref: str | Path | World) -> dict[str, Any]:
     """Summary of a world: obstacle counts and bounds, free space, narrowest passages, suites."""
     world = ref if isinstance(ref, World) else load_world(ref)
     cmap = clearance_map(world)
+    bbox = world.bbox()
     cell_area = cmap.resolution**2
     tasks = []
+    passages: list[float] = []
     for task in world.tasks:
         task_map = clearance_map(world, task) if task.dynamic else cmap
+        passages.append(round(2.0 * task_bottleneck(task_map, task), 3))
         tasks.append(
             {
                 "name": task.name,
@@ -153,7 +158,7 @@ def world_info(ref: str | Path | World) -> dict[str, Any]:
                 "time_budget_s": task.time_budget_s,
                 "weight": task.weight,
                 "dynamic_obstacles": len(task.dynamic),
-                "narrowest_passage_m": round(2.0 * task_bottleneck(task_map, task), 3),
+                "narrowest_passage_m": passages[-1],
             }
         )
     return {
@@ -164,7 +169,7 @@ def world_info(ref: str | Path | World) -> dict[str, Any]:
         "boxes": len(world.boxes),
         "cylinders": len(world.cylinders),
         "dynamic_obstacles": len(world.dynamic),
-        "bbox": None if world.bbox() is None else [round(v, 6) for v in world.bbox()],  # type: ignore[union-attr]
+        "bbox": None if bbox is None else [round(v, 6) for v in bbox],
         "bounds": list(world.bounds or ()),
         "free_space": {
             "resolution_m": cmap.resolution,
@@ -172,7 +177,7 @@ def world_info(ref: str | Path | World) -> dict[str, Any]:
             "free_area_fraction": round(float((cmap.distance > 0.0).mean()), 4),
             "robot_free_area_fraction": round(float((cmap.distance >= ROBOT_RADIUS_M).mean()), 4),
             "robot_radius_m": ROBOT_RADIUS_M,
-            "narrowest_passage_m": min((t["narrowest_passage_m"] for t in tasks), default=None),
+            "narrowest_passage_m": min(passages, default=None),
         },
         "suites": {name: len(members) for name, members in world.suites.items()},
         "task_count": len(world.tasks),
@@ -239,7 +244,9 @@ def _draw_dynamic(ax: Any, d: Any, color: Any) -> None:
     ax.add_patch(Polygon(solid.footprint, closed=True, facecolor="none", edgecolor=color, hatch="//", lw=0.8))
     if len(pts) > 1:
         ax.plot(pts[:, 0], pts[:, 1], ":", color=color, lw=1.2)
-    ax.annotate(f"t>={d.t_appear:g}s", tuple(pts[0]), fontsize=6, color=color, xytext=(4, 4), textcoords="offset points")
+    ax.annotate(
+        f"t>={d.t_appear:g}s", tuple(pts[0]), fontsize=6, color=color, xytext=(4, 4), textcoords="offset points"
+    )
 
 
 def _percentile_ms(samples: list[float], q: float) -> float:

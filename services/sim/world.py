@@ -46,6 +46,11 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
+AABB = tuple[float, float, float, float, float, float]  # [xmin, ymin, zmin, xmax, ymax, zmax] [m]
+
+
+def _aabb(lo: np.ndarray, hi: np.ndarray) -> AABB:
+    return (float(lo[0]), float(lo[1]), float(lo[2]), float(hi[0]), float(hi[1]), float(hi[2]))
 
 
 class WorldError(ValueError):
@@ -134,7 +139,7 @@ class _Solid(_Model):
         """Counter-clockwise convex polygon (K, 2) of the solid projected onto the ground [m]."""
         return _convex_hull_2d(self.mesh()[0][:, :2])
 
-    def aabb(self) -> tuple[float, float, float, float, float, float]:
+    def aabb(self) -> AABB:
         """World axis-aligned bounds [xmin, ymin, zmin, xmax, ymax, zmax] of the exact shape [m]."""
         raise NotImplementedError
 
@@ -163,10 +168,10 @@ class Box(_Solid):
         triangles = np.array([t for a, b, c, d in faces for t in ((a, b, c), (a, c, d))], dtype=np.int64)
         return signs * half, triangles
 
-    def aabb(self) -> tuple[float, float, float, float, float, float]:
+    def aabb(self) -> AABB:
         extent = np.abs(self.rotation()) @ (np.asarray(self.size) / 2.0)
         lo, hi = np.asarray(self.center) - extent, np.asarray(self.center) + extent
-        return (*map(float, lo), *map(float, hi))  # type: ignore[return-value]
+        return _aabb(lo, hi)
 
 
 class Cylinder(_Solid):
@@ -207,11 +212,11 @@ class Cylinder(_Solid):
         )
         return vertices, tris.astype(np.int64)
 
-    def aabb(self) -> tuple[float, float, float, float, float, float]:
+    def aabb(self) -> AABB:
         axis = self.rotation()[:, 2]
         extent = np.abs(axis) * self.height / 2.0 + self.radius * np.sqrt(np.clip(1.0 - axis**2, 0.0, 1.0))
         lo, hi = np.asarray(self.center) - extent, np.asarray(self.center) + extent
-        return (*map(float, lo), *map(float, hi))  # type: ignore[return-value]
+        return _aabb(lo, hi)
 
 
 Solid = Box | Cylinder
@@ -342,8 +347,11 @@ class Task(_Model):
     start: Vec3 = Field(description="x [m], y [m], yaw [rad]")
     goals: list[Vec2] = Field(min_length=1, description="visited in order [m]")
     tolerance_m: float = Field(0.5, gt=0.0, description="a goal is reached within this distance [m]")
-    time_budget_s: float = Field(
-        default=None, validate_default=False, gt=0.0, description="[s]; default from the nominal length"
+    time_budget_s: float = Field(  # type: ignore[assignment]  # None is filled from d0 by _fill_budget
+        default=None,
+        validate_default=False,
+        gt=0.0,
+        description="[s]; default from the nominal length",
     )
     weight: float = Field(1.0, ge=0.0, description="scenario weight w_s in the tuner's score (eq. 16)")
     dynamic: list[DynamicObstacle] = Field(default_factory=list, description="obstacles of this task only")
@@ -416,12 +424,12 @@ class World(_Model):
         """Every static solid (boxes, then cylinders)."""
         return (*self.boxes, *self.cylinders)
 
-    def bbox(self) -> tuple[float, float, float, float, float, float] | None:
+    def bbox(self) -> AABB | None:
         """[xmin, ymin, zmin, xmax, ymax, zmax] over all static solids, None for an empty world."""
         if not self.solids():
             return None
         a = np.array([s.aabb() for s in self.solids()])
-        return (*map(float, a[:, :3].min(axis=0)), *map(float, a[:, 3:].max(axis=0)))  # type: ignore[return-value]
+        return _aabb(a[:, :3].min(axis=0), a[:, 3:].max(axis=0))
 
     def task(self, name: str) -> Task:
         for t in self.tasks:
@@ -542,14 +550,13 @@ def _load_toml(path: Path) -> World:
 # SDF and the authors' reference worlds
 
 
-def world_from_solids(name: str, solids: Sequence[Solid], source: str, tasks: Sequence[Task] = (), **kw: Any) -> World:
+def world_from_solids(name: str, solids: Sequence[Solid], source: str) -> World:
+    """A world without tasks from a flat list of solids (the SDF and JSON importers)."""
     return World(
         name=name,
         source=source,
         boxes=tuple(s for s in solids if isinstance(s, Box)),
         cylinders=tuple(s for s in solids if isinstance(s, Cylinder)),
-        tasks=tuple(tasks),
-        **kw,
     )
 
 
