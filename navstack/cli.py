@@ -60,10 +60,16 @@ def _slot_count(text: str) -> int:
 
 def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
     parser.add_argument("--study", required=required, help="Optuna study name")
-    parser.add_argument("--storage", default="sqlite:///study.db",
-                        help="Optuna storage URL: sqlite:///FILE or postgresql://USER:PW@HOST/DB")
-    parser.add_argument("--base-params", type=_existing_file,
-                        help="params TOML the tuned theta replaces values in (default: built-in baseline)")
+    parser.add_argument(
+        "--storage",
+        default="sqlite:///study.db",
+        help="Optuna storage URL: sqlite:///FILE or postgresql://USER:PW@HOST/DB",
+    )
+    parser.add_argument(
+        "--base-params",
+        type=_existing_file,
+        help="params TOML the tuned theta replaces values in (default: built-in baseline)",
+    )
 
 
 def _add_zenoh(parser: argparse.ArgumentParser) -> None:
@@ -108,17 +114,28 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--suite", default="train", help="task suite of the worlds (default train: E1+E2)")
     tune.add_argument("--world", help="one world instead of the tuning worlds E1+E2")
     tune.add_argument("--seed", type=_positive_int, default=0, help="sampler and episode seed (default 0)")
-    tune.add_argument("--workers", type=_positive_int, default=1,
-                      help="local worker processes to start (default 1; 0: only remote workers)")
+    tune.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="local worker processes to start (default 1; 0: only remote workers)",
+    )
     tune.add_argument("--slots", type=_slot_count, default=1, help="sim+stack slots per local worker (default 1)")
     farm = tune.add_mutually_exclusive_group()
-    farm.add_argument("--listen", default=FARM_ENDPOINT,
-                      help=f"be the farm router, listening here (default {FARM_ENDPOINT})")
+    farm.add_argument(
+        "--listen", default=FARM_ENDPOINT, help=f"be the farm router, listening here (default {FARM_ENDPOINT})"
+    )
     farm.add_argument("--connect", help="join an existing farm router instead")
-    tune.add_argument("--zenoh-config", type=_existing_file,
-                      help="Zenoh JSON5 config of the tuner's session (deploy/farm/router-auth.json5)")
-    tune.add_argument("--worker-config", type=_existing_file,
-                      help="Zenoh JSON5 config for the local workers (deploy/farm/worker-auth.json5)")
+    tune.add_argument(
+        "--zenoh-config",
+        type=_existing_file,
+        help="Zenoh JSON5 config of the tuner's session (deploy/farm/router-auth.json5)",
+    )
+    tune.add_argument(
+        "--worker-config",
+        type=_existing_file,
+        help="Zenoh JSON5 config for the local workers (deploy/farm/worker-auth.json5)",
+    )
     tune.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="local workers' logs")
     tune_sub = tune.add_subparsers(dest="tune_command", parser_class=_Parser)
     report = tune_sub.add_parser("report", help="convergence and sensitivity plots, best params file")
@@ -129,10 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--connect", default=FARM_ENDPOINT, help=f"farm router endpoint (default {FARM_ENDPOINT})")
     worker.add_argument("--slots", type=_slot_count, default=1, help="sim+stack instances (default 1)")
     worker.add_argument("--id", help="worker id, one key segment (default <host>-<pid>)")
-    worker.add_argument("--zenoh-config", type=_existing_file,
-                        help="Zenoh JSON5 config of the farm link (credentials, TLS CA)")
-    worker.add_argument("--connect-timeout", type=float, default=30.0,
-                        help="seconds to keep trying to reach the farm router (default 30)")
+    worker.add_argument(
+        "--zenoh-config", type=_existing_file, help="Zenoh JSON5 config of the farm link (credentials, TLS CA)"
+    )
+    worker.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to keep trying to reach the farm router (default 30)",
+    )
     worker.add_argument("--profile", default="sim", help="launch profile of a slot (default sim)")
     worker.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="slot logs go to DIR/<id>/<slot>")
 

@@ -211,3 +211,14 @@ def test_malformed_cdr_is_counted_and_not_fatal(rig: AdapterRig) -> None:
     time.sleep(0.3)
     rig.session.put(f"{ROS_NS}/goal_pose", encode_pose_stamped(1.0, 1.0, 0.0, stamp_s=1.0))
     assert goals.wait(lambda p: len(p) >= 1, 5.0), "the adapter stopped serving after bad payloads"
+
+
+def test_ros_keys_map_as_the_bridge_maps_ros_names() -> None:
+    from services.ros2_adapter.service import ros_key
+
+    assert ros_key("/bot1", "/cmd_vel") == "bot1/cmd_vel"
+    assert ros_key("", "/utlidar/cloud") == "utlidar/cloud"
+    assert ros_key("/", "goal_pose") == "goal_pose"
+    assert ros_key("/fleet/go2/", "api/sport/request") == "fleet/go2/api/sport/request"
+    with pytest.raises(ValueError, match="bad ROS key"):
+        ros_key("/bot*", "cmd_vel")

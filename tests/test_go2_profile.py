@@ -100,8 +100,6 @@ def test_e2_task_through_bridge_bytes_then_zero_and_silence_after_inputs_stop(st
         time.sleep(1.5)
         after = [decode_twist(p) for p in twists.payloads(last_odometry)]
         zeros = [i for i, t in enumerate(after) if is_zero(t)]
-        stamps = [at - last_odometry for at, _ in twists.samples if at >= last_odometry]
-        print("AFTER", [(round(a, 3), (t.vx, t.vy, t.omega)) for a, t in zip(stamps, after)], "result", result.time_to_goal_s, result.path_length_m, result.wall_s)
         assert zeros, "no zero Twist after the inputs stopped"
         assert all(is_zero(t) for t in after[zeros[0] :])
 
@@ -113,7 +111,6 @@ def test_e2_task_through_bridge_bytes_then_zero_and_silence_after_inputs_stop(st
         assert again.success and not again.collision
         resumed = [decode_twist(p) for p in twists.payloads(resumed_from)]
         assert any(not is_zero(t) for t in resumed)
-        print("AGAIN", again.time_to_goal_s, again.path_length_m, len(resumed))
     finally:
         stop_process(sim)
 

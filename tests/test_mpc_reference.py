@@ -74,14 +74,32 @@ def test_advancing_start_is_clipped_between_the_robot_and_the_lead() -> None:
     assert advancing_start(path, (2.0, 0.0), (1.0, 0.0), max_lead_m=1.0) == pytest.approx(2.0)
 
 
-def test_nearest_obstacles_matches_a_brute_force_sort() -> None:
+def test_nearest_obstacles_matches_a_brute_force_per_sector_search() -> None:
     rng = np.random.default_rng(3)
     cloud = rng.uniform(-4, 4, size=(300, 3))
     pose = np.array([0.5, -0.2, 1.0])
     got = nearest_obstacles(cloud, pose, M=12, radius=3.0)
-    dist = np.hypot(*(cloud[:, :2] - pose[:2]).T)
-    order = np.argsort(dist)
-    np.testing.assert_allclose(got, cloud[order[:12], :2])
+    expected = []
+    for point in cloud[:, :2]:
+        offset = point - pose[:2]
+        sector = min(int((math.atan2(offset[1], offset[0]) + math.pi) / (2 * math.pi) * 12), 11)
+        expected.append((sector, float(np.hypot(*offset)), tuple(point)))
+    nearest = {}
+    for sector, dist, point in sorted(expected, key=lambda e: e[1]):
+        if dist <= 3.0:
+            nearest.setdefault(sector, (dist, point))
+    want = sorted(nearest.values())
+    real = got[np.hypot(*(got - pose[:2]).T) < 100]
+    np.testing.assert_allclose(sorted(map(tuple, real), key=lambda p: np.hypot(*(np.array(p) - pose[:2]))),
+                               [p for _, p in want])
+
+
+def test_nearest_obstacles_keeps_both_walls_of_a_corridor() -> None:
+    xs = np.linspace(-3, 3, 200)
+    cloud = np.vstack([np.column_stack([xs, np.full_like(xs, 0.6)]), np.column_stack([xs, np.full_like(xs, -0.9)])])
+    got = nearest_obstacles(cloud, (0.0, 0.0, 0.0), M=12, radius=3.0)
+    real = got[np.hypot(*got.T) < 100]
+    assert (real[:, 1] > 0).any() and (real[:, 1] < 0).any()
 
 
 def test_nearest_obstacles_fills_missing_slots_with_far_sentinels() -> None:

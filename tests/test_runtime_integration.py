@@ -20,14 +20,16 @@ from tests.conftest import REPO, peer
 pytestmark = pytest.mark.integration
 
 
-def _alive_events(session: zenoh.Session, keys: StackKeys) -> queue.SimpleQueue[tuple[str, str]]:
+def _alive_events(
+    session: zenoh.Session, keys: StackKeys, keep: list[object]
+) -> queue.SimpleQueue[tuple[str, str]]:
     events: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
     prefix = keys.alive("")
 
     def on_sample(sample: zenoh.Sample) -> None:
         events.put((str(sample.key_expr)[len(prefix) :], "up" if sample.kind == zenoh.SampleKind.PUT else "down"))
 
-    session._test_alive_sub = session.liveliness().declare_subscriber(keys.alive_all, on_sample, history=True)  # type: ignore[attr-defined]
+    keep.append(session.liveliness().declare_subscriber(keys.alive_all, on_sample, history=True))
     return events
 
 
@@ -72,7 +74,8 @@ def test_up_restarts_a_killed_service_and_stops_cleanly(endpoint: str, tmp_path)
     try:
         time.sleep(1.0)  # the router binds first
         session = peer(endpoint)
-        events = _alive_events(session, keys)
+        keep: list[object] = []
+        events = _alive_events(session, keys, keep)
         health: dict[str, Health] = {}
         session.declare_subscriber(
             keys.health_all,

@@ -53,7 +53,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from services.mpc.reference import advancing_start, nearest_obstacles, reference_trajectory
+from services.mpc.reference import advancing_start, horizon_obstacles, reference_trajectory
 from services.mpc.tracker import shift_plan
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
@@ -126,27 +126,29 @@ class MpcSolution:
     reference: FloatArray  # (N+1, 3) the reference tracked this tick
 
 
-def _barrier(position: ca.SX, obstacles: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
-    """Sum over obstacle columns of W/2 (1 - tanh(alpha/2 (d - r))) (eq. 14, overflow-free form)."""
-    dx = position[0] - obstacles[0, :]
-    dy = position[1] - obstacles[1, :]
-    d = ca.sqrt(dx * dx + dy * dy + DIST_EPS)
+def _barrier(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
+    """Sum over barrier half-planes of W/2 (1 - tanh(alpha/2 (d - r))) (eq. 14, overflow-free form).
+
+    Each column of ``planes`` is a LiDAR return p and the unit normal n pointing from it towards
+    the predicted state's warm-start position; d = n'(x - p) is the signed distance to the
+    half-plane through p (see ``services.mpc.reference.horizon_obstacles`` for why).
+    """
+    d = (position[0] - planes[0, :]) * planes[2, :] + (position[1] - planes[1, :]) * planes[3, :]
     return ca.sum2(w / 2 * (1 - ca.tanh(alpha / 2 * (d - r))))
 
 
-def _barrier_curvature(position: ca.SX, obstacles: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
-    """PSD 2x2 part of the barrier's Hessian in the position: sum_j max(b''(d_j), 0) n_j n_j'.
+def _barrier_curvature(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
+    """PSD 2x2 Hessian of the barrier in the position: sum_j max(b''(d_j), 0) n_j n_j'.
 
-    b(d) = W/2 (1 - tanh(z)), z = alpha/2 (d - r): b'' = W alpha^2/4 sech^2(z) tanh(z); the
-    tangential curvature b'(d)/d is negative everywhere and is left out.
+    b(d) = W/2 (1 - tanh(z)), z = alpha/2 (d - r): b'' = W alpha^2/4 sech^2(z) tanh(z); d is linear
+    in the position, so this is the exact Hessian with its negative curvature clipped.
     """
     block = ca.SX.zeros(2, 2)
-    for j in range(obstacles.shape[1]):
-        delta = position - obstacles[:, j]
-        d2 = ca.sumsqr(delta) + DIST_EPS
-        z = alpha / 2 * (ca.sqrt(d2) - r)
+    for j in range(planes.shape[1]):
+        normal = planes[2:4, j]
+        z = alpha / 2 * (ca.dot(position - planes[0:2, j], normal) - r)
         curvature = ca.fmax(w * alpha**2 / 4 * (1 - ca.tanh(z) ** 2) * ca.tanh(z), 0)
-        block += curvature / d2 * (delta @ delta.T)
+        block += curvature * (normal @ normal.T)
     return block
 
 
@@ -176,7 +178,7 @@ class MpcController:
         us = ca.SX.sym("U", NU, n)
         x0 = ca.SX.sym("x0", NX)
         ref = ca.SX.sym("ref", NX, n + 1)
-        obs = ca.SX.sym("obs", 2, m)
+        obs = ca.SX.sym("obs", 4, m * (n + 1))  # M barrier half-planes (p, n) per predicted state
         u_prev = ca.SX.sym("u_prev", NU)
         theta = ca.SX.sym("theta", len(TUNABLE_NAMES))
         th = dict(zip(TUNABLE_NAMES, ca.vertsplit(theta), strict=True))
@@ -198,7 +200,7 @@ class MpcController:
         cost = quadratic
         for k in range(n + 1):
             cost += stage_weight[k] * th["Q_psi"] * 2 * (1 - ca.cos(yaw_error[k]))
-            cost += _barrier(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
+            cost += _barrier(xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"])
 
         # Constraints: initial state and multiple-shooting continuity, all equalities.
         g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
@@ -221,7 +223,9 @@ class MpcController:
         for k in range(n + 1):
             i = NX * k
             hess[i + 2, i + 2] += stage_weight[k] * th["Q_psi"] * 2 * ca.cos(yaw_error[k] / 2) ** 2
-            hess[i : i + 2, i : i + 2] += _barrier_curvature(xs[:2, k], obs, th["W_obs"], th["alpha_obs"], th["r_obs"])
+            hess[i : i + 2, i : i + 2] += _barrier_curvature(
+                xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"]
+            )
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", self.n_g)
         self.gauss_newton_hessian = ca.Function(
             "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
@@ -259,8 +263,9 @@ class MpcController:
     def parameters(
         self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray
     ) -> FloatArray:
-        """The NLP parameter vector for these inputs and the current weights."""
-        return np.concatenate((x0, reference.reshape(-1), obstacles.reshape(-1), u_prev, self._theta))
+        """The NLP parameter vector; ``obstacles`` is (N+1, M, 4) half-planes, or (M, 4) for every state."""
+        per_state = np.broadcast_to(np.asarray(obstacles, dtype=np.float64), (self.n + 1, self.m, 4))
+        return np.concatenate((x0, reference.reshape(-1), per_state.reshape(-1), u_prev, self._theta))
 
     def split(self, w: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Decision vector -> states (N+1, 3), controls (N, 3)."""
@@ -295,7 +300,9 @@ class MpcController:
             if self._expected is not None and pose.shape == (NX,):
                 s0 = advancing_start(path, pose[:2], self._expected, prm.ref_max_lead_m)
             reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0)
-            obstacles = nearest_obstacles(obstacle_points, pose, self.m, prm.obstacle_radius_m)
+            guess = self._initial_guess(pose, reference)
+            predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
+            obstacles = horizon_obstacles(obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m)
         except ValueError as error:
             raise MpcInputError(str(error)) from None
         self._expected = reference[1, :2].copy()
@@ -303,7 +310,6 @@ class MpcController:
         if u_last.shape != (NU,) or not np.all(np.isfinite(u_last)):
             raise MpcInputError(f"u_prev must be 3 finite numbers, got {np.asarray(u_prev).tolist()!r}")
         p = self.parameters(pose, reference, obstacles, u_last)
-        guess = self._initial_guess(pose, reference)
 
         if self._rti is not None and self._warm is not None:
             result, elapsed, status = self._rti_step(guess, p)

@@ -110,8 +110,7 @@ def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
         raise FarmError(f"suite '{suite}' has no tasks")
     weights = suite_weights([task.weight for _, task in pairs])
     return [
-        Scenario(w.name, t.name, weight, float(t.time_budget_s))
-        for (w, t), weight in zip(pairs, weights, strict=True)
+        Scenario(w.name, t.name, weight, float(t.time_budget_s)) for (w, t), weight in zip(pairs, weights, strict=True)
     ]
 
 
@@ -153,11 +152,19 @@ def recover_running_trials(study: optuna.Study) -> list[int]:
     return recovered
 
 
-def prepare_study(storage: optuna.storages.BaseStorage, name: str, seed: int, suite: str,
-                  world: str | None, scenarios: list[Scenario], baseline: dict[str, float]) -> optuna.Study:
+def prepare_study(
+    storage: optuna.storages.BaseStorage,
+    name: str,
+    seed: int,
+    suite: str,
+    world: str | None,
+    scenarios: list[Scenario],
+    baseline: dict[str, float],
+) -> optuna.Study:
     """Create or load the study; check it was made for this suite and seed; recover running trials."""
-    study = optuna.create_study(study_name=name, storage=storage, sampler=build_sampler(seed),
-                                direction=STUDY_DIRECTION, load_if_exists=True)
+    study = optuna.create_study(
+        study_name=name, storage=storage, sampler=build_sampler(seed), direction=STUDY_DIRECTION, load_if_exists=True
+    )
     n_trials = len(study.get_trials(deepcopy=False))
     if n_trials:
         study.sampler = build_sampler(seed + n_trials)  # a fresh seed: do not replay the start-up points
@@ -183,16 +190,25 @@ def _study_names(storage: optuna.storages.BaseStorage) -> set[str]:
 # --- local workers -------------------------------------------------------------------------------
 
 
-def local_workers(count: int, endpoint: str, slots: int, worker_config: Path | None,
-                  log_dir: Path) -> Supervisor:
+def local_workers(count: int, endpoint: str, slots: int, worker_config: Path | None, log_dir: Path) -> Supervisor:
     """K ``navstack worker`` processes under a supervisor (restarted on a crash, killed with us)."""
     extra = ["--zenoh-config", str(worker_config.resolve())] if worker_config else []
     specs = [
         ProcessSpec(
             name=f"worker{i}",
             module="navstack.cli",
-            args=["worker", "--connect", endpoint, "--slots", str(slots), "--id", f"local-{os.getpid()}-{i}",
-                  "--log-dir", str(log_dir.resolve()), *extra],
+            args=[
+                "worker",
+                "--connect",
+                endpoint,
+                "--slots",
+                str(slots),
+                "--id",
+                f"local-{os.getpid()}-{i}",
+                "--log-dir",
+                str(log_dir.resolve()),
+                *extra,
+            ],
         )
         for i in range(count)
     ]
@@ -210,13 +226,24 @@ def format_duration(seconds: float) -> str:
     return f"{hours}:{rest // 60:02d}:{rest % 60:02d}" if hours else f"{rest // 60:02d}:{rest % 60:02d}"
 
 
-def progress_line(done: int, total: int, best: float | None, workers: int, slots: int, in_flight: int,
-                  queued: int, rate_per_h: float, eta_s: float) -> str:
+def progress_line(
+    done: int,
+    total: int,
+    best: float | None,
+    workers: int,
+    slots: int,
+    in_flight: int,
+    queued: int,
+    rate_per_h: float,
+    eta_s: float,
+) -> str:
     """The live status: trials done of N, best score, workers alive, jobs in flight, rate and ETA."""
     best_text = f"{best:.4f}" if best is not None else "-"
     rate_text = f"{rate_per_h:.1f}" if math.isfinite(rate_per_h) and rate_per_h > 0 else "-"
-    return (f"trials {done}/{total} | best {best_text} | workers {workers} ({slots} slots) | "
-            f"jobs {in_flight} running, {queued} queued | {rate_text} trials/h | ETA {format_duration(eta_s)}")
+    return (
+        f"trials {done}/{total} | best {best_text} | workers {workers} ({slots} slots) | "
+        f"jobs {in_flight} running, {queued} queued | {rate_text} trials/h | ETA {format_duration(eta_s)}"
+    )
 
 
 class Progress:
@@ -278,8 +305,14 @@ class FarmTuner:
     queue (tokens appearing and vanishing, job answers, finished queries).
     """
 
-    def __init__(self, study: optuna.Study, session: zenoh.Session, config: TuneConfig,
-                 progress: Progress, poll: Callable[[], object] = lambda: None) -> None:
+    def __init__(
+        self,
+        study: optuna.Study,
+        session: zenoh.Session,
+        config: TuneConfig,
+        progress: Progress,
+        poll: Callable[[], object] = lambda: None,
+    ) -> None:
         self.study = study
         self.session = session
         self.config = config
@@ -307,23 +340,34 @@ class FarmTuner:
         key = assignment.job.key
         scenario = self.scenarios[key.scenario]
         open_trial = self.open[key.trial]
-        job = TuningJob(job_id=assignment.attempt, study=self.study.study_name, trial=key.trial,
-                        world=key.world, task=key.task, seed=self.config.seed, theta=open_trial.theta,
-                        base_params_toml=self.config.base_params_toml)
+        job = TuningJob(
+            job_id=assignment.attempt,
+            study=self.study.study_name,
+            trial=key.trial,
+            world=key.world,
+            task=key.task,
+            seed=self.config.seed,
+            theta=open_trial.theta,
+            base_params_toml=self.config.base_params_toml,
+        )
         attempt = assignment.attempt
         token = zenoh.CancellationToken()
         self._cancel[attempt] = token
         self._flight[attempt] = assignment
 
         def on_reply(reply: zenoh.Reply) -> None:
-            ok = reply.ok
-            self.events.put(("reply", attempt, ok.payload.to_bytes() if ok is not None else None,
-                             "" if ok is not None else reply.err.payload.to_bytes().decode(errors="replace")))
+            ok, err = reply.ok, reply.err
+            if ok is not None:
+                self.events.put(("reply", attempt, ok.payload.to_bytes(), ""))
+            else:
+                reason = err.payload.to_bytes().decode(errors="replace") if err is not None else "empty reply"
+                self.events.put(("reply", attempt, None, reason))
 
         self.session.get(
             slot_jobs_key(*assignment.slot),
             zenoh.handlers.Callback(on_reply, lambda: self.events.put(("end", attempt))),
             payload=encode(job),
+            consolidation=zenoh.ConsolidationMode.NONE,  # hand the reply over at once
             timeout=scenario.time_budget_s + EPISODE_GRACE_S + DISPATCH_GRACE_S,
             cancellation_token=token,
         )
@@ -344,7 +388,7 @@ class FarmTuner:
             else:
                 for attempt in self.dispatcher.remove_slot((worker, slot)):
                     self._forget(attempt)
-                    self.progress.say(f"worker slot {worker}/{slot} vanished: its job {attempt} goes back to the queue")
+                    self.progress.say(f"worker slot {worker}/{slot} vanished: job {attempt} runs again")
         elif kind == "reply":
             _, attempt, payload, error = event
             if attempt not in self._flight:
@@ -387,10 +431,19 @@ class FarmTuner:
         except ScoreInputError as bad:
             self._give_up(job, f"{job.key.scenario}: cannot score the episode: {bad}")
             return
-        record = {"score": breakdown.score, "branch": breakdown.branch, "phi": breakdown.phi,
-                  "eta": breakdown.eta, "smoothness": breakdown.smoothness, "obstacle": breakdown.obstacle,
-                  "tau": breakdown.tau, "elapsed_s": result.elapsed_s, "wall_s": result.wall_s,
-                  "attempts": job.attempts, "worker": answer.worker}
+        record = {
+            "score": breakdown.score,
+            "branch": breakdown.branch,
+            "phi": breakdown.phi,
+            "eta": breakdown.eta,
+            "smoothness": breakdown.smoothness,
+            "obstacle": breakdown.obstacle,
+            "tau": breakdown.tau,
+            "elapsed_s": result.elapsed_s,
+            "wall_s": result.wall_s,
+            "attempts": job.attempts,
+            "worker": answer.worker,
+        }
         open_trial = self.open[job.key.trial]
         open_trial.trial.set_user_attr(JOB_ATTR_PREFIX + job.key.scenario, record)
         self._scored(open_trial, job.key.scenario, breakdown.score)
@@ -402,7 +455,9 @@ class FarmTuner:
         if failure.retried:
             self.progress.say(f"job {attempt} failed ({reason}); it runs again")
         else:
-            self._give_up(failure.job, f"{failure.job.key.scenario} failed {failure.job.attempts} times, last: {reason}")
+            self._give_up(
+                failure.job, f"{failure.job.key.scenario} failed {failure.job.attempts} times, last: {reason}"
+            )
 
     def _give_up(self, job: Job, reason: str) -> None:
         trial_number = job.key.trial
@@ -430,13 +485,15 @@ class FarmTuner:
         self._completed_here += 1
         self._failed_in_row = 0
         best = self.study.best_value
-        self.progress.say(f"trial {number}: J = {value:.4f} (best {best:.4f}), {self.n_complete}/{self.config.n_trials}")
+        self.progress.say(
+            f"trial {number}: J = {value:.4f} (best {best:.4f}), {self.n_complete}/{self.config.n_trials}"
+        )
 
     # asking
     def _ask(self) -> None:
         trial = self.study.ask()
         theta = suggest_theta(trial)
-        done = {k[len(JOB_ATTR_PREFIX):]: v for k, v in trial.user_attrs.items() if k.startswith(JOB_ATTR_PREFIX)}
+        done = {k[len(JOB_ATTR_PREFIX) :]: v for k, v in trial.user_attrs.items() if k.startswith(JOB_ATTR_PREFIX)}
         open_trial = OpenTrial(trial, theta, pending=set(self.scenarios) - set(done))
         self.open[trial.number] = open_trial
         for name, scenario in self.scenarios.items():
@@ -446,8 +503,11 @@ class FarmTuner:
                 self.dispatcher.submit(Job(JobKey(trial.number, scenario.world, scenario.task)))
 
     def _wants_trial(self) -> bool:
-        return (self.dispatcher.idle_slots > 0 and self.dispatcher.queued == 0
-                and self.n_complete + len(self.open) < self.config.n_trials)
+        return (
+            self.dispatcher.idle_slots > 0
+            and self.dispatcher.queued == 0
+            and self.n_complete + len(self.open) < self.config.n_trials
+        )
 
     def _status(self, force: bool = False) -> None:
         elapsed_h = (time.monotonic() - self._started) / 3600.0
@@ -455,9 +515,20 @@ class FarmTuner:
         remaining = max(0, self.config.n_trials - self.n_complete)
         eta = remaining / rate * 3600.0 if rate > 0 else math.inf
         best = self.study.best_value if self.n_complete else None
-        self.progress.show(progress_line(self.n_complete, self.config.n_trials, best, len(self.workers),
-                                         self.dispatcher.slots, self.dispatcher.in_flight,
-                                         self.dispatcher.queued, rate, eta), force)
+        self.progress.show(
+            progress_line(
+                self.n_complete,
+                self.config.n_trials,
+                best,
+                len(self.workers),
+                self.dispatcher.slots,
+                self.dispatcher.in_flight,
+                self.dispatcher.queued,
+                rate,
+                eta,
+            ),
+            force,
+        )
 
     def run(self) -> bool:
         """Until the study holds ``n_trials`` COMPLETE trials (True) or :attr:`stop` is set (False)."""
@@ -523,8 +594,12 @@ def tune_command(args: argparse.Namespace) -> int:
         endpoint = args.listen
         mode = "router"
     try:
-        session = open_session(mode, connect=[endpoint] if mode == "client" else [],
-                               listen=[endpoint] if mode == "router" else [], config_file=args.zenoh_config)
+        session = open_session(
+            mode,
+            connect=[endpoint] if mode == "client" else [],
+            listen=[endpoint] if mode == "router" else [],
+            config_file=args.zenoh_config,
+        )
     except ConfigError as error:
         raise FarmError(str(error)) from None
     except Exception as error:  # ZError: port taken, router unreachable or refused
@@ -547,9 +622,12 @@ def tune_command(args: argparse.Namespace) -> int:
     if not finished:
         print(f"navstack tune: stopped; run the same command again to resume study {args.study!r}", file=sys.stderr)
         return 130
-    print(f"navstack tune: study {args.study!r} holds {tuner.n_complete} complete trials; best "
-          f"{study.best_value:.4f} (trial {study.best_trial.number}); {tuner.trials_per_hour:.1f} trials/h "
-          f"this run", file=sys.stderr)
+    print(
+        f"navstack tune: study {args.study!r} holds {tuner.n_complete} complete trials; best "
+        f"{study.best_value:.4f} (trial {study.best_trial.number}); {tuner.trials_per_hour:.1f} trials/h "
+        f"this run",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -569,6 +647,9 @@ def report_command(args: argparse.Namespace) -> int:
         summary = write_study_report(study, args.out, _base_params(args.base_params))
     except ReportError as error:
         raise FarmError(str(error)) from None
-    print(f"navstack tune report: {summary['n_complete']} complete trials, best {summary['best_score']:.4f} "
-          f"(trial {summary['best_trial']}); report in {args.out}", file=sys.stderr)
+    print(
+        f"navstack tune report: {summary['n_complete']} complete trials, best {summary['best_score']:.4f} "
+        f"(trial {summary['best_trial']}); report in {args.out}",
+        file=sys.stderr,
+    )
     return 0

@@ -160,8 +160,13 @@ class Slot:
     def _serve(self) -> None:
         """Slot thread: answer job queries one at a time (the FIFO keeps any second one waiting)."""
         for query in self.queryable:
-            reply = self._run(query.payload.to_bytes() if query.payload else b"")
-            query.reply(slot_jobs_key(self.worker.worker_id, self.index), encode(reply))
+            try:
+                reply = self._run(query.payload.to_bytes() if query.payload else b"")
+                query.reply(slot_jobs_key(self.worker.worker_id, self.index), encode(reply))
+            except Exception as error:  # a session closing under a running job: the tuner reruns it
+                log.warning("slot %s: job abandoned: %s", self.name, error)
+            finally:
+                query.drop()  # finalise now: the tuner sees the query end with this reply, not later
 
     def _run(self, payload: bytes) -> JobResult:
         try:
@@ -187,11 +192,12 @@ class Slot:
         replies = list(self.worker.local.get(self.keys.episode_run, payload=encode(request), timeout=timeout_s))
         if not replies:
             return f"no episode result from {self.keys.episode_run} within {timeout_s:.0f} s"
-        reply = replies[0]
-        if reply.ok is None:
-            return f"sim refused the episode: {reply.err.payload.to_bytes().decode(errors='replace')}"
+        ok, err = replies[0].ok, replies[0].err
+        if ok is None:
+            reason = err.payload.to_bytes().decode(errors="replace") if err is not None else "empty reply"
+            return f"sim refused the episode: {reason}"
         try:
-            return decode(reply.ok.payload.to_bytes(), EpisodeResult, self.keys.episode_run)
+            return decode(ok.payload.to_bytes(), EpisodeResult, self.keys.episode_run)
         except MessageError as error:
             return str(error)
 
@@ -199,8 +205,16 @@ class Slot:
 class Worker:
     """A farm worker; ``run`` blocks until SIGTERM/SIGINT (or ``stop``)."""
 
-    def __init__(self, connect: str, slots: int, worker_id: str, zenoh_config: Path | None,
-                 log_dir: Path, profile: str = "sim", connect_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        connect: str,
+        slots: int,
+        worker_id: str,
+        zenoh_config: Path | None,
+        log_dir: Path,
+        profile: str = "sim",
+        connect_timeout_s: float = 30.0,
+    ) -> None:
         if slots < 1:
             raise FarmError(f"--slots must be >= 1, got {slots}")
         self.worker_id = check_worker_id(worker_id)
@@ -226,8 +240,13 @@ class Worker:
         self._stop.set()
 
     def run(self) -> None:
-        log.info("worker %s: %d slot(s), local router %s, logs in %s",
-                 self.worker_id, len(self.slots), self.local_endpoint, self.log_dir)
+        log.info(
+            "worker %s: %d slot(s), local router %s, logs in %s",
+            self.worker_id,
+            len(self.slots),
+            self.local_endpoint,
+            self.log_dir,
+        )
         try:
             for slot in self.slots:
                 slot.start()
@@ -253,10 +272,16 @@ def worker_command(args: argparse.Namespace) -> int:
     """``navstack worker``: join the farm at ``--connect`` and serve jobs until SIGTERM/SIGINT."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker: %(message)s", stream=sys.stderr)
     worker_id = args.id or default_worker_id()
-    worker = Worker(args.connect, args.slots, worker_id, args.zenoh_config, args.log_dir / worker_id,
-                    args.profile, args.connect_timeout)
+    worker = Worker(
+        args.connect,
+        args.slots,
+        worker_id,
+        args.zenoh_config,
+        args.log_dir / worker_id,
+        args.profile,
+        args.connect_timeout,
+    )
     signal.signal(signal.SIGTERM, worker.stop)
     signal.signal(signal.SIGINT, worker.stop)
     worker.run()
     return 0
-

@@ -1,0 +1,222 @@
+"""Farm protocol without processes: dispatcher rules, token keys, weights, resume bookkeeping, progress."""
+
+from __future__ import annotations
+
+import math
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from services.tuner.farm import (
+    Dispatcher,
+    FarmError,
+    Job,
+    JobKey,
+    check_worker_id,
+    parse_farm_token,
+    scenario_metrics,
+    slot_jobs_key,
+    slot_namespace,
+    slot_token,
+    suite_weights,
+    worker_token,
+)
+from services.tuner.tuner import (
+    JOB_ATTR_PREFIX,
+    RERUN_OF_ATTR,
+    Scenario,
+    format_duration,
+    prepare_study,
+    progress_line,
+    recover_running_trials,
+    storage_url,
+)
+from shared.params import StackParams
+from shared.schemas.messages import EpisodeResult
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def _job(trial: int, task: str) -> Job:
+    return Job(JobKey(trial, "E1", task))
+
+
+def test_assign_pairs_oldest_jobs_with_idle_slots_once() -> None:
+    d = Dispatcher(max_attempts=2)
+    for task in ("a", "b", "c"):
+        d.submit(_job(0, task))
+    d.add_slot(("w2", 0))
+    d.add_slot(("w1", 0))
+    first = d.assign()
+    assert [(a.slot, a.job.key.task) for a in first] == [(("w1", 0), "a"), (("w2", 0), "b")]
+    assert d.assign() == []  # both slots busy
+    assert (d.in_flight, d.queued, d.idle_slots) == (2, 1, 0)
+    assert d.complete(first[0].attempt) is first[0].job
+    assert d.complete(first[0].attempt) is None  # a second answer of the same attempt is stale
+    (third,) = d.assign()
+    assert (third.slot, third.job.key.task) == (("w1", 0), "c")
+
+
+def test_vanished_slot_requeues_its_job_first_and_its_late_answer_is_stale() -> None:
+    d = Dispatcher()
+    d.submit(_job(0, "a"))
+    d.submit(_job(0, "b"))
+    d.add_slot(("w", 0))
+    (lost,) = d.assign()
+    assert d.remove_slot(("w", 0)) == [lost.attempt]
+    assert d.remove_slot(("w", 0)) == []
+    assert d.complete(lost.attempt) is None and d.fail(lost.attempt, "late") is None
+    d.add_slot(("v", 3))
+    (again,) = d.assign()
+    assert again.job is lost.job and again.job.attempts == 2 and again.attempt != lost.attempt
+    assert "vanished" in again.job.errors[0]
+
+
+def test_failed_attempts_retry_until_the_limit() -> None:
+    d = Dispatcher(max_attempts=3)
+    d.submit(_job(5, "a"))
+    d.add_slot(("w", 0))
+    outcomes = []
+    for _ in range(3):
+        (assignment,) = d.assign()
+        outcomes.append(d.fail(assignment.attempt, "boom"))
+    assert [o.retried for o in outcomes if o is not None] == [True, True, False]
+    assert d.queued == 0 and d.idle_slots == 1 and outcomes[-1] is not None
+    assert outcomes[-1].job.errors == ["boom"] * 3
+    with pytest.raises(ValueError, match="max_attempts"):
+        Dispatcher(max_attempts=0)
+
+
+def test_drop_trial_removes_queued_and_running_jobs_of_that_trial_only() -> None:
+    d = Dispatcher()
+    for trial, task in ((1, "a"), (2, "a"), (1, "b"), (1, "c")):
+        d.submit(_job(trial, task))
+    d.add_slot(("w", 0))
+    d.add_slot(("w", 1))
+    running = d.assign()  # trial 1 "a" and trial 2 "a"
+    dropped = d.drop_trial(1)
+    assert dropped == [running[0].attempt]
+    assert d.queued == 0 and d.in_flight == 1 and d.idle_slots == 1
+    assert d.complete(running[1].attempt) is running[1].job
+
+
+def test_keys_and_tokens_parse_back() -> None:
+    assert worker_token("w-1") == "farm/workers/w-1"
+    assert slot_token("w-1", 2) == "farm/workers/w-1/2"
+    assert slot_jobs_key("w-1", 2) == "farm/jobs/w-1/2"
+    assert slot_namespace("w-1", 2) == "farm/slots/w-1/2"
+    assert parse_farm_token(slot_token("w-1", 2)) == ("w-1", 2)
+    assert parse_farm_token(worker_token("w-1")) == ("w-1", None)
+    for key in ("farm/workers", "farm/workers/w/x", "farm/jobs/w/0", "farm/workers/w/0/extra"):
+        assert parse_farm_token(key) is None
+    with pytest.raises(FarmError, match="bad worker id"):
+        check_worker_id("a/b")
+
+
+def test_suite_weights_and_metrics_conversion() -> None:
+    assert suite_weights([0.06, 0.09]) == [0.06, 0.09]
+    assert suite_weights([0.0, 0.0]) == [1.0, 1.0]  # smoke tasks carry no weight: weigh equally
+    result = EpisodeResult(
+        episode=1,
+        world="E1",
+        task="t",
+        seed=0,
+        success=True,
+        collision=False,
+        timed_out=False,
+        goals_reached=1,
+        goal_count=1,
+        time_to_goal_s=7.5,
+        path_length_m=4.0,
+        elapsed_s=9.0,
+        d0=3.5,
+        d_remaining=0.2,
+        commands=[(0.1, 0.0, 0.0)] * 4,
+        scan_min_distances=[1.0, 0.5],
+        mpc_solve_ms=[],
+        wall_s=1.0,
+    )
+    metrics = scenario_metrics(result)
+    assert (metrics.reached, metrics.elapsed_s, metrics.d_final, metrics.path_length) == (True, 7.5, 0.2, 4.0)
+    assert metrics.commands.shape == (4, 3) and metrics.scan_min_distances.tolist() == [1.0, 0.5]
+    failed = scenario_metrics(result.model_copy(update={"success": False, "time_to_goal_s": None}))
+    assert failed.elapsed_s == 9.0
+
+
+def test_storage_url_uses_psycopg2_for_plain_postgresql() -> None:
+    import importlib.util
+
+    url = storage_url("postgresql://u:p@h/db")
+    if importlib.util.find_spec("psycopg") is None:
+        assert url == "postgresql+psycopg2://u:p@h/db"
+    assert storage_url("sqlite:///x.db") == "sqlite:///x.db"
+    assert storage_url("postgresql+psycopg2://u@h/db") == "postgresql+psycopg2://u@h/db"
+
+
+def _study() -> tuple[optuna.storages.InMemoryStorage, optuna.Study]:
+    storage = optuna.storages.InMemoryStorage()
+    scenarios = [Scenario("E1", "a", 1.0, 20.0), Scenario("E2", "b", 1.0, 20.0)]
+    study = prepare_study(storage, "s", 3, "smoke", None, scenarios, StackParams().mpc.theta())
+    return storage, study
+
+
+def test_prepare_study_records_its_settings_and_refuses_others() -> None:
+    storage, study = _study()
+    assert {k: study.user_attrs[k] for k in ("seed", "suite", "world")} == {
+        "seed": 3,
+        "suite": "smoke",
+        "world": "tuning",
+    }
+    assert study.user_attrs["scenarios"] == ["E1/a", "E2/b"]
+    (baseline,) = study.get_trials(states=(TrialState.WAITING,))  # theta_0 queued as trial 0
+    assert baseline.number == 0
+    again = prepare_study(storage, "s", 3, "smoke", None, [], StackParams().mpc.theta())
+    assert len(again.get_trials()) == 1  # no second baseline
+    with pytest.raises(FarmError, match="was made with"):
+        prepare_study(storage, "s", 4, "smoke", None, [], StackParams().mpc.theta())
+
+
+def test_recover_requeues_running_trials_with_their_params_and_scores_once() -> None:
+    _, study = _study()
+    trial = study.ask()
+    from services.tuner.space import suggest_theta
+
+    theta = suggest_theta(trial)
+    trial.set_user_attr(JOB_ATTR_PREFIX + "E1/a", {"score": 0.5})
+    half_done = trial.number
+    other = study.ask()  # a trial whose rerun was already queued by an earlier, interrupted recovery
+    suggest_theta(other)
+    study.enqueue_trial(dict(study.trials[other.number].params), user_attrs={RERUN_OF_ATTR: other.number})
+
+    assert recover_running_trials(study) == [half_done, other.number]
+    states = {t.number: t.state for t in study.get_trials()}
+    assert states[half_done] == states[other.number] == TrialState.FAIL
+    reruns = {
+        t.user_attrs[RERUN_OF_ATTR]: t
+        for t in study.get_trials(states=(TrialState.WAITING,))
+        if RERUN_OF_ATTR in t.user_attrs
+    }
+    assert sorted(reruns) == [half_done, other.number]  # one rerun each, none twice
+    assert reruns[half_done].user_attrs[JOB_ATTR_PREFIX + "E1/a"] == {"score": 0.5}
+    assert recover_running_trials(study) == []
+    rerun = study.ask()  # waiting trials come back in queue order
+    while rerun.user_attrs.get(RERUN_OF_ATTR) != half_done:
+        study.tell(rerun, 0.0)
+        rerun = study.ask()
+    assert suggest_theta(rerun) == pytest.approx(theta)
+
+
+def test_progress_line_and_durations() -> None:
+    line = progress_line(3, 120, 0.8123, 2, 4, 3, 5, 41.2, 3723.0)
+    for part in (
+        "trials 3/120",
+        "best 0.8123",
+        "workers 2 (4 slots)",
+        "jobs 3 running, 5 queued",
+        "41.2 trials/h",
+        "ETA 1:02:03",
+    ):
+        assert part in line
+    assert "best -" in progress_line(0, 5, None, 0, 0, 0, 0, 0.0, math.inf)
+    assert format_duration(59.6) == "01:00" and format_duration(math.inf) == "--:--"
