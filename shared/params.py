@@ -91,6 +91,7 @@ class GridParams(_Section):
     sigma_m: float = Field(0.05, gt=0.0, le=2.0, description="Gaussian spread sigma [m]")
     inflation_m: float = Field(0.20, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
     p_thresh: float = Field(0.45, gt=0.0, lt=1.0, description="hard obstacle threshold on P(c)")
+    bridge_gap_m: float = Field(0.7, ge=0.0, le=2.0, description="join neighbouring returns closer than this [m]")
     ground_z_m: float = Field(0.05, description="returns below this height are ground [m]")
     max_z_m: float = Field(1.5, description="returns above this height are ignored [m]")
     self_radius_m: float = Field(0.30, ge=0.0, description="returns closer than this to the robot are its body [m]")

@@ -10,6 +10,7 @@ from scipy import ndimage
 from scipy.special import ndtr
 
 from services.mapper.grid import (
+    densify,
     OccupancyGrid,
     build_grid,
     filter_cloud,
@@ -20,6 +21,7 @@ from services.planner.astar import astar
 from shared.params import GridParams
 
 PARAMS = GridParams()
+NO_BRIDGES = GridParams(bridge_gap_m=0.0)  # the raw eq. 6 mapping, returns as they are
 
 
 def brute_force_distance(centers: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -120,7 +122,7 @@ def test_kdtree_distances_equal_brute_force() -> None:
 def test_grid_probability_equals_brute_force_mapping() -> None:
     rng = np.random.default_rng(4)
     cloud = np.column_stack([rng.uniform(-6, 6, (300, 2)), rng.uniform(0.1, 1.0, 300)])
-    grid = build_grid(cloud, (0.3, -0.2), PARAMS)
+    grid = build_grid(cloud, (0.3, -0.2), NO_BRIDGES)
     ny, nx = grid.shape
     cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
     centers = grid.cell_centers(np.column_stack([cols.ravel(), rows.ravel()]))
@@ -200,3 +202,26 @@ def test_segment_cells_matches_dense_sampling() -> None:
         assert [tuple(c) for c in ordered if tuple(c) in set(listed)] == listed
         assert {tuple(c) for c in ordered} <= {tuple(c) for c in cells}
         assert lengths.sum() == pytest.approx(inside.mean() * np.linalg.norm(b - a), abs=2e-3)
+
+
+def test_densify_fills_segments_between_near_neighbours_only() -> None:
+    # Returns of a grazing wall 0.6 m apart, and a lone return 1.5 m away from everything.
+    wall = np.column_stack([np.arange(0.0, 3.01, 0.6), np.zeros(6)])
+    lone = np.array([[1.5, 1.5]])
+    dense = densify(np.vstack([wall, lone]), max_gap=0.7, step=0.1)
+    # Every point of the wall segment is now within half a step of a return; the gap to the lone return is not.
+    along = np.column_stack([np.linspace(0, 3, 301), np.zeros(301)])
+    assert brute_force_distance(along, dense).max() <= 0.05 + 1e-9
+    between = np.array([[1.5, 0.75]])
+    assert brute_force_distance(between, dense)[0] > 0.7
+    assert np.any(np.all(np.isclose(dense, lone), axis=1))
+
+
+def test_a_grazing_wall_blocks_the_grid() -> None:
+    # Returns 0.6 m apart along a wall: discs of the contact radius alone leave gaps A* would use.
+    wall = np.column_stack([np.full(16, 1.0), np.arange(-4.5, 4.51, 0.6), np.full(16, 0.5)])
+    for params, closed in ((NO_BRIDGES, False), (PARAMS, True)):
+        grid = build_grid(wall, (0.0, 0.0), params)
+        column = grid.blocked[:, grid.world_to_cell((1.0, 0.0))[0]]
+        inside = [grid.world_to_cell((1.0, y))[1] for y in (-4.4, 4.4)]
+        assert bool(column[inside[0] : inside[1] + 1].all()) is closed

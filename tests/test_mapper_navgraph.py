@@ -111,7 +111,7 @@ def test_graph_leads_the_robot_out_of_a_u_shaped_dead_end() -> None:
             assert along == pytest.approx(nx.dijkstra_path_length(g, plan.node_ids[0], plan.node_ids[-1]))
         if math.dist(robot, goal) < 0.2:
             break
-        escaped = escaped or abs(robot[1]) > 4.5
+        escaped = escaped or abs(robot[1]) > 4.1  # beside the U, outside its walls at |y| = 4
         new = walk(robot, plan.waypoints, 0.5)
         assert not crosses(robot, new, U_WALLS), f"walked through a wall from {robot} to {new}"
         robot = new

@@ -32,23 +32,26 @@ def rti() -> MpcController:
     return MpcController(MpcParams(horizon=N, solver="rti"), LIMITS)
 
 
+def unpack(p: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The documented parameter layout: x0, ref (N+1, 3), half-planes (N+1, M, 4), u_prev, theta."""
+    sizes = np.cumsum([3, 3 * (n + 1), 4 * m * (n + 1), 3])
+    assert len(p) == sizes[-1] + len(TUNABLE_NAMES)
+    x0, ref, planes, u_prev, theta = np.split(p, sizes)
+    return x0, ref.reshape(n + 1, 3), planes.reshape(n + 1, m, 4), u_prev, dict(zip(TUNABLE_NAMES, theta, strict=True))
+
+
 def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
-    """Eqs. 12-14 written out independently of the CasADi build (same packing, same yaw wrap)."""
+    """Eqs. 12-14 written out independently of the CasADi build, with the half-plane barrier:
+    the logistic W / (1 + exp(alpha (d - r))) of the signed distance d = n'(x - p) to each plane."""
     xs = w[: 3 * (n + 1)].reshape(n + 1, 3)
     us = w[3 * (n + 1) :].reshape(n, 3)
-    ref = p[3 : 3 + 3 * (n + 1)].reshape(n + 1, 3)
-    rest = p[3 + 3 * (n + 1) :]
-    obs, u_prev, theta = (
-        rest[: 2 * m].reshape(m, 2),
-        rest[2 * m : 2 * m + 3],
-        dict(zip(TUNABLE_NAMES, rest[2 * m + 3 :], strict=True)),
-    )
+    _, ref, planes, u_prev, theta = unpack(p, n, m)
     q = np.array([theta["Q_x"], theta["Q_y"]])
     r = np.array([theta["R_vx"], theta["R_vy"], theta["R_omega"]])
 
     def stage(k: int, weight: float) -> float:
         e = xs[k] - ref[k]
-        d = np.sqrt(np.sum((xs[k, :2] - obs) ** 2, axis=1) + 1e-6)
+        d = np.sum((xs[k, :2] - planes[k, :, :2]) * planes[k, :, 2:], axis=1)
         barrier = np.sum(theta["W_obs"] / (1.0 + np.exp(theta["alpha_obs"] * (d - theta["r_obs"]))))
         return weight * (q @ e[:2] ** 2 + theta["Q_psi"] * 2 * (1 - math.cos(e[2]))) + barrier
 
@@ -59,13 +62,19 @@ def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
     return float(total)
 
 
+def random_planes(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Half-planes (..., 4): points in [-1, 1]^2 with random unit normals."""
+    angle = rng.uniform(-math.pi, math.pi, size=shape)
+    return np.concatenate((rng.uniform(-1.0, 1.0, size=(*shape, 2)), np.stack((np.cos(angle), np.sin(angle)), -1)), -1)
+
+
 def random_point(controller: MpcController, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     n, m = controller.n, controller.m
     w = rng.normal(scale=0.5, size=controller.n_w)
     ref = rng.normal(scale=0.5, size=(n + 1, 3))
-    obs = rng.uniform(-1.0, 1.0, size=(m, 2))
-    p = controller.parameters(rng.normal(size=3), ref, obs, rng.normal(size=3))
+    planes = random_planes(rng, (n + 1, m))  # a different set for every state
+    p = controller.parameters(rng.normal(size=3), ref, planes, rng.normal(size=3))
     return w, p
 
 
@@ -73,6 +82,29 @@ def test_cost_matches_the_numpy_transcription(ipopt: MpcController) -> None:
     for seed in range(3):
         w, p = random_point(ipopt, seed)
         assert float(ipopt.objective(w, p)) == pytest.approx(numpy_cost(w, p, ipopt.n, ipopt.m), rel=1e-10)
+
+
+def test_parameters_lay_out_per_state_planes_and_broadcast_one_set(ipopt: MpcController) -> None:
+    rng = np.random.default_rng(4)
+    n, m = ipopt.n, ipopt.m
+    x0, ref, u_prev = rng.normal(size=3), rng.normal(size=(n + 1, 3)), rng.normal(size=3)
+    planes = random_planes(rng, (n + 1, m))
+    got = unpack(ipopt.parameters(x0, ref, planes, u_prev), n, m)
+    np.testing.assert_array_equal(got[0], x0)
+    np.testing.assert_array_equal(got[1], ref)
+    np.testing.assert_array_equal(got[2], planes)
+    np.testing.assert_array_equal(got[3], u_prev)
+    assert got[4] == MpcParams(horizon=N).theta()
+    shared = ipopt.parameters(x0, ref, planes[3], u_prev)  # (M, 4): the same planes for every state
+    np.testing.assert_array_equal(unpack(shared, n, m)[2], np.broadcast_to(planes[3], (n + 1, m, 4)))
+    # Only state k's planes act on state k: moving state 0's planes changes stage 0 alone.
+    w = rng.normal(scale=0.5, size=ipopt.n_w)
+    moved = planes.copy()
+    moved[0, :, :2] += 0.3
+    p_moved = ipopt.parameters(x0, ref, moved, u_prev)
+    assert float(ipopt.objective(w, p_moved)) == pytest.approx(numpy_cost(w, p_moved, n, m), rel=1e-10)
+    with pytest.raises(MpcInputError, match="obstacles"):
+        ipopt.parameters(x0, ref, np.zeros((m, 2)), u_prev)
 
 
 def test_gradient_matches_central_finite_differences(ipopt: MpcController) -> None:
@@ -91,23 +123,42 @@ def test_gradient_matches_central_finite_differences(ipopt: MpcController) -> No
     np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-4)
 
 
-def test_gauss_newton_hessian_is_psd_and_exact_without_obstacles_or_yaw_error(rti: MpcController) -> None:
+def planes_at(states: np.ndarray, m: int, offset_m: float) -> np.ndarray:
+    """M half-planes (N+1, M, 4) per state, each ``offset_m`` from the state along its own normal."""
+    angle = np.linspace(0.0, 2.0 * math.pi, m, endpoint=False)
+    normal = np.stack((np.cos(angle), np.sin(angle)), axis=1)
+    point = states[:, None, :2] - offset_m * normal[None, :, :]
+    return np.concatenate((point, np.broadcast_to(normal, point.shape)), axis=-1)
+
+
+def test_gauss_newton_hessian_is_psd_and_exact_where_the_barrier_is_convex(rti: MpcController) -> None:
     import casadi as ca
 
     w, p = random_point(rti, 11)
     lam_g = np.zeros(rti.n_g)
     hess = np.asarray(rti.gauss_newton_hessian(w, p, 1.0, lam_g))
     assert np.min(np.linalg.eigvalsh(hess)) > -1e-8
-    # Far obstacles and zero yaw error: the model equals the exact Hessian of the cost.
-    states, controls = rti.split(w)
+    # Zero yaw error and planes beyond r_obs: b'' > 0 everywhere, so the model is the exact Hessian
+    # of the cost (the dynamics' curvature is not part of it: lam_g = 0).
+    states, _ = rti.split(w)
     ref = states.copy()
     ref[:, :2] += 0.3
-    p_far = rti.parameters(states[0], ref, np.full((rti.m, 2), 1e3), np.zeros(3))
-    w_sym = ca.SX.sym("w", rti.n_w)
-    exact = ca.Function("h", [w_sym], [ca.hessian(rti.objective(w_sym, p_far), w_sym)[0]])
-    np.testing.assert_allclose(
-        np.asarray(rti.gauss_newton_hessian(w, p_far, 1.0, lam_g)), np.asarray(exact(w)), atol=1e-9
-    )
+    w_sym, p_sym = ca.SX.sym("w", rti.n_w), ca.SX.sym("p", rti.n_p)
+    exact = ca.Function("h", [w_sym, p_sym], [ca.hessian(rti.objective(w_sym, p_sym), w_sym)[0]])
+    r_obs = MpcParams().r_obs
+
+    def model_and_exact(offset_m: float) -> tuple[np.ndarray, np.ndarray]:
+        p_at = rti.parameters(states[0], ref, planes_at(states, rti.m, offset_m), np.zeros(3))
+        return np.asarray(rti.gauss_newton_hessian(w, p_at, 1.0, lam_g)), np.asarray(exact(w, p_at))
+
+    model, exact_far = model_and_exact(r_obs + 0.3)
+    np.testing.assert_allclose(model, exact_far, atol=1e-9)
+    sentinel, exact_sentinel = model_and_exact(1e3)
+    assert np.max(np.abs(exact_far - exact_sentinel)) > 1.0  # the barrier's curvature is really in it
+    # Planes inside r_obs: b'' < 0, clipped to zero; the model is the barrier-free Hessian.
+    model_near, exact_near = model_and_exact(r_obs - 0.3)
+    np.testing.assert_allclose(model_near, exact_sentinel, atol=1e-9)
+    assert np.min(np.linalg.eigvalsh(exact_near)) < -1.0 < np.min(np.linalg.eigvalsh(model_near))
 
 
 def test_controls_respect_the_bounds(ipopt: MpcController) -> None:
@@ -191,11 +242,10 @@ def test_solver_failure_is_reported_not_raised() -> None:
 
 def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> None:
     w, p = random_point(ipopt, 5)
-    x0, ref = p[:3], p[3 : 3 + 3 * (N + 1)].reshape(N + 1, 3)
-    obs = p[3 + 3 * (N + 1) : 3 + 3 * (N + 1) + 2 * ipopt.m].reshape(ipopt.m, 2)
+    x0, ref, planes, u_prev, _ = unpack(p, N, ipopt.m)
     ipopt.set_weights({"Q_x": 400.0, "r_obs": 0.8})
     try:
-        p_new = ipopt.parameters(x0, ref, obs, p[-14:-11])
+        p_new = ipopt.parameters(x0, ref, planes, u_prev)
         assert float(ipopt.objective(w, p_new)) == pytest.approx(numpy_cost(w, p_new, N, ipopt.m), rel=1e-10)
         assert dict(zip(TUNABLE_NAMES, p_new[-11:], strict=True))["Q_x"] == 400.0
         with pytest.raises(MpcInputError, match="bounds"):

@@ -13,7 +13,7 @@ from services.mpc.reference import (
     FAR_SENTINEL_M,
     advancing_start,
     closest_arc_length,
-    nearest_obstacles,
+    horizon_obstacles,
     reference_trajectory,
     wrap_angle,
 )
@@ -74,40 +74,79 @@ def test_advancing_start_is_clipped_between_the_robot_and_the_lead() -> None:
     assert advancing_start(path, (2.0, 0.0), (1.0, 0.0), max_lead_m=1.0) == pytest.approx(2.0)
 
 
-def test_nearest_obstacles_matches_a_brute_force_per_sector_search() -> None:
+def brute_force_half_planes(
+    cloud: np.ndarray, position: np.ndarray, M: int, radius: float, candidates: int, voxel_m: float
+) -> list[tuple[float, float, float, float]]:
+    """The documented greedy selection, by plain loops: thin to the first return per voxel, keep the
+    ``candidates`` nearest within ``radius``, then repeatedly take the nearest uncovered return."""
+    cells: dict[tuple[int, int], tuple[float, float]] = {}
+    for x, y in cloud[:, :2]:
+        if math.isfinite(x) and math.isfinite(y):
+            cells.setdefault((math.floor(x / voxel_m), math.floor(y / voxel_m)), (x, y))
+    ranked = sorted((math.dist(p, position), p) for p in cells.values())
+    alive = [p for dist, p in ranked if dist <= radius][:candidates]
+    planes: list[tuple[float, float, float, float]] = []
+    while alive and len(planes) < M:
+        px, py = alive.pop(0)  # the nearest one left
+        length = math.dist((px, py), position)
+        nx, ny = (position[0] - px) / length, (position[1] - py) / length
+        planes.append((px, py, nx, ny))
+        alive = [(qx, qy) for qx, qy in alive if nx * (qx - px) + ny * (qy - py) > voxel_m]
+    return planes
+
+
+def is_sentinel(plane: np.ndarray, position: np.ndarray) -> bool:
+    """A unit-normal plane facing ``position`` from at least FAR_SENTINEL_M away."""
+    return bool(np.isclose(np.hypot(*plane[2:]), 1.0) and plane[2:] @ (position - plane[:2]) >= FAR_SENTINEL_M)
+
+
+@pytest.mark.parametrize(("candidates", "voxel_m"), [(128, 0.1), (30, 0.1), (10_000, 0.02)])
+def test_horizon_obstacles_match_a_brute_force_greedy_search_per_position(candidates: int, voxel_m: float) -> None:
     rng = np.random.default_rng(3)
-    cloud = rng.uniform(-4, 4, size=(300, 3))
-    pose = np.array([0.5, -0.2, 1.0])
-    got = nearest_obstacles(cloud, pose, M=12, radius=3.0)
-    expected = []
-    for point in cloud[:, :2]:
-        offset = point - pose[:2]
-        sector = min(int((math.atan2(offset[1], offset[0]) + math.pi) / (2 * math.pi) * 12), 11)
-        expected.append((sector, float(np.hypot(*offset)), tuple(point)))
-    nearest = {}
-    for sector, dist, point in sorted(expected, key=lambda e: e[1]):
-        if dist <= 3.0:
-            nearest.setdefault(sector, (dist, point))
-    want = sorted(nearest.values())
-    real = got[np.hypot(*(got - pose[:2]).T) < 100]
-    np.testing.assert_allclose(sorted(map(tuple, real), key=lambda p: np.hypot(*(np.array(p) - pose[:2]))),
-                               [p for _, p in want])
+    cloud = np.vstack((rng.uniform(-4, 4, size=(300, 3)), rng.normal(0.0, 0.4, size=(200, 3))))
+    cloud[[5, 17]] = np.nan  # invalid returns are ignored
+    positions = rng.uniform(-1.5, 1.5, size=(8, 2))
+    got = horizon_obstacles(cloud, positions, M=4, radius=3.0, candidates=candidates, voxel_m=voxel_m)
+    assert got.shape == (8, 4, 4)
+    used = []
+    for k, position in enumerate(positions):
+        want = brute_force_half_planes(cloud, position, 4, 3.0, candidates, voxel_m)
+        used.append(len(want))
+        np.testing.assert_allclose(got[k, : len(want)], np.reshape(want, (-1, 4)), atol=1e-12)
+        assert all(is_sentinel(got[k, j], position) for j in range(len(want), 4))
+    assert max(used) == 4 and min(used) >= 2  # full and partly filled slot sets: not vacuous
 
 
-def test_nearest_obstacles_keeps_both_walls_of_a_corridor() -> None:
-    xs = np.linspace(-3, 3, 200)
-    cloud = np.vstack([np.column_stack([xs, np.full_like(xs, 0.6)]), np.column_stack([xs, np.full_like(xs, -0.9)])])
-    got = nearest_obstacles(cloud, (0.0, 0.0, 0.0), M=12, radius=3.0)
-    real = got[np.hypot(*got.T) < 100]
-    assert (real[:, 1] > 0).any() and (real[:, 1] < 0).any()
-
-
-def test_nearest_obstacles_fills_missing_slots_with_far_sentinels() -> None:
+def test_horizon_obstacles_fill_unused_slots_with_far_sentinels() -> None:
     cloud = np.array([[1.0, 0.0], [0.0, 2.0], [9.0, 9.0], [np.nan, 0.0]])
-    got = nearest_obstacles(cloud, (0.0, 0.0, 0.0), M=4, radius=3.0)
-    np.testing.assert_allclose(got[:2], [[1.0, 0.0], [0.0, 2.0]])
-    assert np.all(np.hypot(*got[2:].T) >= FAR_SENTINEL_M)
-    assert np.all(np.hypot(*nearest_obstacles(np.empty((0, 2)), (0, 0, 0), 3, 3.0).T) >= FAR_SENTINEL_M)
+    positions = np.array([[0.0, 0.0], [0.0, 4.9]])
+    got = horizon_obstacles(cloud, positions, M=4, radius=3.0)
+    # From the origin: the plane x <= 1 does not cover (0, 2), which gets its own, y <= 2.
+    np.testing.assert_allclose(got[0, :2], [[1.0, 0.0, -1.0, 0.0], [0.0, 2.0, 0.0, -1.0]])
+    # From (0, 4.9) only (0, 2) is within 3 m.
+    np.testing.assert_allclose(got[1, 0], [0.0, 2.0, 0.0, 1.0])
+    assert all(is_sentinel(got[k, j], positions[k]) for k, j in [(0, 2), (0, 3), (1, 1), (1, 2), (1, 3)])
+    empty = horizon_obstacles(np.empty((0, 3)), positions, M=3, radius=3.0)
+    assert all(is_sentinel(empty[k, j], positions[k]) for k in range(2) for j in range(3))
+
+
+def test_horizon_obstacles_keep_both_corridor_walls_for_every_state() -> None:
+    # Walls y = 0.6 and y = -0.9 sampled every 3 cm at 8 heights (a LiDAR's rings), 2 mm range noise.
+    rng = np.random.default_rng(5)
+    xs = np.linspace(-3.0, 8.0, 367)
+    wall = [np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z)]) for y in (0.6, -0.9) for z in range(8)]
+    cloud = np.vstack(wall) + rng.normal(0.0, 0.002, size=(16 * 367, 3))
+    # A predicted trajectory down the corridor drifting across its centre line (y = -0.15).
+    positions = np.column_stack([np.linspace(0.0, 5.0, 51), np.linspace(-0.5, 0.3, 51)])
+    got = horizon_obstacles(cloud, positions, M=12, radius=3.0)
+    for k, (x, y) in enumerate(positions):
+        real = ~np.array([is_sentinel(plane, positions[k]) for plane in got[k]])
+        d = np.einsum("ij,ij->i", got[k, :, 2:], (x, y) - got[k, :, :2])  # signed distance per slot
+        upper, lower = real & (got[k, :, 1] > 0.5), real & (got[k, :, 1] < -0.8)
+        assert upper.any() and lower.any() and np.all(upper | lower | ~real)
+        # The nearest plane of each wall is the wall itself, to within the thinning and the noise.
+        assert np.min(d[upper]) == pytest.approx(0.6 - y, abs=0.01)
+        assert np.min(d[lower]) == pytest.approx(y + 0.9, abs=0.01)
 
 
 @pytest.mark.parametrize(
@@ -117,8 +156,12 @@ def test_nearest_obstacles_fills_missing_slots_with_far_sentinels() -> None:
         (lambda: reference_trajectory(np.zeros((0, 2)), (0, 0, 0), 0.6, 10, 0.1), "shape"),
         (lambda: reference_trajectory(np.zeros((2, 2)), (0, 0), 0.6, 10, 0.1), "x0"),
         (lambda: reference_trajectory(np.array([[0, 0], [np.inf, 0]]), (0, 0, 0), 0.6, 10, 0.1), "non-finite"),
-        (lambda: nearest_obstacles(np.zeros((4, 4)), (0, 0, 0), 3, 3.0), "shape"),
-        (lambda: nearest_obstacles(np.zeros((4, 2)), (0, 0, 0), 0, 3.0), "M >= 1"),
+        (lambda: horizon_obstacles(np.zeros((4, 4)), np.zeros((2, 2)), 3, 3.0), "shape"),
+        (lambda: horizon_obstacles(np.zeros((4, 2)), np.zeros((2, 2)), 0, 3.0), "M >= 1"),
+        (lambda: horizon_obstacles(np.zeros((4, 2)), np.zeros((2, 2)), 3, 3.0, candidates=0), "candidates"),
+        (lambda: horizon_obstacles(np.zeros((4, 2)), np.zeros((2, 2)), 3, 3.0, voxel_m=0.0), "voxel_m"),
+        (lambda: horizon_obstacles(np.zeros((4, 2)), np.zeros(2), 3, 3.0), "positions"),
+        (lambda: horizon_obstacles(np.zeros((4, 2)), np.array([[0.0, np.nan]]), 3, 3.0), "positions"),
     ],
 )
 def test_bad_input_raises_value_error(call: object, message: str) -> None:

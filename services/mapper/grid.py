@@ -17,6 +17,14 @@ anywhere inside a cell then sets that cell to 1, so every cell a wall passes thr
 Those cells form a 4-connected chain, which 8-connected A* cannot cross diagonally. The hard
 obstacle radius is ``r_c + sigma * Phi^-1(1 - P_thresh / 2)`` (0.238 m with the defaults).
 
+Grazing walls. A LiDAR sweeping a wall at a shallow angle leaves returns far apart along it (at
+5 m range and 15 degrees incidence, 2-degree azimuth steps land 0.7 m apart), and a chain of
+blocked discs with gaps is no wall: A* slipped through and the robot oscillated at the fence.
+``densify`` therefore joins each return to its nearest neighbours closer than ``bridge_gap_m``
+with points every half cell before the distances are taken. Openings narrower than the gap are
+closed; with the defaults (0.7 m) those are narrower than the robot plus its contact radius on
+each side anyway, so no passable door is lost.
+
 Conventions: the grid is square, of side ``2 * half_width_m``, its lower-left corner snapped to a
 multiple of the resolution so that cells do not shift by fractions of a cell from scan to scan.
 Cell ``(ix, iy)`` has its centre at ``origin + (i + 0.5) * resolution`` and is stored at
@@ -223,6 +231,29 @@ def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArr
     return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
 
 
+def densify(points_xy: FloatArray, max_gap: float, step: float, neighbours: int = 4) -> FloatArray:
+    """Points (thinned to one per ``step`` cell) plus points every ``step`` on each segment joining a
+    point to one of its ``neighbours`` nearest within ``max_gap``."""
+    if len(points_xy) < 2 or max_gap <= step:
+        return points_xy
+    # One point per half-step cell first: returns of stacked rings share (x, y) and would use up the neighbours.
+    _, first = np.unique(np.floor(points_xy / step).astype(np.int64), axis=0, return_index=True)
+    points_xy = points_xy[np.sort(first)]
+    k = min(neighbours + 1, len(points_xy))
+    distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=max_gap)
+    pairs = (np.isfinite(distance) & (distance > step))[:, 1:]
+    rows, cols = np.nonzero(pairs)
+    if len(rows) == 0:
+        return points_xy
+    a, b = points_xy[rows], points_xy[index[rows, cols + 1]]
+    fractions = np.arange(1, math.ceil(max_gap / step)) * step / max_gap  # up to max_gap in steps
+    lengths = distance[rows, cols + 1]
+    t = fractions[None, :] * (max_gap / lengths[:, None])  # (pairs, S) along each segment, in [0, 1) used
+    inside = t < 1.0
+    filled = a[:, None, :] + t[..., None] * (b - a)[:, None, :]
+    return np.vstack([points_xy, filled[inside]])
+
+
 def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> OccupancyGrid:
     """The occupancy grid around ``center_xy`` from filtered returns (N, 3) or (N, 2), world frame.
 
@@ -237,6 +268,7 @@ def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> O
     cells = np.column_stack([ix.ravel(), iy.ravel()])
     centers = _centers(origin, params.resolution_m, cells)
     # Beyond r_c + 8 sigma, P = 2 * (1 - Phi(8)) < 1e-15: treated as no return at all.
-    distance = nearest_return_distance(centers, cloud[:, :2], _contact_radius(params) + 8.0 * params.sigma_m)
+    returns = densify(cloud[:, :2], params.bridge_gap_m, params.resolution_m / 2.0)
+    distance = nearest_return_distance(centers, returns, _contact_radius(params) + 8.0 * params.sigma_m)
     prob = occupancy_from_distance(distance, params).reshape(n, n).astype(np.float32)
     return OccupancyGrid(origin_xy=origin, resolution=params.resolution_m, prob=prob, p_thresh=params.p_thresh)

@@ -2,16 +2,22 @@
 
 Problem (built once per controller, in SX; each tick only parameter values change):
 
-    min  sum_{k<N} [e_k'Q e_k + u_k'R u_k + R_jerk |u_k - u_{k-1}|^2 + J_obs(x_k)]
-         + Q_T e_N'Q e_N + J_obs(x_N)
+    min  sum_{k<N} [e_k'Q e_k + u_k'R u_k + R_jerk |u_k - u_{k-1}|^2 + J_obs,k(x_k)]
+         + Q_T e_N'Q e_N + J_obs,N(x_N)
     s.t. x_0 = x0,  x_{k+1} = f(x_k, u_k) (holonomic forward Euler, eq. 11),  u in the box
 
-with u_{-1} the previously applied command, J_obs the sigmoid barrier in its tanh form
-W/2 (1 - tanh(alpha/2 (d - r))) over the M nearest LiDAR points (eq. 14), and every weight a
-parameter, so a tuner can change theta without a rebuild. The reference (eq. 15) starts where
-the previous tick's reference expected to be, at most ``ref_max_lead_m`` ahead of the closest
-path point (``reference.advancing_start``; re-anchoring every tick stalled the robot in front
-of obstacles beside the path).
+with u_{-1} the previously applied command and every weight a parameter, so a tuner can change
+theta without a rebuild. J_obs,k is the sigmoid barrier of eq. 14 in its tanh form,
+W/2 (1 - tanh(alpha/2 (d - r))), summed over the M half-planes (p_j, n_j) of state k, with
+d = n_j'(x_k - p_j) the signed distance to plane j. The planes are parameters (4 x M(N+1),
+state-major), chosen each tick around the warm-start positions of the predicted states
+(``reference.horizon_obstacles``). This is a deliberate change from the paper, which applies the
+barrier to the Euclidean distances to the M returns nearest to the robot's current position, for
+every state; the measured reasons are in the docstring of ``services.mpc.reference``.
+
+The reference (eq. 15) starts where the previous tick's reference expected to be, at most
+``ref_max_lead_m`` ahead of the closest path point (``reference.advancing_start``; re-anchoring
+every tick stalled the robot in front of obstacles beside the path).
 
 Yaw error: the quadratic term on e_psi uses the smooth periodic 2 (1 - cos e_psi) instead of
 e_psi^2. It equals e_psi^2 to fourth order, has no 2*pi jump at +-pi (the reference code's bug)
@@ -25,10 +31,11 @@ Solvers (``MpcParams.solver``), behind the same ``solve``:
   The Hessian is a convex generalised Gauss-Newton model built here (see ``_barrier_curvature``)
   rather than CasADi's convexify: "regularize" shifts the whole Hessian by a Gershgorin bound
   and damped the steps so much that even 3 SQP iterations per tick stayed 4.6 cm from IPOPT in
-  the corridor benchmark (Gauss-Newton, 1 iteration: 2.3 cm there, 0.7 cm overall), and the
-  eigen-based strategies fail in CasADi 3.8.2 (they crash ``stats()`` here; elsewhere they were
-  seen to return the initial guess). QP solver osqp (eps 1e-4: looser changed no trajectory);
-  qrqp was faster at the median but showed 30 ms spikes at p99, as others saw before.
+  the corridor benchmark (Gauss-Newton, 1 iteration: 2.3 cm there; both measured with the
+  earlier point barrier), and the eigen-based strategies fail in CasADi 3.8.2 (they crash
+  ``stats()`` here; elsewhere they were seen to return the initial guess). QP solver osqp
+  (eps 1e-4: looser changed no trajectory); qrqp was faster at the median but showed 30 ms
+  spikes at p99, as others saw before.
   RTI needs a converged point to start from: the first tick of an episode, and the tick after a
   failure, are full IPOPT solves. A poor step falls back to a full IPOPT solve in the same tick:
   non-finite values; a residual max |x_0 - x0, x_{k+1} - f(x_k, u_k)| above ``RTI_MAX_RESIDUAL``
@@ -61,7 +68,6 @@ FloatArray = NDArray[np.float64]
 
 NX = 3  # state (p_x [m], p_y [m], psi [rad])
 NU = 3  # control (v_x [m/s], v_y [m/s], omega [rad/s]), body frame
-DIST_EPS = 1e-6  # epsilon under the barrier's square root [m^2] (eq. 14)
 
 # RTI step acceptance (see module docstring). The residual is max |x_0 - x0, x_{k+1} - f(x_k, u_k)|
 # [m or rad] after the step; a good warm-started step leaves it below 1e-3.
@@ -162,7 +168,8 @@ class MpcController:
     """The MPC of eqs. 11-14 for one robot: build once, then ``solve`` every tick.
 
     Not thread-safe (it owns the warm start). Decision vector: all states then all controls,
-    column by column; parameter vector: x0, reference, obstacles, u_prev, theta.
+    column by column; parameter vector: x0 (3), reference (N+1, 3), barrier half-planes
+    (N+1, M, 4) = (px, py, nx, ny) per state, u_prev (3), theta (11), each flattened row-major.
     """
 
     def __init__(self, params: MpcParams, limits: RobotLimits) -> None:
@@ -216,9 +223,9 @@ class MpcController:
 
         # RTI Hessian: a convex (generalised Gauss-Newton) model of the Lagrangian's. The quadratic
         # part is exact; 2(1 - cos e) = (2 sin(e/2))^2 gets its Gauss-Newton curvature
-        # 2 cos^2(e/2); each barrier term keeps its radial curvature where positive and drops the
-        # (always negative) tangential one, an exact per-term eigenvalue clip; the dynamics'
-        # second derivatives are dropped. PSD by construction: no convexify step is needed.
+        # 2 cos^2(e/2); each half-plane barrier term has the rank-one Hessian b''(d) n n', kept where
+        # b'' > 0 and dropped elsewhere (an exact per-term eigenvalue clip); the dynamics' second
+        # derivatives are dropped. PSD by construction: no convexify step is needed.
         hess = ca.hessian(quadratic, w)[0]
         for k in range(n + 1):
             i = NX * k
@@ -264,7 +271,10 @@ class MpcController:
         self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray
     ) -> FloatArray:
         """The NLP parameter vector; ``obstacles`` is (N+1, M, 4) half-planes, or (M, 4) for every state."""
-        per_state = np.broadcast_to(np.asarray(obstacles, dtype=np.float64), (self.n + 1, self.m, 4))
+        planes = np.asarray(obstacles, dtype=np.float64)
+        if planes.shape not in ((self.n + 1, self.m, 4), (self.m, 4)):
+            raise MpcInputError(f"obstacles must be ({self.n + 1}, {self.m}, 4) or ({self.m}, 4), got {planes.shape}")
+        per_state = np.broadcast_to(planes, (self.n + 1, self.m, 4))
         return np.concatenate((x0, reference.reshape(-1), per_state.reshape(-1), u_prev, self._theta))
 
     def split(self, w: FloatArray) -> tuple[FloatArray, FloatArray]:

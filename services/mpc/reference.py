@@ -10,15 +10,18 @@ forgives the wait). ``advancing_start`` therefore lets s0 keep advancing at v_re
 previous tick, at most ``ref_max_lead_m`` ahead of the closest point; the same robot then
 passes with 0.9 m clearance.
 
-``horizon_obstacles`` gives every predicted state its own M barrier points: in each of M angular
-sectors around the state's position (taken from the warm start), the nearest LiDAR return within
-the search radius; sectors without one hold far sentinels, so the NLP keeps one fixed parameter
-layout. Deliberate change from the paper, which takes the M returns nearest to the robot's current
-position for every state: (1) those points cluster around where the robot is now, so the barrier
-summed over the horizon rewards leaving the current position as fast as possible (the first
-control saturated every tick, measured); (2) in a corridor the M nearest all lie on the nearer
-wall, and the set jumps across when the robot drifts past the centre line, flipping the command
-between saturated extremes. Per-state sectors follow the prediction and see both walls at once.
+``horizon_obstacles`` gives every predicted state its own barrier: up to M half-planes around
+the state's warm-start position, found greedily from the nearest LiDAR returns (each plane faces
+the position and covers the returns behind it); unused slots hold far sentinels, so the NLP keeps
+one fixed parameter layout. The barrier of eq. 14 is applied to the signed distance to each
+half-plane. Deliberate change from the paper, which applies it to the distances to the M returns
+nearest to the robot's current position, for every state. Measured here: (1) those returns cluster
+where the robot is now, so the barrier summed over the horizon rewards leaving the current
+position as fast as possible (the first control saturated every tick); (2) in a corridor the M
+nearest lie on the nearer wall and the set jumps across as the robot drifts past the centre
+line, flipping the command between saturated extremes; (3) any sparse set of points makes a
+bumpy barrier along a wall, and 2 mm of range noise moved the optimum by the full vy bound.
+Half-planes follow the prediction, see both walls at once, and are flat along a wall.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial import cKDTree
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from shared.geometry import wrap_angle
 
@@ -123,53 +126,27 @@ def reference_trajectory(
     return ref
 
 
-def nearest_obstacles(points: object, x0: object, M: int, radius: float) -> FloatArray:
-    """Barrier points (M, 2) [m]: in each of M equal angular sectors around the robot, the return
-    of ``points`` (P, 2 or 3) nearest to it within ``radius``.
-
-    Deliberate change from the paper's "M nearest returns": in a corridor the M nearest returns
-    all lie on the nearer wall, so the barrier pushes the robot to the other wall until that one
-    is nearer and the whole set jumps across; the MPC then flips between saturated commands every
-    tick. One point per sector keeps both walls (and every direction) in the barrier at once and
-    changes continuously as the robot moves. Sectors without a return within ``radius`` hold far
-    sentinels ``FAR_SENTINEL_M`` away from the robot, where the barrier and its gradient vanish.
-    """
-    pose = _as_pose(x0)
-    cloud = np.asarray(points, dtype=np.float64)
-    if cloud.size == 0:
-        cloud = np.empty((0, 2))
-    if cloud.ndim != 2 or cloud.shape[1] not in (2, 3):
-        raise ValueError(f"obstacle points must have shape (P, 2) or (P, 3), got {cloud.shape}")
-    if M < 1 or not radius > 0.0:
-        raise ValueError(f"need M >= 1 and radius > 0, got M={M}, radius={radius}")
-    xy = cloud[:, :2]
-    xy = xy[np.all(np.isfinite(xy), axis=1)]
-    offset = xy - pose[:2]
-    dist2 = np.sum(offset**2, axis=1)
-    inside = np.flatnonzero(dist2 <= radius * radius)
-    inside = inside[np.argsort(dist2[inside], kind="stable")]
-    angle = np.arctan2(offset[inside, 1], offset[inside, 0])
-    sector = np.minimum(((angle + math.pi) / (2.0 * math.pi) * M).astype(int), M - 1)
-    _, first = np.unique(sector, return_index=True)  # the nearest point of each occupied sector
-    chosen = inside[np.sort(first)]
-    out = np.empty((M, 2))
-    out[:] = pose[:2] + FAR_SENTINEL_M
-    out[: len(chosen)] = xy[chosen]
-    return out
-
-
-def horizon_obstacles(points: object, positions: object, M: int, radius: float, candidates: int = 48) -> FloatArray:
+def horizon_obstacles(
+    points: object, positions: object, M: int, radius: float, candidates: int = 128, voxel_m: float = 0.1
+) -> FloatArray:
     """Barrier half-planes (K, M, 4) = (px, py, nx, ny) of each position (K, 2) [m].
 
-    Slot j holds the return p of ``points`` (P, 2 or 3) nearest to the position in angular sector
-    j (of M around it) within ``radius``, searched among its ``candidates`` nearest returns, and
-    the unit normal n from p towards the position. Empty slots hold far sentinels.
+    For each position, greedily (as in safe-flight-corridor decompositions): take the nearest
+    return p within ``radius``, add the half-plane through p with the unit normal n from p towards
+    the position, drop every return that half-plane already covers (n'(q - p) <= ``voxel_m``: within
+    a cell of the plane or behind it, so range noise does not split a wall into many planes), repeat with
+    the nearest return left, at most M times. A straight wall thus gives one plane whose normal is
+    the wall's, a corridor two, a pole one. Returns are thinned to one per ``voxel_m`` cell and the
+    search looks at the ``candidates`` nearest. Unused slots hold far sentinels.
     """
     where = np.asarray(positions, dtype=np.float64)
     if where.ndim != 2 or where.shape[1] != 2 or not np.all(np.isfinite(where)):
         raise ValueError(f"positions must be finite (K, 2), got shape {where.shape}")
-    if M < 1 or not radius > 0.0:
-        raise ValueError(f"need M >= 1 and radius > 0, got M={M}, radius={radius}")
+    if M < 1 or candidates < 1 or not (radius > 0.0 and voxel_m > 0.0):
+        raise ValueError(
+            f"need M >= 1, candidates >= 1, radius > 0 and voxel_m > 0, got M={M}, candidates={candidates}, "
+            f"radius={radius}, voxel_m={voxel_m}"
+        )
     cloud = np.asarray(points, dtype=np.float64)
     if cloud.size == 0:
         cloud = np.empty((0, 2))
@@ -181,20 +158,25 @@ def horizon_obstacles(points: object, positions: object, M: int, radius: float, 
     out[:, :, 2:] = math.sqrt(0.5)  # sentinel: a plane ~1.4 km away, facing the position
     if len(xy) == 0:
         return out
+    _, keep = np.unique(np.floor(xy / voxel_m).astype(np.int64), axis=0, return_index=True)
+    xy = xy[np.sort(keep)]
     k = min(candidates, len(xy))
     dist, index = cKDTree(xy).query(where, k=k, distance_upper_bound=radius)
-    dist, index = dist.reshape(len(where), k), index.reshape(len(where), k)  # ascending distance per row
-    found = np.isfinite(dist)
-    chosen = xy[np.where(found, index, 0)]
-    offset = chosen - where[:, None, :]
-    sector = np.minimum(((np.arctan2(offset[..., 1], offset[..., 0]) + math.pi) / (2 * math.pi) * M).astype(int), M - 1)
-    rows = np.broadcast_to(np.arange(len(where))[:, None], sector.shape)
-    key = np.where(found, rows * M + sector, -1).ravel()
-    keys, first = np.unique(key, return_index=True)  # row-major order: the first hit is the nearest
-    keys, first = keys[keys >= 0], first[keys >= 0]
-    point = chosen.reshape(-1, 2)[first]
-    away = -offset.reshape(-1, 2)[first]
-    length = np.maximum(np.hypot(away[:, 0], away[:, 1]), 1e-9)
-    out[keys // M, keys % M, :2] = point
-    out[keys // M, keys % M, 2:] = away / length[:, None]
+    dist, index = dist.reshape(len(where), k), index.reshape(len(where), k)
+    alive = np.isfinite(dist)  # (K, C) candidates not yet covered by a plane
+    candidate = xy[np.where(alive, index, 0)]  # (K, C, 2)
+    rows = np.arange(len(where))
+    for slot in range(M):
+        if not alive.any():
+            break
+        nearest = np.argmin(np.where(alive, dist, np.inf), axis=1)
+        has = alive[rows, nearest]
+        point = candidate[rows, nearest]
+        normal = where - point
+        normal /= np.maximum(np.hypot(normal[:, 0], normal[:, 1]), 1e-9)[:, None]
+        out[has, slot, :2] = point[has]
+        out[has, slot, 2:] = normal[has]
+        ahead = np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
+        alive &= ahead | ~has[:, None]
+        alive[rows, nearest] = False
     return out

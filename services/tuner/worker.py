@@ -125,6 +125,7 @@ class Slot:
         self.watcher = AliveWatcher(worker.local, self.keys)
         self.token: zenoh.LivelinessToken | None = None
         self.started_at = 0.0
+        self.restart = threading.Event()  # set by the slot thread when its sim stopped answering
         self.queryable = worker.farm.declare_queryable(slot_jobs_key(worker.worker_id, index))
         self.thread = threading.Thread(target=self._serve, name=f"slot-{index}", daemon=True)
 
@@ -138,24 +139,32 @@ class Slot:
         self.thread.start()
 
     def watch(self) -> None:
-        """Main thread, every few 100 ms: restart crashed services, keep the token in step."""
+        """Main thread, every few 100 ms: restart crashed or hung services, keep the token in step."""
         for event in self.supervisor.poll():
             log.info("slot %s: %s", self.name, event)
-        ready = not (set(self.expected) - self.watcher.alive)
-        if ready and self.token is None:
-            self.token = self.worker.farm.liveliness().declare_token(slot_token(self.worker.worker_id, self.index))
-            log.info("slot %s: ready after %.1f s", self.name, time.monotonic() - self.started_at)
-        elif not ready and self.token is not None:
-            self.token.undeclare()
-            self.token = None
-            self.started_at = time.monotonic()
-            log.warning("slot %s: not ready (missing %s)", self.name, sorted(set(self.expected) - self.watcher.alive))
-        elif not ready and time.monotonic() - self.started_at > READY_TIMEOUT_S:
-            log.warning("slot %s: not alive after %.0f s; restarting its services", self.name, READY_TIMEOUT_S)
+        missing = set(self.expected) - self.watcher.alive
+        if self.restart.is_set() or (missing and time.monotonic() - self.started_at > READY_TIMEOUT_S):
+            why = "its sim stopped answering" if self.restart.is_set() else f"not alive after {READY_TIMEOUT_S:.0f} s"
+            log.warning("slot %s: %s; restarting its services", self.name, why)
+            self.restart.clear()
+            self.withdraw()
             self.supervisor.stop()
             self.supervisor = self.worker.make_supervisor(self.index)
             self.supervisor.start()
             self.started_at = time.monotonic()
+        elif not missing and self.token is None:
+            self.token = self.worker.farm.liveliness().declare_token(slot_token(self.worker.worker_id, self.index))
+            log.info("slot %s: ready after %.1f s", self.name, time.monotonic() - self.started_at)
+        elif missing and self.token is not None:
+            self.withdraw()
+            self.started_at = time.monotonic()
+            log.warning("slot %s: not ready (missing %s)", self.name, ", ".join(sorted(missing)))
+
+    def withdraw(self) -> None:
+        """Stop announcing the slot: the tuner sends it no more jobs."""
+        if self.token is not None:
+            self.token.undeclare()
+            self.token = None
 
     def _serve(self) -> None:
         """Slot thread: answer job queries one at a time (the FIFO keeps any second one waiting)."""
@@ -191,6 +200,7 @@ class Slot:
         """Run the episode on this slot's sim; the result, or why there is none."""
         replies = list(self.worker.local.get(self.keys.episode_run, payload=encode(request), timeout=timeout_s))
         if not replies:
+            self.restart.set()  # a sim that neither answers nor dies is hung: start the slot afresh
             return f"no episode result from {self.keys.episode_run} within {timeout_s:.0f} s"
         ok, err = replies[0].ok, replies[0].err
         if ok is None:
@@ -258,8 +268,7 @@ class Worker:
 
     def close(self) -> None:
         for slot in self.slots:
-            if slot.token is not None:
-                slot.token.undeclare()
+            slot.withdraw()
             slot.queryable.undeclare()
         self.token.undeclare()
         for slot in self.slots:
