@@ -132,6 +132,41 @@ class MpcSolution:
     reference: FloatArray  # (N+1, 3) the reference tracked this tick
 
 
+class _BufferedCall:
+    """A CasADi Function called through its zero-copy buffer, on float64 numpy arrays.
+
+    Why: the ordinary call converts every numpy argument to a DM element by element, about
+    0.13 us per entry in CasADi 3.8; the 4 x M(N+1) half-plane parameters (2,618 entries with the
+    defaults) made that 0.3 ms per call, a fifth of an RTI tick. Every input must be given on
+    every call (the buffer would otherwise keep pointing at the previous call's arrays).
+    """
+
+    def __init__(self, function: ca.Function, outputs: tuple[str, ...]) -> None:
+        self._buffer: Any  # casadi's stubs lack the one-argument (memoryview) form of set_arg
+        self._buffer, self._trigger = function.buffer()
+        self._inputs = {function.name_in(i): (i, function.nnz_in(i)) for i in range(function.n_in())}
+        self._outputs = [(function.index_out(name), name, function.nnz_out(name)) for name in outputs]
+
+    def __call__(self, **inputs: FloatArray | float) -> dict[str, FloatArray]:
+        if set(inputs) != set(self._inputs):
+            raise TypeError(f"need exactly the inputs {sorted(self._inputs)}, got {sorted(inputs)}")
+        alive = []  # the buffer holds raw pointers: keep the arrays until the call returns
+        for name, value in inputs.items():
+            index, size = self._inputs[name]
+            array = np.array(np.broadcast_to(np.asarray(value, dtype=np.float64), (size,)))
+            alive.append(array)
+            self._buffer.set_arg(index, array.data)
+        results = {name: np.empty(size) for _, name, size in self._outputs}
+        for index, name, _ in self._outputs:
+            self._buffer.set_res(index, results[name].data)
+        self._trigger()
+        return results
+
+    def stats(self) -> dict[str, Any]:
+        """Solver statistics: return status and iteration count of the last call (timers accumulate)."""
+        return dict(self._buffer.stats())
+
+
 def _barrier(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
     """Sum over barrier half-planes of W/2 (1 - tanh(alpha/2 (d - r))) (eq. 14, overflow-free form).
 
@@ -238,10 +273,14 @@ class MpcController:
             "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
         )
 
-        self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, {**IPOPT_OPTIONS, "ipopt.max_iter": params.max_iter})
+        results = ("x", "f", "g", "lam_x", "lam_g")
+        ipopt = ca.nlpsol("mpc_ipopt", "ipopt", nlp, {**IPOPT_OPTIONS, "ipopt.max_iter": params.max_iter})
+        self._ipopt = _BufferedCall(ipopt, results)
         self._rti = None
         if params.solver == "rti":
-            self._rti = ca.nlpsol("mpc_rti", "sqpmethod", nlp, {**RTI_OPTIONS, "hess_lag": self.gauss_newton_hessian})
+            options = {**RTI_OPTIONS, "hess_lag": self.gauss_newton_hessian}
+            self._rti = _BufferedCall(ca.nlpsol("mpc_rti", "sqpmethod", nlp, options), results)
+        self._cost = _BufferedCall(self.objective, ("J",))
         self._theta = np.array([params.theta()[name] for name in TUNABLE_NAMES])
         self._warm: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (w, lam_x, lam_g)
         self._expected: FloatArray | None = None  # last reference's state 1 (x, y) [m]
@@ -336,10 +375,10 @@ class MpcController:
             result, elapsed, iterations, status = self._ipopt_solve(guess, p)
             success = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
-        w = np.asarray(result["x"]).reshape(-1)
+        w = result["x"]
         success = success and bool(np.all(np.isfinite(w)))
         if success:
-            self._warm = (w, np.asarray(result["lam_x"]).reshape(-1), np.asarray(result["lam_g"]).reshape(-1))
+            self._warm = (w, result["lam_x"], result["lam_g"])
         else:
             self._warm = None
         states, controls = self.split(w)
@@ -349,12 +388,14 @@ class MpcController:
             solve_ms=elapsed,
             iterations=iterations,
             status=status,
-            cost=float(result["f"]),
+            cost=float(result["f"][0]),
             success=success,
             reference=reference,
         )
 
-    def _ipopt_solve(self, guess: tuple[FloatArray, ...], p: FloatArray) -> tuple[dict[str, Any], float, int, str]:
+    def _ipopt_solve(
+        self, guess: tuple[FloatArray, ...], p: FloatArray
+    ) -> tuple[dict[str, FloatArray], float, int, str]:
         w0, lam_x0, lam_g0 = guess
         start = time.perf_counter()
         result = self._ipopt(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
@@ -362,16 +403,16 @@ class MpcController:
         stats = self._ipopt.stats()
         return result, elapsed, int(stats.get("iter_count", 0)), str(stats.get("return_status", "unknown"))
 
-    def _rti_step(self, guess: tuple[FloatArray, ...], p: FloatArray) -> tuple[dict[str, Any] | None, float, str]:
+    def _rti_step(
+        self, guess: tuple[FloatArray, ...], p: FloatArray
+    ) -> tuple[dict[str, FloatArray] | None, float, str]:
         """One SQP step; the result, or ``None`` with the reason when the step is poor."""
         assert self._rti is not None
         w0, lam_x0, lam_g0 = guess
         start = time.perf_counter()
         result = self._rti(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
         elapsed = (time.perf_counter() - start) * 1e3
-        w = np.asarray(result["x"]).reshape(-1)
-        g = np.asarray(result["g"]).reshape(-1)
-        cost = float(result["f"])
+        w, g, cost = result["x"], result["g"], float(result["f"][0])
         stats = self._rti.stats()
         status = str(stats.get("return_status", "unknown"))
         if status not in ("Maximum_Iterations_Exceeded", "Solve_Succeeded"):
@@ -380,7 +421,7 @@ class MpcController:
             return None, elapsed, "non-finite"
         if float(np.max(np.abs(g))) > RTI_MAX_RESIDUAL:
             return None, elapsed, "residual"
-        guess_cost = float(self.objective(w0, p))
+        guess_cost = float(self._cost(w=w0, p=p)["J"][0])
         if cost > RTI_COST_JUMP * guess_cost + RTI_COST_SLACK:
             return None, elapsed, "cost-jump"
         return result, elapsed, "rti"

@@ -57,6 +57,13 @@ class PlannerNode:
         self.planned_at = -float("inf")
         self.goal_id = -1
 
+    def ahead_blocked(self, pose: Pose2D, grid: OccupancyGrid) -> bool:
+        """Whether the part of the current path still ahead of the robot runs into a blocked cell."""
+        assert self.path is not None
+        points = np.array(self.path.points)
+        nearest = int(np.argmin(np.hypot(points[:, 0] - pose.x, points[:, 1] - pose.y)))
+        return path_blocked(points[nearest:], grid, self.shell.params.grid.p_thresh)
+
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")
         grid_msg: OccupancyGridMsg | None = inputs.get("grid")
@@ -73,11 +80,7 @@ class PlannerNode:
         grid = grid_from_message(grid_msg, params.grid.p_thresh)
         stale = now - self.planned_at >= params.planner.period_s - 1e-9
         changed = goal.goal_id != self.goal_id
-        blocked = (
-            self.path is not None
-            and bool(self.path.points)
-            and path_blocked(np.array(self.path.points), grid, params.grid.p_thresh)
-        )
+        blocked = self.path is not None and bool(self.path.points) and self.ahead_blocked(pose, grid)
         if stale or changed or blocked or self.path is None or not self.path.points:
             self.shell.count("replans_blocked" if blocked and not stale else "replans")
             result = plan_step(

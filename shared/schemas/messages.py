@@ -234,6 +234,9 @@ class EpisodeRequest(Message):
     start: XYYaw | None = None
     goals: list[XY] | None = None
     record_trace: bool = True
+    plant: str = Field(
+        "nominal", min_length=1, description="plant profile the sim simulates (services.sim.plant: nominal, perturbed)"
+    )
 
 
 class EpisodeResult(Message):
@@ -257,6 +260,9 @@ class EpisodeResult(Message):
     commands: list[XYYaw]
     scan_min_distances: list[float]
     mpc_solve_ms: list[float]
+    mpc_cost: list[tuple[FiniteFloat, FiniteFloat]] = Field(
+        default=[], description="(t [s], objective) of each accepted MPC plan, in order"
+    )
     wall_s: float
     trajectory: list[tuple[float, float, float, float]] = Field(default=[], description="t, x, y, yaw")
 
@@ -276,6 +282,8 @@ class TuningJob(Message):
     seed: int
     theta: dict[str, FiniteFloat]
     base_params_toml: str = ""
+    plant: str = Field("nominal", min_length=1, description="plant profile of the episode (EpisodeRequest.plant)")
+    record_trace: bool = Field(False, description="return the trajectory with the result")
 
 
 class JobResult(Message):
