@@ -89,7 +89,7 @@ class GridParams(_Section):
     half_width_m: float = Field(5.0, gt=0.5, le=50.0, description="h_w: the grid is 2*h_w on a side [m]")
     resolution_m: float = Field(0.25, gt=0.01, le=2.0, description="Delta, cell side [m]")
     sigma_m: float = Field(0.05, gt=0.0, le=2.0, description="Gaussian spread sigma [m]")
-    inflation_m: float = Field(0.20, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
+    inflation_m: float = Field(0.30, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
     p_thresh: float = Field(0.45, gt=0.0, lt=1.0, description="hard obstacle threshold on P(c)")
     bridge_gap_m: float = Field(0.7, ge=0.0, le=2.0, description="join neighbouring returns closer than this [m]")
     ground_z_m: float = Field(0.05, description="returns below this height are ground [m]")

@@ -10,9 +10,9 @@ from scipy import ndimage
 from scipy.special import ndtr
 
 from services.mapper.grid import (
-    densify,
     OccupancyGrid,
     build_grid,
+    densify,
     filter_cloud,
     nearest_return_distance,
     occupancy_from_distance,

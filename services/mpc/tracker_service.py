@@ -26,6 +26,7 @@ class TrackerNode:
         self.stopped = False
         shell.input("pose", shell.keys.pose, Pose2D)
         shell.input("plan", shell.keys.plan, MpcPlan)
+        shell.on_close(self.stop_robot)
         params = shell.params
         shell.add_loop(
             Loop(
@@ -47,6 +48,13 @@ class TrackerNode:
             return plan_age, now - pose.header.stamp, plan.scan_age_s + plan_age
         plan_age = self.shell.age_s("plan")
         return plan_age, self.shell.age_s("pose"), plan.scan_age_s + plan_age
+
+    def stop_robot(self) -> None:
+        """On shutdown in real time: one zero command, so the robot does not coast on the last one."""
+        if not self.shell.lockstep:
+            self.shell.publish(self.shell.keys.cmd_vel, VelocityCommand(
+                header=Header(stamp=time.time(), episode=self.shell.episode, frame_id="base_link"),
+                vx=0.0, vy=0.0, omega=0.0, reason="tracker shutting down"))
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")

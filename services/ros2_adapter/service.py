@@ -150,6 +150,7 @@ class Ros2Adapter:
         shell.subscribe_raw(ros_key(ros_ns, extra.get("cloud_key") or CLOUD_KEY), self.on_cloud)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
         shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
+        shell.on_close(self.stop_robot)
 
     def _realtime_publisher(self, key: str) -> zenoh.Publisher:
         """Highest priority, sent at once (no batching), dropped rather than queued when congested:
@@ -235,6 +236,11 @@ class Ros2Adapter:
         self.shell.count("goals")
 
     # --- stack -> robot ---------------------------------------------------------------------
+
+    def stop_robot(self) -> None:
+        """On shutdown: a zero Twist (and StopMove) so the robot never coasts on the last command."""
+        self.on_command(VelocityCommand(header=Header(stamp=time.time()), vx=0.0, vy=0.0, omega=0.0,
+                                        reason="adapter shutting down"))
 
     def on_command(self, command: VelocityCommand) -> None:
         vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.shell.params.limits)

@@ -10,12 +10,11 @@ twice the range noise, and a pedestrian who walks across the robot's route
 
 An ``EpisodeRequest`` names its plant (``plant = "nominal" | "perturbed"``); the sim looks the
 name up with :func:`plant_profile`, which refuses unknown names with a one-line
-:class:`PlantError`.
+:class:`PlantError`; :func:`plant_task` is the task with the plant's pedestrian added.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +29,8 @@ PEDESTRIAN_HEIGHT_M = 1.75  # [m]
 PEDESTRIAN_SPEED = 0.8  # [m/s] a slow walk
 ROBOT_SPEED_ESTIMATE = 0.5  # [m/s] to time the crossing: a bit under the MPC's 0.6 m/s cruise
 CROSSING_MAX_M = 2.5  # [m] the pedestrian walks at most this far either side of the route
-CROSSING_MIN_M = 1.0  # [m] shortest walk across the route
+CROSSING_MIN_M = 0.5  # [m] shortest walk across the route (a narrow aisle)
+CROSSING_GOOD_M = 2.0  # [m] a walk this long ends the search for a crossing point
 WALL_MARGIN_M = 0.10  # [m] free space kept between the pedestrian and any solid
 START_CLEAR_M = 2.0  # [m] the pedestrian's walk stays at least this far from the start
 GOAL_CLEAR_M = 1.0  # [m] ... and from every goal
@@ -39,7 +39,7 @@ _FRACTIONS = tuple(0.5 + sign * k * 0.05 for k in range(9) for sign in ((1,) if 
 
 
 class PlantError(ValueError):
-    """An unknown plant name, or a task on which the plant cannot be built; one line."""
+    """An unknown plant name; one line naming the known ones."""
 
 
 @dataclass(frozen=True)
@@ -109,14 +109,7 @@ def _pacing_start(a: np.ndarray, b: np.ndarray, s0: float) -> list[tuple[float, 
         here, ahead, behind = a + (b - a) * (s0 / span), b, a
     else:
         here, ahead, behind = b + (a - b) * ((s0 - span) / span), a, b
-    points = (
-        [here, ahead, behind]
-        if min(np.linalg.norm(here - ahead), np.linalg.norm(here - behind)) > 1e-6
-        else [
-            behind,
-            ahead,
-        ]
-    )
+    points = [here, ahead, behind]  # here may coincide with an end: a zero-length leg, harmless
     return [(float(p[0]), float(p[1])) for p in points]
 
 
@@ -127,15 +120,18 @@ def _segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(point - (a + t * ab)))
 
 
-def crossing_pedestrian(world: World, task: Task, route: Route | None = None) -> DynamicObstacle:
+def crossing_pedestrian(world: World, task: Task, route: Route | None = None) -> DynamicObstacle | None:
     """A pedestrian who walks back and forth across the robot's route, timed to meet the robot.
 
     The route is the task's A* reference route on the known map (:mod:`services.sim.route`), so
-    the pedestrian stands where the robot will really pass. The crossing point is the middle of
-    the route, or the nearest fraction of it (in steps of 5%) that is at least GOAL_CLEAR_M from
-    every goal and whose walk stays START_CLEAR_M from the start. The pedestrian walks the
-    normal of the route there, as far as the walls and the world's bounds allow (at most
-    CROSSING_MAX_M either side, at least CROSSING_MIN_M in all), from the start of the episode
+    the pedestrian stands where the robot will really pass. It walks the normal of the route at
+    a crossing point, as far as the walls and the world's bounds allow (at most CROSSING_MAX_M
+    either side). The crossing point is the middle of the route, or the fraction of it nearest
+    the middle (in steps of 5%) that is at least GOAL_CLEAR_M from every goal, whose walk stays
+    START_CLEAR_M from the start and is at least CROSSING_GOOD_M long; where no point allows
+    that, the one with the longest walk (at least CROSSING_MIN_M). A route that runs only through
+    aisles too narrow to pass a person in (the serpentine of E3) gets no pedestrian: None. It walks
+    from the start of the episode
     (so it never pops up next to the robot), in the phase that brings it onto the route when a
     robot at ROBOT_SPEED_ESTIMATE gets there.
     """
@@ -143,6 +139,7 @@ def crossing_pedestrian(world: World, task: Task, route: Route | None = None) ->
     need = PEDESTRIAN_RADIUS_M + WALL_MARGIN_M
     start = np.asarray(task.start[:2], dtype=float)
     goals = np.asarray(task.goals, dtype=float)
+    candidates: list[tuple[float, float, np.ndarray, np.ndarray]] = []  # (s, walk, end a, end b)
     for fraction in _FRACTIONS:
         s = fraction * route.length
         centre, tangent = route.at(s)
@@ -152,11 +149,15 @@ def crossing_pedestrian(world: World, task: Task, route: Route | None = None) ->
         left = _free_extent(route, world.bounds, centre, normal, need)
         right = _free_extent(route, world.bounds, centre, -normal, need)
         end_a, end_b = centre - right * normal, centre + left * normal
-        if left + right < CROSSING_MIN_M or _segment_distance(start, end_a, end_b) < START_CLEAR_M:
-            continue
+        if left + right >= CROSSING_MIN_M and _segment_distance(start, end_a, end_b) >= START_CLEAR_M:
+            candidates.append((s, left + right, end_a, end_b))
+            if left + right >= CROSSING_GOOD_M:
+                break
+    if candidates:
+        s, walk, end_a, end_b = max(candidates, key=lambda c: min(c[1], CROSSING_GOOD_M))  # first of the best
         t_cross = s / ROBOT_SPEED_ESTIMATE  # [s]
-        cycle = 2.0 * (left + right)  # [m] a -> b -> a
-        s0 = (right - PEDESTRIAN_SPEED * t_cross) % cycle  # at the centre (s = right) at t_cross
+        right = float(np.linalg.norm(route.at(s)[0] - end_a))
+        s0 = (right - PEDESTRIAN_SPEED * t_cross) % (2.0 * walk)  # on the route (s = right) at t_cross
         return DynamicObstacle(
             name="pedestrian",
             shape="cylinder",
@@ -166,11 +167,10 @@ def crossing_pedestrian(world: World, task: Task, route: Route | None = None) ->
             speed=PEDESTRIAN_SPEED,
             repeat="loop",
         )
-    raise PlantError(f"task {task.name}: no free spot on its route for the crossing pedestrian")
+    return None
 
 
 def plant_task(world: World, task: Task, profile: PlantProfile) -> Task:
-    """``task`` as the plant runs it: with the crossing pedestrian added when the profile has one."""
-    if not profile.pedestrian:
-        return task
-    return task.model_copy(update={"dynamic": [*task.dynamic, crossing_pedestrian(world, task)]})
+    """``task`` as the plant runs it: with the crossing pedestrian when the profile has one and it fits."""
+    pedestrian = crossing_pedestrian(world, task) if profile.pedestrian else None
+    return task if pedestrian is None else task.model_copy(update={"dynamic": [*task.dynamic, pedestrian]})

@@ -1,7 +1,9 @@
 """sim service: the pybullet world, its LiDAR and odometry, and the episode protocol.
 
 Episodes are requested on the queryable ``<ns>/sim/run`` (an EpisodeRequest in, the
-EpisodeResult back, also published on ``<ns>/sim/result``). Per episode:
+EpisodeResult back, also published on ``<ns>/sim/result``). The request's plant profile
+(:mod:`services.sim.plant`: ``nominal`` or ``perturbed``) picks the robot response, odometry
+errors, LiDAR and extra traffic; an unknown name is refused with an error reply. Per episode:
 
 1. publish ``EpisodeStart`` (with the request's params) and wait until every stack service has
    answered ``Ready``: nothing of the previous episode survives in any process;
@@ -34,8 +36,9 @@ import zenoh
 
 from services.sim.bridge_io import BridgeIO
 from services.sim.episode import EpisodeTracker, scan_min_distance
-from services.sim.physics import Simulator
-from services.sim.world import World, WorldError, load_world
+from services.sim.physics import RobotState, Simulator
+from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
+from services.sim.world import Task, World, WorldError, load_world
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import ServiceShell, main_for
 from shared.schemas import (
@@ -64,6 +67,25 @@ class StackFailure(Exception):
     """The stack did not answer in time or refused the episode."""
 
 
+def seen_from_odometry(points: np.ndarray, truth: RobotState, odom: RobotState) -> np.ndarray:
+    """World-frame LiDAR returns (M, 3) as a robot that believes its odometry places them.
+
+    The sensor measures relative to the true pose; the stack places the returns with its pose
+    estimate. With exact odometry that is the identity; with drifting odometry (the perturbed
+    plant) obstacles stay consistent with the robot's belief, as on a real robot, instead of
+    sitting where the robot's wrong pose would collide with them.
+    """
+    if truth.x == odom.x and truth.y == odom.y and truth.yaw == odom.yaw:
+        return points
+    dyaw = odom.yaw - truth.yaw
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    rel = points[:, :2] - (truth.x, truth.y)
+    out = points.copy()
+    out[:, 0] = odom.x + c * rel[:, 0] - s * rel[:, 1]
+    out[:, 1] = odom.y + s * rel[:, 0] + c * rel[:, 1]
+    return out
+
+
 class SimNode:
     def __init__(self, shell: ServiceShell) -> None:
         self.shell = shell
@@ -71,7 +93,8 @@ class SimNode:
         self.episode = 0
         self._worlds: dict[str, World] = {}
         self._sim: Simulator | None = None
-        self._sim_key: str | None = None
+        self._sim_key: tuple[str, str] | None = None
+        self._plant_tasks: dict[tuple[str, str, str], Task] = {}
         self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._ready: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._plans: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -100,14 +123,23 @@ class SimNode:
             self._worlds[ref] = load_world(ref)
         return self._worlds[ref]
 
-    def _simulator(self, world: World) -> Simulator:
-        key = world.source or world.name
+    def _simulator(self, world: World, plant: PlantProfile) -> Simulator:
+        key = (world.source or world.name, plant.name)
         if self._sim is None or self._sim_key != key:
             if self._sim is not None:
                 self._sim.close()
-            self._sim = Simulator(world)
+            self._sim = Simulator(world, plant.robot, plant.lidar)
             self._sim_key = key
         return self._sim
+
+    def _plant_task(self, world: World, task: Task, plant: PlantProfile, adhoc: bool) -> Task:
+        """The task with the plant's extra traffic; cached, since placing a pedestrian runs an A*."""
+        if adhoc:
+            return plant_task(world, task, plant)
+        key = (world.source or world.name, task.name, plant.name)
+        if key not in self._plant_tasks:
+            self._plant_tasks[key] = plant_task(world, task, plant)
+        return self._plant_tasks[key]
 
     # --- protocol ---------------------------------------------------------------------------------
 
@@ -116,7 +148,7 @@ class SimNode:
         try:
             request = decode(query.payload.to_bytes() if query.payload else b"", EpisodeRequest, key)
             result = self.run_episode(request)
-        except (MessageError, WorldError) as error:
+        except (MessageError, WorldError, PlantError) as error:
             self.shell.bad_messages += isinstance(error, MessageError)
             self.shell.report_error(str(error))
             query.reply_err(str(error).encode())
@@ -186,30 +218,33 @@ class SimNode:
                 self.shell.bad_messages += 1
                 self.shell.report_error(str(error))
 
-    def _solve_times(self, episode: int) -> list[float]:
-        times: list[float] = []
+    def _collect_plans(self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]]) -> None:
+        """Solve time and (t, objective) of every accepted plan of ``episode`` received so far."""
         while True:
             try:
                 plan = decode(self._plans.get_nowait(), MpcPlan)
             except queue.Empty:
-                return times
+                return
             except MessageError:
                 continue
             if plan.header.episode == episode and plan.success and not plan.held:
-                times.append(plan.solve_ms)
+                solve_ms.append(plan.solve_ms)
+                costs.append((plan.header.stamp, plan.cost))
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        plant = plant_profile(request.plant)
         world = self._world(request.world)
         if request.goals:
             start = request.start or (0.0, 0.0, 0.0)
             task = world.adhoc_task(start, request.goals)
         else:
             task = world.task(request.task)
+        task = self._plant_task(world, task, plant, adhoc=bool(request.goals))
         self.episode += 1
         episode = self.episode
         lockstep = self.shell.lockstep
         wall_start = time.monotonic()
-        sim = self._simulator(world)
+        sim = self._simulator(world, plant)
         sim.reset(task, seed=request.seed)
         tracker = EpisodeTracker(task)
         for target in (self._commands, self._ready, self._plans):
@@ -232,14 +267,15 @@ class SimNode:
             )
         failure = ""
         solve_ms: list[float] = []
+        costs: list[tuple[float, float]] = []
         try:
             if self._bridge is None:
                 self._await_ready(episode)
-            self._run_ticks(sim, tracker, episode, lockstep, solve_ms)
+            self._run_ticks(sim, tracker, episode, lockstep, lambda: self._collect_plans(episode, solve_ms, costs))
         except StackFailure as error:
             failure = str(error)
             self.shell.report_error(f"episode {episode}: {failure}")
-        solve_ms += self._solve_times(episode)
+        self._collect_plans(episode, solve_ms, costs)
         outcome = tracker.outcome()
         self.shell.count("episodes")
         return EpisodeResult(
@@ -261,12 +297,13 @@ class SimNode:
             commands=[tuple(c) for c in np.asarray(outcome.commands).tolist()],
             scan_min_distances=[min(float(d), 1e6) for d in outcome.scan_min_distances],
             mpc_solve_ms=solve_ms,
+            mpc_cost=costs,
             wall_s=time.monotonic() - wall_start,
             trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
         )
 
     def _run_ticks(
-        self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, solve_ms: list[float]
+        self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, collect_plans: Callable[[], None]
     ) -> None:
         keys = self.shell.keys
         cloud_every = ticks(0.1)
@@ -316,7 +353,10 @@ class SimNode:
                     bridge.publish_cloud(points, sim.state, t)
                 else:
                     self.shell.publish(
-                        keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), points)
+                        keys.cloud,
+                        PointCloud.from_points(
+                            header.model_copy(update={"frame_id": "map"}), seen_from_odometry(points, sim.state, odom)
+                        ),
                     )
             if bridge is None:
                 self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
@@ -334,7 +374,7 @@ class SimNode:
             collided = sim.step(cmd, TICK_S)
             tracker.update(t + TICK_S, sim.state, cmd, collided, scan_min)
             if tick % 40 == 0:
-                solve_ms += self._solve_times(episode)
+                collect_plans()
             tick += 1
 
 

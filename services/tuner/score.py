@@ -151,10 +151,8 @@ def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
     phi = max(0.0, (m.d0 - m.d_final) / m.d0)
     moved = m.path_length >= MIN_PATH_M
     eta = min(1.0, m.d0 / m.path_length) if moved else float(reached)
-    if m.commands.shape[0] >= 3:
-        smoothness = math.exp(-mean_jerk(m.commands) / 2.0)
-    else:
-        smoothness = 1.0 if reached else 0.0
+    has_second_difference = m.commands.shape[0] >= 3
+    smoothness = math.exp(-mean_jerk(m.commands) / 2.0) if has_second_difference else float(reached)
     obstacle = obstacle_score(m.scan_min_distances)
 
     if reached:

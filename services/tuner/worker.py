@@ -15,8 +15,9 @@ Layout of one worker process:
 
 A slot's token exists only while all its services hold their liveliness tokens, so the tuner
 never sends a job to a slot that is starting or restarting a service. A job becomes an
-``EpisodeRequest`` with the base params plus the job's theta; the worker does not score, it
-replies the ``EpisodeResult`` (or the error) as a ``JobResult``.
+``EpisodeRequest`` with the base params plus the job's theta, the job's plant profile and
+trajectory flag; the worker does not score, it replies the ``EpisodeResult`` (or the error) as
+a ``JobResult``.
 """
 
 from __future__ import annotations
@@ -109,7 +110,8 @@ def episode_request(job: TuningJob) -> EpisodeRequest:
         task=job.task,
         seed=job.seed,
         params_toml=tomli_w.dumps(params.model_dump()),
-        record_trace=False,
+        record_trace=job.record_trace,
+        plant=job.plant,
     )
 
 

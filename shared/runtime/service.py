@@ -154,6 +154,7 @@ class ServiceShell:
         self._arrival: dict[str, float] = {}
         self._by_tick: dict[str, dict[int, Any]] = {}
         self._episode_handlers: list[Callable[[EpisodeStart], None]] = []
+        self._close_handlers: list[Callable[[], None]] = []
         self._subscribers: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.session = session or open_session("peer", options.connect, config_file=options.zenoh_config)
@@ -225,6 +226,10 @@ class ServiceShell:
     def on_episode(self, handler: Callable[[EpisodeStart], None]) -> None:
         """Register a reset hook called (after the shell's own reset) on every EpisodeStart."""
         self._episode_handlers.append(handler)
+
+    def on_close(self, handler: Callable[[], None]) -> None:
+        """Register a last word (e.g. a zero velocity) sent while the session is still open."""
+        self._close_handlers.append(handler)
 
     def latest(self, name: str) -> Any:
         return self._latest.get(name)
@@ -370,6 +375,12 @@ class ServiceShell:
 
     def close(self) -> None:
         self._stop.set()
+        for handler in self._close_handlers:
+            try:
+                handler()
+            except Exception as error:  # a failing last word must not keep the session open
+                self.log.warning("close handler failed: %s", error)
+        self._close_handlers.clear()
         try:
             self._token.undeclare()
             self.session.close()

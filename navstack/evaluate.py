@@ -1,0 +1,564 @@
+"""``navstack eval``: params sets compared on worlds, the paper's Table I (section V, phases 0-3).
+
+Every task of the suite of each world runs for each params set with R seeds (seed, seed+1, ...),
+under the nominal plant; with ``--perturbed`` the tasks of one more world (E2 by default) run
+again under the perturbed plant (:mod:`services.sim.plant`), the proxy for the paper's E4 real
+room. An episode is a farm job (``TuningJob`` with the set's own theta and params file, its plant
+and seed), so the episodes go to the slots of farm workers (``navstack worker``) exactly as the
+tuner's jobs do, through :class:`services.tuner.farm.Dispatcher`: with ``--connect`` to the
+workers of an existing farm router, otherwise to ``--workers K`` local workers this command
+starts behind a router of its own on a free loopback port.
+
+Outputs in ``--out``: ``results.json`` (per world and overall metrics per params set, the
+perturbed column, every episode's record, the command and configuration), ``report.md`` and
+its figures (:mod:`navstack.eval_report`), and with ``--study`` the study's convergence and
+sensitivity plots (:func:`services.tuner.report.write_study_report`) under ``study/``.
+
+Metric definitions (per world, over all its episodes of one params set):
+
+* ``success_rate``: fraction of episodes that reached every goal without collision in budget
+  (an episode the farm could not run counts as a failure and is listed in the report);
+* ``path_length_m``: mean executed path length; ``time_to_goal_s``: mean over the successful
+  episodes (None without one); ``mpc_solve_ms_mean``: mean of the episodes' mean solve time
+  of the accepted MPC plans; ``collisions``: number of episodes that ended in a collision.
+* ``overall``: the mean over the worlds of each world's value (the paper's E_avg(1,2,3)),
+  collisions summed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import re
+import shlex
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+import zenoh
+
+from navstack.errors import UsageError
+from services.sim.world import World, WorldError, load_world
+from services.tuner.farm import (
+    DISPATCH_GRACE_S,
+    EPISODE_GRACE_S,
+    FARM_WORKERS_ALL,
+    Dispatcher,
+    Job,
+    JobKey,
+    parse_farm_token,
+    scenario_metrics,
+    slot_jobs_key,
+)
+from services.tuner.score import ScoreInputError, scenario_score
+from shared.params import ParamsError, StackParams, load_params
+from shared.runtime.zenoh_config import ConfigError, open_session
+from shared.schemas import EpisodeResult, JobResult, MessageError, decode, encode
+from shared.schemas.messages import TuningJob
+
+METRICS = ("success_rate", "path_length_m", "mpc_solve_ms_mean", "time_to_goal_s", "collisions")
+NOMINAL, PERTURBED = "nominal", "perturbed"
+DEFAULT_PERTURBED_WORLD = "E2"
+NO_SLOT_TIMEOUT_S = 180.0  # [s] give up when no worker slot has appeared for this long
+_SET_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+# --- what to run ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ParamsSet:
+    """One ``--params NAME=FILE``: the stack params every episode of the set runs with."""
+
+    name: str
+    path: Path
+    params: StackParams
+
+    @property
+    def toml(self) -> str:
+        return tomli_w.dumps(self.params.model_dump())
+
+
+def parse_params_sets(specs: Sequence[str]) -> list[ParamsSet]:
+    """``NAME=FILE`` pairs, in order; names unique, files readable params files."""
+    sets: list[ParamsSet] = []
+    for spec in specs:
+        name, sep, file = spec.partition("=")
+        if not sep or not name or not file:
+            raise UsageError(f"--params expects NAME=FILE (e.g. baseline=params/baseline.toml), got {spec!r}")
+        if not _SET_NAME.match(name):
+            raise UsageError(f"params set name {name!r}: use letters, digits, '_' and '-'")
+        if any(s.name == name for s in sets):
+            raise UsageError(f"params set {name!r} given twice")
+        path = Path(file)
+        if not path.is_file():
+            raise UsageError(f"params set {name!r}: no such file: {file}")
+        try:
+            sets.append(ParamsSet(name, path, load_params(path)))
+        except ParamsError as error:
+            raise UsageError(str(error)) from None
+    if not sets:
+        raise UsageError("give at least one --params NAME=FILE")
+    return sets
+
+
+def load_worlds(text: str, suite: str) -> list[tuple[str, World]]:
+    """``E1,E2,E3`` (names or files) as (reference sent to the sim, world), each with ``suite``."""
+    refs = [ref.strip() for ref in text.split(",") if ref.strip()]
+    if not refs:
+        raise UsageError("--worlds is empty")
+    worlds: list[tuple[str, World]] = []
+    for ref in refs:
+        try:
+            world = load_world(ref)
+            world.suite(suite)
+        except WorldError as error:
+            raise UsageError(str(error)) from None
+        if any(w.name == world.name for _, w in worlds):
+            raise UsageError(f"world {world.name} given twice")
+        worlds.append((ref, world))
+    return worlds
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One planned episode; ``index`` is its job key."""
+
+    index: int
+    params_set: str
+    world_ref: str  # as sent to the sim
+    world: str  # the world's name, the key of results
+    task: str
+    seed: int
+    plant: str
+    record_trace: bool
+    time_budget_s: float  # [s] sim time the task may take
+
+
+def plan_episodes(
+    sets: Sequence[ParamsSet],
+    worlds: Sequence[tuple[str, World]],
+    suite: str,
+    seeds: Sequence[int],
+    perturbed: tuple[str, World] | None,
+    trace_world: str,
+) -> list[Episode]:
+    """Every (world, task, seed, params set) nominal, then the perturbed world's; traces of the first seed.
+
+    Trajectories are recorded on ``trace_world`` (nominal) and the perturbed world, first seed
+    only: they feed the trajectory figures and cost a few hundred kB per episode.
+    """
+    runs = [(NOMINAL, ref, world) for ref, world in worlds]
+    if perturbed is not None:
+        runs.append((PERTURBED, *perturbed))
+    episodes: list[Episode] = []
+    for plant, ref, world in runs:
+        for task in world.suite(suite):
+            for seed in seeds:
+                for params_set in sets:
+                    trace = seed == seeds[0] and (plant == PERTURBED or world.name == trace_world)
+                    episodes.append(
+                        Episode(
+                            len(episodes),
+                            params_set.name,
+                            ref,
+                            world.name,
+                            task.name,
+                            seed,
+                            plant,
+                            trace,
+                            float(task.time_budget_s),
+                        )
+                    )
+    return episodes
+
+
+# --- running through the farm --------------------------------------------------------------------
+
+
+@dataclass
+class Outcome:
+    """A finished episode: its result, or why the farm could not run it."""
+
+    episode: Episode
+    result: EpisodeResult | None
+    error: str = ""
+    worker: str = ""
+    attempts: int = 0
+
+
+class FarmRun:
+    """Hands episodes to farm slots and gathers their results (one thread; callbacks only queue).
+
+    The scheduling rules are the tuner's (:class:`services.tuner.farm.Dispatcher`): a slot whose
+    liveliness token vanishes gives its episode back to the queue's front; an error reply, a
+    stack failure or a timeout re-queues it until it has had ``MAX_ATTEMPTS`` attempts, then the
+    episode is recorded as not run.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        episodes: Sequence[Episode],
+        sets: Sequence[ParamsSet],
+        study: str,
+        poll: Callable[[], object] = lambda: None,
+        stream: Any = None,
+    ) -> None:
+        from services.tuner.tuner import Progress
+
+        self.session = session
+        self.episodes = {e.index: e for e in episodes}
+        self.sets = {s.name: (s.params.mpc.theta(), s.toml) for s in sets}
+        self.study = study
+        self.poll = poll
+        self.progress = Progress(stream)
+        self.dispatcher = Dispatcher()
+        self.events: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.outcomes: dict[int, Outcome] = {}
+        self.stop = threading.Event()
+        self._flight: dict[str, zenoh.CancellationToken] = {}
+        self._subscriber = session.liveliness().declare_subscriber(
+            FARM_WORKERS_ALL, lambda s: self.events.put(("token", s.kind == zenoh.SampleKind.PUT, str(s.key_expr))),
+            history=True,
+        )
+
+    def _send(self, attempt: str, slot: tuple[str, int], episode: Episode) -> None:
+        theta, base_toml = self.sets[episode.params_set]
+        job = TuningJob(
+            job_id=attempt,
+            study=self.study,
+            trial=episode.index,
+            world=episode.world_ref,
+            task=episode.task,
+            seed=episode.seed,
+            theta=theta,
+            base_params_toml=base_toml,
+            plant=episode.plant,
+            record_trace=episode.record_trace,
+        )
+        token = zenoh.CancellationToken()
+        self._flight[attempt] = token
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self.events.put(("reply", attempt, reply.ok.payload.to_bytes(), ""))
+            else:
+                reason = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "empty reply"
+                self.events.put(("reply", attempt, None, reason))
+
+        self.session.get(
+            slot_jobs_key(*slot),
+            zenoh.handlers.Callback(on_reply, lambda: self.events.put(("end", attempt, None, ""))),
+            payload=encode(job),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=episode.time_budget_s + EPISODE_GRACE_S + DISPATCH_GRACE_S,
+            cancellation_token=token,
+        )
+
+    def _forget(self, attempt: str) -> bool:
+        token = self._flight.pop(attempt, None)
+        if token is not None and not token.is_cancelled:
+            token.cancel()
+        return token is not None
+
+    def _handle(self, event: tuple[Any, ...]) -> None:
+        kind, *rest = event
+        if kind == "token":
+            present, key = rest
+            parsed = parse_farm_token(key)
+            if parsed is None or parsed[1] is None:
+                return
+            slot = (parsed[0], parsed[1])
+            if present:
+                self.dispatcher.add_slot(slot)
+            else:
+                for attempt in self.dispatcher.remove_slot(slot):
+                    self._forget(attempt)
+                    self.progress.say(f"worker slot {slot[0]}/{slot[1]} vanished: {attempt} runs again")
+            return
+        attempt, payload, error = rest
+        if not self._forget(attempt):
+            return  # already answered, or abandoned
+        if kind == "end":
+            self._failed(attempt, "no answer from the worker slot (timeout or worker gone)", "")
+            return
+        if payload is None:
+            self._failed(attempt, f"worker replied an error: {error}", "")
+            return
+        try:
+            answer = decode(payload, JobResult, "job result")
+        except MessageError as bad:
+            self._failed(attempt, str(bad), "")
+            return
+        result = answer.result
+        if answer.error or result is None or result.stack_failure:
+            reason = answer.error or (f"stack failure: {result.stack_failure}" if result else "no result")
+            self._failed(attempt, reason, answer.worker)
+            return
+        job = self.dispatcher.complete(attempt)
+        if job is not None:
+            self._done(Outcome(self.episodes[job.key.trial], result, worker=answer.worker, attempts=job.attempts))
+
+    def _failed(self, attempt: str, reason: str, worker: str) -> None:
+        failure = self.dispatcher.fail(attempt, reason)
+        if failure is None:
+            return
+        if failure.retried:
+            self.progress.say(f"{attempt} failed ({reason}); it runs again")
+        else:
+            episode = self.episodes[failure.job.key.trial]
+            self._done(Outcome(episode, None, f"{failure.job.attempts} attempts, last: {reason}", worker,
+                               failure.job.attempts))
+
+    def _done(self, outcome: Outcome) -> None:
+        self.outcomes[outcome.episode.index] = outcome
+        e, r = outcome.episode, outcome.result
+        if r is None:
+            verdict = f"NOT RUN ({outcome.error})"
+        else:
+            verdict = "success" if r.success else ("COLLISION" if r.collision else "TIMEOUT" if r.timed_out else "FAILED")
+            verdict += f"  PL {r.path_length_m:.2f} m  sim {r.elapsed_s:.1f} s  wall {r.wall_s:.1f} s"
+        self.progress.say(
+            f"[{len(self.outcomes)}/{len(self.episodes)}] {e.params_set} {e.world}/{e.task} seed {e.seed}"
+            f"{' perturbed' if e.plant == PERTURBED else ''}: {verdict}"
+        )
+
+    def _status(self, started: float) -> str:
+        from services.tuner.tuner import format_duration
+
+        done, total = len(self.outcomes), len(self.episodes)
+        elapsed = time.monotonic() - started
+        eta = elapsed / done * (total - done) if done else math.inf
+        return (
+            f"eval {done}/{total} episodes | {self.dispatcher.slots} slots | {self.dispatcher.in_flight} running, "
+            f"{self.dispatcher.queued} queued | elapsed {format_duration(elapsed)} | ETA {format_duration(eta)}"
+        )
+
+    def run(self) -> list[Outcome]:
+        """Until every episode has an outcome; a :class:`UsageError` when no slot shows up."""
+        for index, episode in self.episodes.items():
+            self.dispatcher.submit(Job(JobKey(index, episode.world_ref, episode.task)))
+        started = last_slot = time.monotonic()
+        try:
+            while len(self.outcomes) < len(self.episodes):
+                if self.stop.is_set():
+                    raise KeyboardInterrupt
+                try:
+                    self._handle(self.events.get(timeout=0.2))
+                    while True:
+                        self._handle(self.events.get_nowait())
+                except queue.Empty:
+                    pass
+                self.poll()
+                for assignment in self.dispatcher.assign():
+                    self._send(assignment.attempt, assignment.slot, self.episodes[assignment.job.key.trial])
+                if self.dispatcher.slots:
+                    last_slot = time.monotonic()
+                elif time.monotonic() - last_slot > NO_SLOT_TIMEOUT_S:
+                    raise UsageError(f"no farm worker slot appeared within {NO_SLOT_TIMEOUT_S:.0f} s")
+                self.progress.show(self._status(started))
+            self.progress.show(self._status(started), force=True)
+        finally:
+            for attempt in list(self._flight):
+                self._forget(attempt)
+            self._subscriber.undeclare()
+            self.progress.close()
+        return [self.outcomes[i] for i in sorted(self.outcomes)]
+
+
+# --- results -------------------------------------------------------------------------------------
+
+
+def episode_record(outcome: Outcome) -> dict[str, Any]:
+    """The JSON record of one episode (metrics None when the farm could not run it)."""
+    e, r = outcome.episode, outcome.result
+    record: dict[str, Any] = {
+        "params_set": e.params_set,
+        "world": e.world,
+        "task": e.task,
+        "seed": e.seed,
+        "plant": e.plant,
+        "ran": r is not None,
+        "error": outcome.error,
+        "worker": outcome.worker,
+        "attempts": outcome.attempts,
+    }
+    if r is None:
+        return record | {"success": False, "collision": False, "timed_out": False}
+    solve = np.asarray(r.mpc_solve_ms)
+    try:
+        score: float | None = scenario_score(scenario_metrics(r)).score
+    except ScoreInputError:
+        score = None
+    return record | {
+        "success": r.success,
+        "collision": r.collision,
+        "timed_out": r.timed_out,
+        "goals_reached": r.goals_reached,
+        "goal_count": r.goal_count,
+        "time_to_goal_s": r.time_to_goal_s,
+        "path_length_m": r.path_length_m,
+        "elapsed_s": r.elapsed_s,
+        "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
+        "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
+        "mpc_plans": int(solve.size),
+        "score": score,
+        "wall_s": r.wall_s,
+    }
+
+
+def _mean(values: Sequence[float | None]) -> float | None:
+    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
+def world_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The five Table I metrics of one world's episodes (module docstring)."""
+    ran = [r for r in records if r["ran"]]
+    return {
+        "success_rate": sum(r["success"] for r in records) / len(records) if records else None,
+        "path_length_m": _mean([r["path_length_m"] for r in ran]),
+        "mpc_solve_ms_mean": _mean([r["mpc_solve_ms_mean"] for r in ran]),
+        "time_to_goal_s": _mean([r["time_to_goal_s"] for r in ran if r["success"]]),
+        "collisions": sum(r["collision"] for r in records),
+    }
+
+
+def overall_metrics(per_world: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over worlds of each world's value (the paper's E_avg), collisions summed."""
+    out: dict[str, Any] = {m: _mean([w[m] for w in per_world]) for m in METRICS if m != "collisions"}
+    out["collisions"] = sum(w["collisions"] for w in per_world)
+    return {m: out[m] for m in METRICS}
+
+
+def build_results(
+    sets: Sequence[ParamsSet],
+    worlds: Sequence[str],
+    outcomes: Sequence[Outcome],
+    perturbed_world: str | None,
+    config: dict[str, Any],
+) -> dict[str, Any]:
+    """``results.json``: ``params_sets`` -> set -> world/overall -> metrics, plus perturbed, episodes, config."""
+    records = [episode_record(o) for o in outcomes]
+    table: dict[str, dict[str, Any]] = {}
+    for params_set in sets:
+        mine = [r for r in records if r["params_set"] == params_set.name]
+        per_world = {
+            w: world_metrics([r for r in mine if r["world"] == w and r["plant"] == NOMINAL]) for w in worlds
+        }
+        table[params_set.name] = {**per_world, "overall": overall_metrics(list(per_world.values()))}
+    results: dict[str, Any] = {"params_sets": table}
+    if perturbed_world is not None:
+        column = {}
+        for params_set in sets:
+            mine = [r for r in records if r["params_set"] == params_set.name and r["plant"] == PERTURBED]
+            column[params_set.name] = {
+                **world_metrics(mine),
+                "successes": sum(r["success"] for r in mine),
+                "episodes": len(mine),
+            }
+        results["perturbed"] = {"world": perturbed_world, "plant": PERTURBED, "params_sets": column}
+    results["episodes"] = records
+    results["config"] = config
+    return results
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def _check_study(study: str, storage: str) -> None:
+    from services.tuner.farm import FarmError
+    from services.tuner.tuner import open_storage
+
+    try:
+        names = {s.study_name for s in open_storage(storage).get_all_studies()}
+    except FarmError as error:
+        raise UsageError(str(error)) from None
+    if study not in names:
+        raise UsageError(f"no study {study!r} in {storage}")
+
+
+def eval_command(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
+    """``navstack eval``: run the episodes, write results.json, report.md and the figures."""
+    from navstack.eval_report import write_report
+    from services.tuner.tuner import local_workers
+
+    sets = parse_params_sets(args.params)
+    worlds = load_worlds(args.worlds, args.suite)
+    perturbed = load_worlds(args.perturbed, args.suite)[0] if args.perturbed else None
+    if args.study:
+        _check_study(args.study, args.storage)
+    seeds = [args.seed + k for k in range(args.repeats)]
+    trace_world = next((w.name for _, w in worlds if w.name == "E3"), worlds[-1][1].name)
+    episodes = plan_episodes(sets, worlds, args.suite, seeds, perturbed, trace_world)
+    command = shlex.join(["navstack", *(sys.argv[1:] if argv is None else argv)])
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+
+    if args.connect:
+        endpoint, mode = args.connect, "client"
+    else:
+        endpoint, mode = _free_endpoint(), "router"
+    try:
+        session = open_session(
+            mode,
+            connect=[endpoint] if mode == "client" else [],
+            listen=[endpoint] if mode == "router" else [],
+            config_file=args.zenoh_config,
+        )
+    except ConfigError as error:
+        raise UsageError(str(error)) from None
+    except Exception as error:  # ZError: unreachable or refused
+        raise UsageError(f"cannot open the farm session on {endpoint}: {str(error).split(' at ')[0]}") from None
+    workers = None
+    if mode == "router":
+        workers = local_workers(args.workers, endpoint, 1, None, args.log_dir)
+        workers.start()
+    run = FarmRun(session, episodes, sets, f"eval:{out.name}", poll=workers.poll if workers else lambda: None)
+    previous = signal.signal(signal.SIGTERM, lambda *_: run.stop.set())
+    started = time.monotonic()
+    try:
+        outcomes = run.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if workers is not None:
+            workers.stop()
+        session.close()
+    config = {
+        "command": command,
+        "worlds": [w.name for _, w in worlds],
+        "suite": args.suite,
+        "seeds": seeds,
+        "params_files": {s.name: str(s.path) for s in sets},
+        "perturbed_world": perturbed[1].name if perturbed else None,
+        "trajectory_world": trace_world,
+        "farm": args.connect or f"{args.workers} local worker(s)",
+        "study": args.study,
+        "storage": args.storage if args.study else None,
+        "wall_s": time.monotonic() - started,
+    }
+    results = build_results(
+        sets, [w.name for _, w in worlds], outcomes, perturbed[1].name if perturbed else None, config
+    )
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    report = write_report(out, results, outcomes, sets, dict((w.name, w) for _, w in worlds), perturbed, args)
+    not_run = sum(o.result is None for o in outcomes)
+    print(f"navstack eval: {len(outcomes)} episodes ({not_run} not run); report in {report}", file=sys.stderr)
+    return 1 if not_run else 0
