@@ -32,6 +32,9 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
 STOP_GRACE_S = 3.0
+# One BLAS/OpenMP thread per service: several services share the cores anyway, and threaded BLAS
+# reductions are not bitwise reproducible, which a lock-step episode must be.
+CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class LaunchError(ValueError):

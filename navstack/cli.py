@@ -158,8 +158,37 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--profile", default="sim", help="launch profile of a slot (default sim)")
     worker.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="slot logs go to DIR/<id>/<slot>")
 
-    evaluate = sub.add_parser("eval", help="compare params sets on worlds (Table I)")
-    evaluate.add_argument("rest", nargs=argparse.REMAINDER)
+    evaluate = sub.add_parser("eval", help="compare params sets on worlds through the farm (Table I)")
+    evaluate.add_argument(
+        "--params",
+        action="append",
+        required=True,
+        metavar="NAME=FILE",
+        help="a params set (repeatable; the change row compares the second with the first)",
+    )
+    evaluate.add_argument("--worlds", default="E1,E2,E3", help="comma-separated worlds (default E1,E2,E3)")
+    evaluate.add_argument("--suite", default="all", help="task suite of every world (default all)")
+    evaluate.add_argument("--repeats", type=_slot_count, default=1, help="seeds per task: seed, seed+1, ...")
+    evaluate.add_argument("--seed", type=_positive_int, default=0, help="first episode seed (default 0)")
+    evaluate.add_argument("--out", type=Path, required=True, help="report folder (results.json, report.md, PNGs)")
+    evaluate.add_argument(
+        "--perturbed",
+        nargs="?",
+        const="E2",
+        metavar="WORLD",
+        help="also run WORLD (default E2) under the perturbed plant: the E4* column",
+    )
+    evaluate.add_argument("--study", help="the tuning study behind the params: its convergence and sensitivity")
+    evaluate.add_argument("--storage", default="sqlite:///study.db", help="Optuna storage URL of --study")
+    eval_farm = evaluate.add_mutually_exclusive_group()
+    eval_farm.add_argument("--connect", help="use the workers of the farm router at this endpoint")
+    eval_farm.add_argument(
+        "--workers", type=_slot_count, default=1, help="local worker processes, one slot each (default 1)"
+    )
+    evaluate.add_argument(
+        "--zenoh-config", type=_existing_file, help="Zenoh JSON5 config of the farm link (with --connect)"
+    )
+    evaluate.add_argument("--log-dir", type=Path, default=Path("logs/eval"), help="local workers' logs")
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)
@@ -178,14 +207,6 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("world", help="world name or file")
     show.add_argument("--png", type=Path, required=True)
     return parser
-
-
-def _not_yet(issue: int, what: str) -> Callable[[argparse.Namespace], int]:
-    def handler(_: argparse.Namespace) -> int:
-        print(f"navstack: '{what}' arrives with issue #{issue}; not available yet", file=sys.stderr)
-        return 2
-
-    return handler
 
 
 def _farm(handler: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -226,11 +247,14 @@ def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
         from services.tuner.worker import worker_command
 
         return _farm(worker_command)
-    return _not_yet(7, "navstack eval")
+    from navstack.evaluate import eval_command
+
+    return eval_command
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the exact command, for reports
     try:
         return _handler(args)(args)
     except UsageError as error:

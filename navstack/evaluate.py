@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import tomli_w
@@ -229,7 +229,8 @@ class FarmRun:
         self.stop = threading.Event()
         self._flight: dict[str, zenoh.CancellationToken] = {}
         self._subscriber = session.liveliness().declare_subscriber(
-            FARM_WORKERS_ALL, lambda s: self.events.put(("token", s.kind == zenoh.SampleKind.PUT, str(s.key_expr))),
+            FARM_WORKERS_ALL,
+            lambda s: self.events.put(("token", s.kind == zenoh.SampleKind.PUT, str(s.key_expr))),
             history=True,
         )
 
@@ -318,8 +319,9 @@ class FarmRun:
             self.progress.say(f"{attempt} failed ({reason}); it runs again")
         else:
             episode = self.episodes[failure.job.key.trial]
-            self._done(Outcome(episode, None, f"{failure.job.attempts} attempts, last: {reason}", worker,
-                               failure.job.attempts))
+            self._done(
+                Outcome(episode, None, f"{failure.job.attempts} attempts, last: {reason}", worker, failure.job.attempts)
+            )
 
     def _done(self, outcome: Outcome) -> None:
         self.outcomes[outcome.episode.index] = outcome
@@ -327,7 +329,9 @@ class FarmRun:
         if r is None:
             verdict = f"NOT RUN ({outcome.error})"
         else:
-            verdict = "success" if r.success else ("COLLISION" if r.collision else "TIMEOUT" if r.timed_out else "FAILED")
+            verdict = (
+                "success" if r.success else ("COLLISION" if r.collision else "TIMEOUT" if r.timed_out else "FAILED")
+            )
             verdict += f"  PL {r.path_length_m:.2f} m  sim {r.elapsed_s:.1f} s  wall {r.wall_s:.1f} s"
         self.progress.say(
             f"[{len(self.outcomes)}/{len(self.episodes)}] {e.params_set} {e.world}/{e.task} seed {e.seed}"
@@ -397,6 +401,7 @@ def episode_record(outcome: Outcome) -> dict[str, Any]:
     if r is None:
         return record | {"success": False, "collision": False, "timed_out": False}
     solve = np.asarray(r.mpc_solve_ms)
+    cost = np.asarray(r.mpc_cost, dtype=float).reshape(-1, 2)[:, 1]
     try:
         score: float | None = scenario_score(scenario_metrics(r)).score
     except ScoreInputError:
@@ -413,6 +418,7 @@ def episode_record(outcome: Outcome) -> dict[str, Any]:
         "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
         "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
         "mpc_plans": int(solve.size),
+        "mpc_cost_median": float(np.median(cost)) if cost.size else None,
         "score": score,
         "wall_s": r.wall_s,
     }
@@ -454,9 +460,7 @@ def build_results(
     table: dict[str, dict[str, Any]] = {}
     for params_set in sets:
         mine = [r for r in records if r["params_set"] == params_set.name]
-        per_world = {
-            w: world_metrics([r for r in mine if r["world"] == w and r["plant"] == NOMINAL]) for w in worlds
-        }
+        per_world = {w: world_metrics([r for r in mine if r["world"] == w and r["plant"] == NOMINAL]) for w in worlds}
         table[params_set.name] = {**per_world, "overall": overall_metrics(list(per_world.values()))}
     results: dict[str, Any] = {"params_sets": table}
     if perturbed_world is not None:
@@ -495,7 +499,7 @@ def _check_study(study: str, storage: str) -> None:
         raise UsageError(f"no study {study!r} in {storage}")
 
 
-def eval_command(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
+def eval_command(args: argparse.Namespace) -> int:
     """``navstack eval``: run the episodes, write results.json, report.md and the figures."""
     from navstack.eval_report import write_report
     from services.tuner.tuner import local_workers
@@ -508,14 +512,12 @@ def eval_command(args: argparse.Namespace, argv: Sequence[str] | None = None) ->
     seeds = [args.seed + k for k in range(args.repeats)]
     trace_world = next((w.name for _, w in worlds if w.name == "E3"), worlds[-1][1].name)
     episodes = plan_episodes(sets, worlds, args.suite, seeds, perturbed, trace_world)
-    command = shlex.join(["navstack", *(sys.argv[1:] if argv is None else argv)])
+    command = shlex.join(["navstack", *args.argv])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
-    if args.connect:
-        endpoint, mode = args.connect, "client"
-    else:
-        endpoint, mode = _free_endpoint(), "router"
+    mode: Literal["client", "router"] = "client" if args.connect else "router"
+    endpoint = args.connect or _free_endpoint()
     try:
         session = open_session(
             mode,

@@ -1,0 +1,499 @@
+"""The report of ``navstack eval``: Table I in markdown, verdict sentences and figures.
+
+Everything here is computed from the run (``results.json`` and the episodes' results): the
+table cells, the percentage changes, the sentences saying where the second params set does not
+beat the first and on which tasks the difference arises, the issue's targets as pass/fail.
+
+Figures (matplotlib ``Figure`` with the Agg canvas, no pyplot state):
+
+* ``mpc_cost_<world>.png``: the MPC objective of every accepted plan over the episode's time, on
+  a log scale, one panel per task of the trajectory world (E3 when evaluated), one line per set;
+* ``trajectories_<world>.png``: per task, the A* reference route on the known map
+  (:mod:`services.sim.route`), each set's executed path and the LiDAR returns of the static
+  world re-cast along the last set's path;
+* ``trajectories_<world>_perturbed.png``: the same under the perturbed plant, with the
+  pedestrian's walk;
+* ``study/convergence.png`` and ``study/sensitivity.png`` with ``--study``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from navstack.pictures import draw_world
+from services.sim.world import Task, World
+
+if TYPE_CHECKING:
+    from navstack.evaluate import Outcome, ParamsSet
+
+PERTURBED_COLUMN = "E4* (perturbed)"
+LOWER_IS_BETTER = {"path_length_m": True, "mpc_solve_ms_mean": True, "time_to_goal_s": True, "success_rate": False}
+LABELS = {"path_length_m": "PL", "mpc_solve_ms_mean": "TSM", "time_to_goal_s": "TTG", "success_rate": "SR"}
+SCAN_SPACING_M = 1.5  # [m] LiDAR re-cast every this much of the path
+MAX_LIDAR_POINTS = 4000  # per panel
+COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:brown")
+
+
+def percent_change(first: float | None, second: float | None) -> float | None:
+    """(second - first) / |first| in percent; None when either is missing or first is 0."""
+    if first is None or second is None or first == 0:
+        return None
+    return (second - first) / abs(first) * 100.0
+
+
+def _num(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{value:+.1f}"
+
+
+def _sr(value: float | None) -> str:
+    return "-" if value is None else f"{100.0 * value:.1f}%"
+
+
+# --- Table I -------------------------------------------------------------------------------------
+
+
+def table_columns(results: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(column title, results key, metric) of Table I, in the paper's order."""
+    first = next(iter(results["params_sets"].values()))
+    worlds = [w for w in first if w != "overall"]
+    columns = [(f"{w} {LABELS[m]}", w, m) for w in worlds for m in ("path_length_m", "mpc_solve_ms_mean")]
+    columns += [(f"avg {LABELS[m]}", "overall", m) for m in ("path_length_m", "mpc_solve_ms_mean", "time_to_goal_s")]
+    columns.append(("avg SR", "overall", "success_rate"))
+    return columns
+
+
+def table_one(results: dict[str, Any]) -> str:
+    """Table I: a row per params set, then the change of the second vs the first."""
+    sets = list(results["params_sets"])
+    columns = table_columns(results)
+    perturbed = results.get("perturbed")
+    titles = [c[0] for c in columns] + ([f"{PERTURBED_COLUMN} SR"] if perturbed else [])
+    lines = ["| Method | " + " | ".join(titles) + " |", "|---" * (len(titles) + 1) + "|"]
+    for name in sets:
+        row = results["params_sets"][name]
+        cells = [_sr(row[k][m]) if m == "success_rate" else _num(row[k][m]) for _, k, m in columns]
+        if perturbed:
+            p = perturbed["params_sets"][name]
+            cells.append(f"{p['successes']}/{p['episodes']}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if len(sets) >= 2:
+        a, b = (results["params_sets"][n] for n in sets[:2])
+        cells = [_pct(percent_change(a[k][m], b[k][m])) for _, k, m in columns]
+        if perturbed:
+            pa, pb = (perturbed["params_sets"][n] for n in sets[:2])
+            cells.append(_pct(percent_change(pa["success_rate"], pb["success_rate"])))
+        lines.append(f"| change {sets[1]} vs {sets[0]} (%) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def world_table(results: dict[str, Any]) -> str:
+    """All five metrics per world and set (SR, PL, TSM, TTG, collisions)."""
+    lines = [
+        "| Set | World | SR | PL m | TSM ms | TTG s | collisions |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, row in results["params_sets"].items():
+        blocks = list(row.items())
+        if results.get("perturbed"):
+            blocks.append((f"{results['perturbed']['world']} perturbed", results["perturbed"]["params_sets"][name]))
+        for world, m in blocks:
+            lines.append(
+                f"| {name} | {world} | {_sr(m['success_rate'])} | {_num(m['path_length_m'])} | "
+                f"{_num(m['mpc_solve_ms_mean'])} | {_num(m['time_to_goal_s'], 1)} | {m['collisions']} |"
+            )
+    return "\n".join(lines)
+
+
+# --- sentences -----------------------------------------------------------------------------------
+
+
+def _task_means(records: Sequence[dict[str, Any]], name: str, world: str, metric: str) -> dict[str, float]:
+    values: dict[str, list[float]] = {}
+    for r in records:
+        if r["params_set"] == name and r["world"] == world and r["plant"] == "nominal" and r.get(metric) is not None:
+            values.setdefault(r["task"], []).append(float(r[metric]))
+    return {task: float(np.mean(v)) for task, v in values.items()}
+
+
+def _why(results: dict[str, Any], first: str, second: str, world: str, metric: str) -> str:
+    """Which tasks make the difference: lost successes with their reason, or the largest task deltas."""
+    records = results["episodes"]
+    if metric == "success_rate":
+        lost = []
+        for r in records:
+            if r["params_set"] != second or r["plant"] != "nominal" or r["success"]:
+                continue
+            if world != "overall" and r["world"] != world:
+                continue
+            twin = [
+                o
+                for o in records
+                if o["params_set"] == first
+                and (o["world"], o["task"], o["seed"], o["plant"]) == (r["world"], r["task"], r["seed"], r["plant"])
+            ]
+            if twin and twin[0]["success"]:
+                reason = (
+                    "did not run"
+                    if not r["ran"]
+                    else "collision"
+                    if r["collision"]
+                    else "timeout"
+                    if r["timed_out"]
+                    else "stopped short"
+                )
+                lost.append(f"{r['world']}/{r['task']} seed {r['seed']} ({reason})")
+        return f"; {second} fails where {first} succeeds on " + ", ".join(lost) if lost else ""
+    worlds = [w for w in results["params_sets"][first] if w != "overall"] if world == "overall" else [world]
+    deltas = []
+    for w in worlds:
+        a, b = _task_means(records, first, w, metric), _task_means(records, second, w, metric)
+        deltas += [(b[t] - a[t], f"{w}/{t}") for t in a if t in b]
+    worse = sorted((d for d in deltas if d[0] > 0), reverse=True)[:3]
+    if not worse:
+        return ""
+    unit = {"path_length_m": "m", "mpc_solve_ms_mean": "ms", "time_to_goal_s": "s"}[metric]
+    return "; largest increases on " + ", ".join(f"{name} ({delta:+.2f} {unit})" for delta, name in worse)
+
+
+def verdict(results: dict[str, Any]) -> list[str]:
+    """Sentences, one per Table I cell where the second set does not beat the first."""
+    sets = list(results["params_sets"])
+    if len(sets) < 2:
+        return [f"Only one params set ({sets[0]}): nothing to compare."]
+    first, second = sets[:2]
+    a, b = results["params_sets"][first], results["params_sets"][second]
+    out = []
+    for title, key, metric in table_columns(results):
+        x, y = a[key][metric], b[key][metric]
+        if x is None or y is None:
+            out.append(f"{title}: no value for {'both sets' if x is None and y is None else 'one set'}.")
+            continue
+        fmt = _sr if metric == "success_rate" else _num
+        if x == y:
+            out.append(f"{second} does not beat {first} on {title}: both {fmt(x)}.")
+        elif (y > x) == LOWER_IS_BETTER[metric]:
+            change = percent_change(x, y)
+            out.append(
+                f"{second} does not beat {first} on {title}: {fmt(y)} against {fmt(x)}"
+                f"{f' ({change:+.1f}%)' if change is not None else ''}{_why(results, first, second, key, metric)}."
+            )
+    perturbed = results.get("perturbed")
+    if perturbed:
+        pa, pb = perturbed["params_sets"][first], perturbed["params_sets"][second]
+        if pb["successes"] <= pa["successes"]:
+            out.append(
+                f"{second} does not beat {first} under the perturbed plant on {perturbed['world']}: "
+                f"{pb['successes']}/{pb['episodes']} against {pa['successes']}/{pa['episodes']} successes."
+            )
+    if not out:
+        out.append(f"{second} beats {first} in every column of Table I.")
+    return out
+
+
+def targets(results: dict[str, Any]) -> list[str]:
+    """The issue's targets for the second set against the first, each marked met or missed."""
+    sets = list(results["params_sets"])
+    if len(sets) < 2:
+        return []
+    first, second = sets[:2]
+    a, b = results["params_sets"][first], results["params_sets"][second]
+    worlds = [w for w in a if w != "overall"]
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "MISSED"
+
+    def ge(x: float | None, y: float | None) -> bool:
+        return x is not None and y is not None and x >= y
+
+    def lt(x: float | None, y: float | None) -> bool:
+        return x is not None and y is not None and x < y
+
+    per_world = ", ".join(f"{w}: {_sr(b[w]['success_rate'])} vs {_sr(a[w]['success_rate'])}" for w in worlds)
+    lines = [
+        f"- SR of {second} >= {first} on every world ({per_world}): "
+        f"{mark(all(ge(b[w]['success_rate'], a[w]['success_rate']) for w in worlds))}",
+        f"- overall SR of {second} >= 95% ({_sr(b['overall']['success_rate'])}): "
+        f"{mark(ge(b['overall']['success_rate'], 0.95))}",
+    ]
+    if "E3" in worlds:
+        for metric in ("path_length_m", "time_to_goal_s"):
+            x, y = a["E3"][metric], b["E3"][metric]
+            lines.append(f"- E3 {LABELS[metric]} of {second} below {first} ({_num(y)} vs {_num(x)}): {mark(lt(y, x))}")
+    return lines
+
+
+# --- figures -------------------------------------------------------------------------------------
+
+
+def _save(figure: Figure, path: Path) -> str:
+    FigureCanvasAgg(figure)
+    figure.savefig(path, dpi=110)
+    return path.name
+
+
+def _grid(n: int, panel: tuple[float, float]) -> tuple[Figure, list[Any]]:
+    cols = min(4, n)
+    rows = math.ceil(n / cols)
+    figure = Figure(figsize=(panel[0] * cols, panel[1] * rows), layout="constrained")
+    axes = [figure.add_subplot(rows, cols, i + 1) for i in range(n)]
+    return figure, axes
+
+
+def plot_mpc_cost(
+    outcomes: Sequence[Outcome], world: World, tasks: Sequence[Task], sets: Sequence[str], seed: int, path: Path
+) -> str:
+    """The MPC objective over time (log scale), one panel per task, one line per params set."""
+    figure, axes = _grid(len(tasks), (4.2, 3.0))
+    for ax, task in zip(axes, tasks, strict=True):
+        for color, name in zip(COLORS, sets, strict=False):
+            for o in outcomes:
+                e = o.episode
+                if (e.params_set, e.world, e.task, e.seed, e.plant) != (name, world.name, task.name, seed, "nominal"):
+                    continue
+                cost = np.asarray(o.result.mpc_cost if o.result else [], dtype=float).reshape(-1, 2)
+                cost = cost[cost[:, 1] > 0]
+                if len(cost):
+                    ax.plot(cost[:, 0], cost[:, 1], color=color, lw=1.0, label=name)
+        ax.set_yscale("log")
+        ax.set_title(task.name, fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("MPC objective")
+        ax.grid(alpha=0.3, which="both")
+        if ax.lines:
+            ax.legend(fontsize=7)
+    figure.suptitle(f"MPC objective of the accepted plans on {world.name}, seed {seed}")
+    return _save(figure, path)
+
+
+def _lidar_returns(world: World, task: Task, trajectory: np.ndarray, lidar: Any) -> np.ndarray:
+    """LiDAR returns of the static world (x, y) re-cast at poses every SCAN_SPACING_M of the path."""
+    from services.sim.episode import GROUND_Z_M, MAX_Z_M
+    from services.sim.physics import Simulator
+
+    if len(trajectory) == 0:
+        return np.zeros((0, 2))
+    steps = np.linalg.norm(np.diff(trajectory[:, 1:3], axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    picks = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1] + 1e-9, SCAN_SPACING_M)).clip(0, len(arc) - 1))
+    with Simulator(world, lidar=lidar) as sim:
+        sim.reset(task.model_copy(update={"dynamic": []}), seed=0)
+        clouds = []
+        for i in picks:
+            _, x, y, yaw = trajectory[i]
+            sim.teleport(float(x), float(y), float(yaw))
+            points = sim.scan()
+            clouds.append(points[(points[:, 2] > GROUND_Z_M) & (points[:, 2] <= MAX_Z_M), :2])
+    points = np.vstack(clouds)
+    return points[:: max(1, len(points) // MAX_LIDAR_POINTS)]
+
+
+def plot_trajectories(
+    outcomes: Sequence[Outcome],
+    world: World,
+    tasks: Sequence[Task],
+    sets: Sequence[str],
+    seed: int,
+    plant: str,
+    path: Path,
+) -> str:
+    """Per task: A* reference on the known map, each set's path, LiDAR returns along the last set's."""
+    from services.sim.plant import crossing_pedestrian, plant_profile
+    from services.sim.route import RouteError, reference_route
+
+    profile = plant_profile(plant)
+    lidar = profile.lidar.model_copy(update={"ground": False, "nonrepetitive": False})
+    figure, axes = _grid(len(tasks), (5.0, 5.0 * _aspect(world)))
+    for ax, task in zip(axes, tasks, strict=True):
+        draw_world(ax, world, task)
+        try:
+            route = reference_route(world, task)
+            ax.plot(route.points[:, 0], route.points[:, 1], ":", color="0.15", lw=1.3, label="A* reference")
+        except RouteError:
+            route = None
+        if profile.pedestrian:
+            walker = crossing_pedestrian(world, task, route)
+            if walker is not None:
+                line = np.asarray(walker.waypoints)
+                ax.plot(line[:, 0], line[:, 1], "-", color="tab:purple", lw=4, alpha=0.5, label="pedestrian walk")
+        last: np.ndarray | None = None
+        extent = [np.asarray([task.start[:2], *task.goals], dtype=float)]
+        if route is not None:
+            extent.append(route.points)
+        for color, name in zip(COLORS, sets, strict=False):
+            for o in outcomes:
+                e = o.episode
+                if (e.params_set, e.world, e.task, e.seed, e.plant) != (name, world.name, task.name, seed, plant):
+                    continue
+                trajectory = np.asarray(o.result.trajectory if o.result else [], dtype=float).reshape(-1, 4)
+                if len(trajectory):
+                    verdict = "ok" if o.result and o.result.success else "fail"
+                    ax.plot(trajectory[:, 1], trajectory[:, 2], color=color, lw=1.4, label=f"{name} ({verdict})")
+                    last = trajectory
+                    extent.append(trajectory[:, 1:3])
+        if last is not None:
+            points = _lidar_returns(world, task, last, lidar)
+            if len(points):
+                ax.scatter(points[:, 0], points[:, 1], s=0.5, color="goldenrod", zorder=1, label="LiDAR returns")
+        _zoom(ax, world, np.vstack(extent))
+        ax.set_title(task.name, fontsize=9)
+        ax.legend(fontsize=6, loc="best")
+    title = f"{world.name}{' under the perturbed plant' if plant != 'nominal' else ''}, seed {seed}"
+    figure.suptitle(f"Trajectories on {title}")
+    return _save(figure, path)
+
+
+def _zoom(ax: Any, world: World, points: np.ndarray, margin: float = 1.5) -> None:
+    """Limit a panel to the task's region (its points plus ``margin`` m), inside the world's bounds."""
+    lo, hi = points.min(axis=0) - margin, points.max(axis=0) + margin
+    if world.bounds is not None:
+        xmin, ymin, xmax, ymax = world.bounds
+        lo, hi = np.maximum(lo, (xmin, ymin)), np.minimum(hi, (xmax, ymax))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+
+
+def _aspect(world: World) -> float:
+    if world.bounds is None:
+        return 1.0
+    xmin, ymin, xmax, ymax = world.bounds
+    return min(1.2, max(0.5, (ymax - ymin) / max(xmax - xmin, 1e-6)))
+
+
+# --- the report ----------------------------------------------------------------------------------
+
+
+def _study_section(out: Path, args: argparse.Namespace, base: ParamsSet) -> list[str]:
+    import optuna
+
+    from services.tuner.report import ReportError, write_study_report
+    from services.tuner.tuner import open_storage
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(study_name=args.study, storage=open_storage(args.storage))
+    try:
+        summary = write_study_report(study, out / "study", base.params)
+    except ReportError as error:
+        return ["## The study", "", f"No study report: {error}."]
+    lines = [
+        f"## The study `{args.study}`",
+        "",
+        f"{summary['n_complete']} complete trials of {summary['n_trials']} (seed {summary['seed']}); best score "
+        f"{summary['best_score']:.4f} at trial {summary['best_trial']}; its params: "
+        f"[study/{summary['best_params_file']}](study/{summary['best_params_file']}).",
+        "",
+        f"![BO convergence](study/{summary['convergence_figure']})",
+        "",
+    ]
+    sensitivity = summary["sensitivity"]
+    if sensitivity["status"] == "ok":
+        lines.append(f"![GP sensitivity](study/{sensitivity['figure']})")
+    else:
+        lines.append(f"No sensitivity chart: {sensitivity['reason']}.")
+    return lines
+
+
+def write_report(
+    out: Path,
+    results: dict[str, Any],
+    outcomes: Sequence[Outcome],
+    sets: Sequence[ParamsSet],
+    worlds: dict[str, World],
+    perturbed: tuple[str, World] | None,
+    args: argparse.Namespace,
+) -> Path:
+    """Write ``report.md`` and its figures into ``out``; returns the report's path."""
+    from services.sim.plant import PLANTS, crossing_pedestrian
+
+    config = results["config"]
+    names = [s.name for s in sets]
+    seed = config["seeds"][0]
+    trace = worlds[config["trajectory_world"]]
+    trace_tasks = trace.suite(config["suite"])
+    figures = [
+        (
+            "MPC objective over time",
+            plot_mpc_cost(outcomes, trace, trace_tasks, names, seed, out / f"mpc_cost_{trace.name}.png"),
+        ),
+        (
+            "Trajectories",
+            plot_trajectories(
+                outcomes, trace, trace_tasks, names, seed, "nominal", out / f"trajectories_{trace.name}.png"
+            ),
+        ),
+    ]
+    lines = [
+        f"# Evaluation: {', '.join(names)}",
+        "",
+        "Produced by:",
+        "",
+        "```",
+        config["command"],
+        "```",
+        "",
+        f"Worlds {', '.join(config['worlds'])}, suite `{config['suite']}`, "
+        f"seeds {', '.join(map(str, config['seeds']))}; "
+        f"params files: {', '.join(f'{n} = `{p}`' for n, p in config['params_files'].items())}; "
+        f"farm: {config['farm']}; {len(results['episodes'])} episodes in "
+        f"{config['wall_s'] / 60.0:.1f} min of wall clock.",
+        "",
+        "## Table I",
+        "",
+        table_one(results),
+        "",
+        "PL: mean path length [m]; TSM: mean MPC solve time per accepted plan [ms]; avg: mean over the worlds "
+        "(the paper's E_avg); TTG: mean time to goal of the successful episodes [s]; SR: success rate. "
+        "Change: relative, in percent of the first set's value.",
+    ]
+    if perturbed is not None:
+        world = perturbed[1]
+        tasks = world.suite(config["suite"])
+        bare = [t.name for t in tasks if crossing_pedestrian(world, t) is None]
+        lines += [
+            "",
+            f"{PERTURBED_COLUMN}: successes of the {world.name} tasks under the perturbed plant "
+            f"({PLANTS['perturbed'].description})" + (f"; no pedestrian fits on {', '.join(bare)}." if bare else "."),
+        ]
+        figures.append(
+            (
+                "Trajectories under the perturbed plant",
+                plot_trajectories(
+                    outcomes, world, tasks, names, seed, "perturbed", out / f"trajectories_{world.name}_perturbed.png"
+                ),
+            )
+        )
+    lines += ["", "## Per world", "", world_table(results), "", "## Verdict", ""]
+    lines += [f"- {sentence}" for sentence in verdict(results)]
+    goal_lines = targets(results)
+    if goal_lines:
+        lines += ["", "Targets of issue 7:", "", *goal_lines]
+    not_run = [r for r in results["episodes"] if not r["ran"]]
+    if not_run:
+        lines += ["", "## Episodes the farm could not run (counted as failures)", ""]
+        lines += [
+            f"- {r['params_set']} {r['world']}/{r['task']} seed {r['seed']} {r['plant']}: {r['error']}" for r in not_run
+        ]
+    lines += ["", "## Figures", ""]
+    for title, name in figures:
+        lines += [f"### {title}", "", f"![{title}]({name})", ""]
+    lines.append(
+        "The objective's scale depends on the weights, so the curves of different params sets compare "
+        "convergence and spikes, not absolute cost. LiDAR returns are re-cast from the static world "
+        "along the last set's path."
+    )
+    if args.study:
+        lines += ["", *_study_section(out, args, sets[0])]
+    report = out / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    return report
