@@ -104,7 +104,7 @@ class McapRecorder:
             try:
                 message = decode(payload, model, key)
             except MessageError:
-                continue
+                continue  # a bad payload is the producer's error, counted there; the record goes on
             self._writer.add_message(
                 channel_id=self._channel(key, model),
                 log_time=stamp_ns,

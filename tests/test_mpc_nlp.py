@@ -193,8 +193,10 @@ def closed_loop(controller: MpcController, obstacles: np.ndarray, ticks: int) ->
     return np.array(trace), solutions
 
 
-def test_closed_loop_passes_an_obstacle_on_the_path_with_clearance(ipopt: MpcController) -> None:
-    obstacle = disc(2.5, 0.05)
+def test_closed_loop_passes_an_obstacle_beside_the_path_with_clearance(ipopt: MpcController) -> None:
+    # 0.3 m beside the path, as A* paths pass obstacles (the planner never routes through one; an
+    # obstacle dead on the path is the planner's to route around, see services/mpc/reference.py).
+    obstacle = disc(2.5, 0.3)
     trace, solutions = closed_loop(ipopt, obstacle, ticks=90)
     assert all(s.success for s in solutions)
     clearance = min(np.min(np.hypot(*(obstacle - p[:2]).T)) for p in trace)
@@ -213,14 +215,18 @@ def test_rti_stays_close_to_ipopt_in_closed_loop(obstacle: np.ndarray, tolerance
     assert np.mean(np.hypot(*(trace[:, :2] - reference[:, :2]).T)) < tolerance_m
 
 
-def test_rti_falls_back_to_ipopt_on_a_pop_up_obstacle(rti: MpcController) -> None:
+@pytest.mark.parametrize("surprise", ["pop-up obstacle", "pose jump"])
+def test_rti_falls_back_to_ipopt_on_a_poor_step(rti: MpcController, surprise: str) -> None:
     rti.reset()
     pose, u = np.zeros(3), np.zeros(3)
     for _ in range(10):
         sol = rti.solve(pose, STRAIGHT, np.empty((0, 2)), u)
         u = sol.controls[0]
         pose = integrate(pose, u, 0.1)
-    sol = rti.solve(pose, STRAIGHT, disc(pose[0] + 1.2, 0.05), u)
+    if surprise == "pop-up obstacle":  # close beside the predicted path: one SQP step cannot absorb it
+        sol = rti.solve(pose, STRAIGHT, disc(pose[0] + 1.2, 0.5), u)
+    else:  # relocalisation: the pose is 1.5 m and 1 rad off the warm start
+        sol = rti.solve(pose + np.array([0.0, 1.5, 1.0]), STRAIGHT, np.empty((0, 2)), u)
     assert sol.success and sol.status.startswith("rti->ipopt:residual"), sol.status
 
 

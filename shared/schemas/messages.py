@@ -26,7 +26,7 @@ XYYaw = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 class Message(BaseModel):
     """Base of every bus message: strict keys, a schema version."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64")
     v: int = SCHEMA_VERSION
 
 
