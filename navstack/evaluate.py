@@ -57,10 +57,9 @@ from services.tuner.farm import (
     Job,
     JobKey,
     parse_farm_token,
-    scenario_metrics,
     slot_jobs_key,
 )
-from services.tuner.score import ScoreInputError, scenario_score
+from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeResult, JobResult, MessageError, decode, encode
@@ -403,7 +402,7 @@ def episode_record(outcome: Outcome) -> dict[str, Any]:
     solve = np.asarray(r.mpc_solve_ms)
     cost = np.asarray(r.mpc_cost, dtype=float).reshape(-1, 2)[:, 1]
     try:
-        score: float | None = scenario_score(scenario_metrics(r)).score
+        score: float | None = scenario_score(episode_metrics(r)).score
     except ScoreInputError:
         score = None
     return record | {

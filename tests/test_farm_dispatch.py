@@ -15,13 +15,13 @@ from services.tuner.farm import (
     JobKey,
     check_worker_id,
     parse_farm_token,
-    scenario_metrics,
     slot_jobs_key,
     slot_namespace,
     slot_token,
     suite_weights,
     worker_token,
 )
+from services.tuner.score import episode_metrics
 from services.tuner.tuner import (
     JOB_ATTR_PREFIX,
     RERUN_OF_ATTR,
@@ -137,10 +137,10 @@ def test_suite_weights_and_metrics_conversion() -> None:
         mpc_solve_ms=[],
         wall_s=1.0,
     )
-    metrics = scenario_metrics(result)
+    metrics = episode_metrics(result)
     assert (metrics.reached, metrics.elapsed_s, metrics.d_final, metrics.path_length) == (True, 7.5, 0.2, 4.0)
     assert metrics.commands.shape == (4, 3) and metrics.scan_min_distances.tolist() == [1.0, 0.5]
-    failed = scenario_metrics(result.model_copy(update={"success": False, "time_to_goal_s": None}))
+    failed = episode_metrics(result.model_copy(update={"success": False, "time_to_goal_s": None}))
     assert failed.elapsed_s == 9.0
 
 

@@ -23,11 +23,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from services.tuner.score import ScenarioMetrics
 from shared.schemas.keys import FARM_WORKERS, farm_slot_jobs
-from shared.schemas.messages import EpisodeResult
 
 DEFAULT_FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # the farm router (the tuner), beside the stack's 7447
 FARM_WORKERS_ALL = f"{FARM_WORKERS}/**"  # liveliness of every worker and slot
@@ -76,21 +72,6 @@ def parse_farm_token(key: str) -> tuple[str, int | None] | None:
     if len(parts) == 3:
         return parts[2], None
     return (parts[2], int(parts[3])) if parts[3].isdigit() else None
-
-
-def scenario_metrics(result: EpisodeResult) -> ScenarioMetrics:
-    """The score inputs of one episode; a reached goal counts the time to the goal, else all of it."""
-    elapsed = result.time_to_goal_s if result.success and result.time_to_goal_s is not None else result.elapsed_s
-    return ScenarioMetrics(
-        reached=result.success,
-        collision=result.collision,
-        d0=result.d0,
-        d_final=result.d_remaining,
-        path_length=result.path_length_m,
-        commands=np.asarray(result.commands, dtype=np.float64).reshape(-1, 3),
-        scan_min_distances=np.asarray(result.scan_min_distances, dtype=np.float64),
-        elapsed_s=elapsed,
-    )
 
 
 def suite_weights(weights: Sequence[float]) -> list[float]:

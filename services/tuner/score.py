@@ -163,6 +163,7 @@ def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
         tau = 0.0
         moved = m.path_length >= MIN_MOVE_M
         score = 0.25 * phi + 0.1 * eta + 0.1 * smoothness + 0.15 * obstacle if moved else 0.0
+    score = min(1.0, max(0.0, score))  # the weights sum to 1: only rounding can leave [0, 1]
     return ScoreBreakdown(phi, eta, smoothness, obstacle, tau, score, branch)
 
 
@@ -189,7 +190,9 @@ def aggregate(scores: Sequence[float], weights: Sequence[float]) -> float:
 
 
 def episode_metrics(result: EpisodeResult) -> ScenarioMetrics:
-    """The score inputs of one simulated episode (a stack failure counts as not reached)."""
+    """The score inputs of one simulated episode (a stack failure counts as not reached); a reached
+    goal counts the time to the goal, else all of the episode."""
+    elapsed = result.time_to_goal_s if result.success and result.time_to_goal_s is not None else result.elapsed_s
     return ScenarioMetrics(
         reached=result.success,
         collision=result.collision,
@@ -198,5 +201,5 @@ def episode_metrics(result: EpisodeResult) -> ScenarioMetrics:
         path_length=result.path_length_m,
         commands=np.asarray(result.commands, dtype=float).reshape(-1, 3),
         scan_min_distances=np.asarray(result.scan_min_distances, dtype=float),
-        elapsed_s=result.elapsed_s,
+        elapsed_s=elapsed,
     )

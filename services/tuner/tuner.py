@@ -60,12 +60,11 @@ from services.tuner.farm import (
     Job,
     JobKey,
     parse_farm_token,
-    scenario_metrics,
     slot_jobs_key,
     suite_weights,
 )
 from services.tuner.report import ReportError, write_study_report
-from services.tuner.score import ScoreInputError, aggregate, scenario_score
+from services.tuner.score import ScoreInputError, aggregate, episode_metrics, scenario_score
 from services.tuner.space import (
     BASELINE_ATTR,
     STUDY_DIRECTION,
@@ -427,7 +426,7 @@ class FarmTuner:
         if job is None:
             return
         try:
-            breakdown = scenario_score(scenario_metrics(result))
+            breakdown = scenario_score(episode_metrics(result))
         except ScoreInputError as bad:
             self._give_up(job, f"{job.key.scenario}: cannot score the episode: {bad}")
             return
