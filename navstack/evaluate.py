@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import tomli_w
@@ -61,7 +61,6 @@ from services.tuner.farm import (
 )
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
-from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeResult, JobResult, MessageError, decode, encode
 from shared.schemas.messages import TuningJob
 
@@ -501,7 +500,8 @@ def _check_study(study: str, storage: str) -> None:
 def eval_command(args: argparse.Namespace) -> int:
     """``navstack eval``: run the episodes, write results.json, report.md and the figures."""
     from navstack.eval_report import write_report
-    from services.tuner.tuner import local_workers
+    from services.tuner.farm import FarmError
+    from services.tuner.tuner import local_workers, open_farm_session_at
 
     sets = parse_params_sets(args.params)
     worlds = load_worlds(args.worlds, args.suite)
@@ -515,21 +515,13 @@ def eval_command(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
-    mode: Literal["client", "router"] = "client" if args.connect else "router"
     endpoint = args.connect or _free_endpoint()
     try:
-        session = open_session(
-            mode,
-            connect=[endpoint] if mode == "client" else [],
-            listen=[endpoint] if mode == "router" else [],
-            config_file=args.zenoh_config,
-        )
-    except ConfigError as error:
+        session = open_farm_session_at(endpoint, serve=not args.connect, config_file=args.zenoh_config)
+    except FarmError as error:
         raise UsageError(str(error)) from None
-    except Exception as error:  # ZError: unreachable or refused
-        raise UsageError(f"cannot open the farm session on {endpoint}: {str(error).split(' at ')[0]}") from None
     workers = None
-    if mode == "router":
+    if not args.connect:
         workers = local_workers(args.workers, endpoint, 1, None, args.log_dir)
         workers.start()
     run = FarmRun(session, episodes, sets, f"eval:{out.name}", poll=workers.poll if workers else lambda: None)

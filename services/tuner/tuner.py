@@ -563,6 +563,22 @@ class FarmTuner:
 # --- command line --------------------------------------------------------------------------------
 
 
+def open_farm_session_at(endpoint: str, serve: bool, config_file: Path | None) -> zenoh.Session:
+    """The tuner's (or evaluator's) farm session: the farm router listening on ``endpoint`` when
+    ``serve``, else a client of the router there; ``FarmError`` with one line when it cannot open."""
+    try:
+        return open_session(
+            "router" if serve else "client",
+            connect=[] if serve else [endpoint],
+            listen=[endpoint] if serve else [],
+            config_file=config_file,
+        )
+    except ConfigError as error:
+        raise FarmError(str(error)) from None
+    except Exception as error:  # ZError: port taken, router unreachable or refused
+        raise FarmError(f"cannot open the farm session on {endpoint}: {str(error).split(' at ')[0]}") from None
+
+
 def tune_command(args: argparse.Namespace) -> int:
     """``navstack tune``: run (or resume) a study; ``navstack tune report``: write its report."""
     if args.tune_command == "report":
@@ -586,26 +602,11 @@ def tune_command(args: argparse.Namespace) -> int:
     recovered = recover_running_trials(study)
     if recovered:
         progress.say(f"resuming: trial(s) {', '.join(map(str, recovered))} left running, queued again")
-    if args.connect:
-        endpoint = args.connect
-        mode: Any = "client"
-    else:
-        endpoint = args.listen
-        mode = "router"
-    try:
-        session = open_session(
-            mode,
-            connect=[endpoint] if mode == "client" else [],
-            listen=[endpoint] if mode == "router" else [],
-            config_file=args.zenoh_config,
-        )
-    except ConfigError as error:
-        raise FarmError(str(error)) from None
-    except Exception as error:  # ZError: port taken, router unreachable or refused
-        raise FarmError(f"cannot open the farm session on {endpoint}: {str(error).split(' at ')[0]}") from None
+    endpoint = args.connect or args.listen
+    session = open_farm_session_at(endpoint, serve=not args.connect, config_file=args.zenoh_config)
     workers = None
     if args.workers:
-        dial = endpoint if mode == "client" else connect_endpoint(endpoint)
+        dial = endpoint if args.connect else connect_endpoint(endpoint)
         workers = local_workers(args.workers, dial, args.slots, args.worker_config, args.log_dir)
         workers.start()
     config = TuneConfig(args.trials, args.seed, scenarios, tomli_w.dumps(base.model_dump()))
