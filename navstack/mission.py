@@ -249,4 +249,4 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(
             json.dumps({"tasks": [task_record(r) for r in runs], "summary": summarize(runs)}, indent=2)
         )
-    return 0 if all(r.result.success for r in runs) else 1
+    return 1 if any(r.result.stack_failure for r in runs) else 0
