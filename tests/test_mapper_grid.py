@@ -220,7 +220,8 @@ def test_densify_fills_segments_between_near_neighbours_only() -> None:
 def test_a_grazing_wall_blocks_the_grid() -> None:
     # Returns 0.6 m apart along a wall: discs of the contact radius alone leave gaps A* would use.
     wall = np.column_stack([np.full(16, 1.0), np.arange(-4.5, 4.51, 0.6), np.full(16, 0.5)])
-    for params, closed in ((NO_BRIDGES, False), (PARAMS, True)):
+    thin = GridParams(inflation_m=0.15)  # hard radius ~0.19 m: 0.6 m apart, the discs leave gaps
+    for params, closed in ((thin.model_copy(update={"bridge_gap_m": 0.0}), False), (thin, True)):
         grid = build_grid(wall, (0.0, 0.0), params)
         column = grid.blocked[:, grid.world_to_cell((1.0, 0.0))[0]]
         inside = [grid.world_to_cell((1.0, y))[1] for y in (-4.4, 4.4)]

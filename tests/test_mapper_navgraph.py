@@ -17,7 +17,7 @@ from services.mapper.navgraph import NavGraph, dijkstra
 from services.planner.rolling import plan_step
 from shared.params import GraphParams, GridParams, PlannerParams
 
-GRID = GridParams()
+GRID = GridParams(inflation_m=0.2)  # the synthetic worlds' gaps are laid out for a 0.2 m contact radius
 GRAPH = GraphParams()
 # A U open towards -x, 8 m deep and 8 m wide: larger than the 10 m grid seen from inside it.
 U_WALLS = np.array([[8.0, -4.0, 8.0, 4.0], [0.0, -4.0, 8.0, -4.0], [0.0, 4.0, 8.0, 4.0]])

@@ -55,7 +55,7 @@ def test_clearance_map_and_bottleneck_of_a_known_gap() -> None:
 def test_world_info_and_show_on_shipped_world(tmp_path: Path) -> None:
     info = world_info("E2")
     json.dumps(info)
-    assert info["task_count"] == len(info["tasks"]) and info["suites"]["train"] == 6
+    assert info["task_count"] == len(info["tasks"]) and info["suites"]["train"] == 4
     assert 0.85 <= info["free_space"]["narrowest_passage_m"] <= 1.1
     png = world_show("E3", tmp_path / "e3.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
