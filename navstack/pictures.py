@@ -26,6 +26,8 @@ from shared.schemas import (
     decode,
 )
 
+GROUND_Z_M = 0.05  # returns below this height are the floor [m]
+
 
 class Snapshots:
     """The newest grid, graph, path, plan and cloud of a stack instance (decoded when drawn)."""
@@ -124,7 +126,8 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
             )
     cloud: PointCloud | None = snapshots.get("cloud")
     if cloud is not None and cloud.count:
-        points = cloud.points[:: max(1, cloud.count // 3000)]
+        points = cloud.points[cloud.points[:, 2] > GROUND_Z_M]  # obstacles, not the floor rings
+        points = points[:: max(1, len(points) // 3000)]
         ax.scatter(points[:, 0], points[:, 1], s=1, color="gold", zorder=4, label="LiDAR")
     trajectory = np.asarray(result.trajectory)
     if trajectory.size:
