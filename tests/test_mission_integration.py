@@ -28,16 +28,45 @@ pytestmark = pytest.mark.integration
 def test_navstack_run_smoke_writes_json_pictures_and_mcap(endpoint: str, tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "navstack.cli", "run", "--world", "E2", "--suite", "smoke", "--zenoh-listen", endpoint,
-         "--json", str(out / "r.json"), "--png", str(out / "png"), "--record", str(out / "run.mcap"),
-         "--log-dir", str(tmp_path / "logs")],
-        cwd=REPO, capture_output=True, text=True, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "navstack.cli",
+            "run",
+            "--world",
+            "E2",
+            "--suite",
+            "smoke",
+            "--zenoh-listen",
+            endpoint,
+            "--json",
+            str(out / "r.json"),
+            "--png",
+            str(out / "png"),
+            "--record",
+            str(out / "run.mcap"),
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((out / "r.json").read_text())
     (task,) = report["tasks"]
-    assert set(task) >= {"world", "task", "success", "collision", "time_to_goal_s", "path_length_m",
-                         "mpc_solve_ms_mean", "mpc_solve_ms_p95", "score"}
+    assert set(task) >= {
+        "world",
+        "task",
+        "success",
+        "collision",
+        "time_to_goal_s",
+        "path_length_m",
+        "mpc_solve_ms_mean",
+        "mpc_solve_ms_p95",
+        "score",
+    }
     assert task["success"] and not task["collision"] and task["score"] > 0.35
     assert report["summary"]["success_rate"] == 1.0
     assert list((out / "png").glob("*.png"))
@@ -53,8 +82,10 @@ def stack(endpoint: str, tmp_path: Path) -> Iterator[tuple[zenoh.Session, StackK
     supervisor.start()
     session = peer(endpoint)
     health: dict[str, Health] = {}
-    session.declare_subscriber(keys.health_all, lambda s: health.__setitem__(
-        str(s.key_expr).rsplit("/", 1)[1], decode(s.payload.to_bytes(), Health)))
+    session.declare_subscriber(
+        keys.health_all,
+        lambda s: health.__setitem__(str(s.key_expr).rsplit("/", 1)[1], decode(s.payload.to_bytes(), Health)),
+    )
     try:
         assert AliveWatcher(session, keys).wait_for(SERVICES, 60.0, supervisor) == set()
         time.sleep(0.5)  # the sim's queryable reaches this session's routing table
@@ -84,8 +115,9 @@ def test_a_stalled_stack_fails_the_episode_within_its_timeout(stack: tuple[zenoh
     os.kill(tracker, signal.SIGSTOP)  # frozen, not dead: no cmd_vel, token still held
     try:
         started = time.monotonic()
-        result = request_episode(session, keys, EpisodeRequest(world="E2", task="e2_smoke",
-                                                               params_toml=params_toml(StackParams())), 60.0)
+        result = request_episode(
+            session, keys, EpisodeRequest(world="E2", task="e2_smoke", params_toml=params_toml(StackParams())), 60.0
+        )
         waited = time.monotonic() - started
     finally:
         os.kill(tracker, signal.SIGCONT)

@@ -37,9 +37,7 @@ NP_CODE = {FLOAT32: "f4", FLOAT64: "f8", UINT16: "u2", UINT8: "u1"}
 
 
 def header(sec: int, nanosec: int, frame_id: str):
-    return T["std_msgs/msg/Header"](
-        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
-    )
+    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
 def ser(msg, typename: str, little_endian: bool = True) -> bytes:
@@ -207,15 +205,11 @@ def rosbags_odometry(x, y, q, vx, vy, omega, sec=3, nanosec=250_000_000):
         header=header(sec, nanosec, "odom"),
         child_frame_id="base_link",
         pose=T["geometry_msgs/msg/PoseWithCovariance"](
-            pose=T["geometry_msgs/msg/Pose"](
-                position=T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0), orientation=q
-            ),
+            pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0), orientation=q),
             covariance=np.zeros(36),
         ),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](
-                linear=vec(x=vx, y=vy, z=0.0), angular=vec(x=0.0, y=0.0, z=omega)
-            ),
+            twist=T["geometry_msgs/msg/Twist"](linear=vec(x=vx, y=vy, z=0.0), angular=vec(x=0.0, y=0.0, z=omega)),
             covariance=np.zeros(36),
         ),
     )
@@ -262,9 +256,7 @@ def test_pose_stamped_both_ways() -> None:
 
 
 def test_stamp_rounding_carries_into_seconds() -> None:
-    msg = STORE.deserialize_cdr(
-        cdr.encode_pose_stamped(0, 0, 0, stamp_s=5.9999999999), "geometry_msgs/msg/PoseStamped"
-    )
+    msg = STORE.deserialize_cdr(cdr.encode_pose_stamped(0, 0, 0, stamp_s=5.9999999999), "geometry_msgs/msg/PoseStamped")
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (6, 0)
 
 
@@ -331,9 +323,7 @@ def cloud_with(**overrides) -> bytes:
 def point_fields(**datatypes: int) -> list:
     layout = {name: (off, dt) for name, (off, dt) in LIDAR_LAYOUT.items() if name in "xyz"}
     layout |= {name: (layout[name][0], dt) for name, dt in datatypes.items()}
-    return [
-        T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1) for n, (o, d) in layout.items()
-    ]
+    return [T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1) for n, (o, d) in layout.items()]
 
 
 @pytest.mark.parametrize(

@@ -20,9 +20,7 @@ from tests.conftest import REPO, peer
 pytestmark = pytest.mark.integration
 
 
-def _alive_events(
-    session: zenoh.Session, keys: StackKeys, keep: list[object]
-) -> queue.SimpleQueue[tuple[str, str]]:
+def _alive_events(session: zenoh.Session, keys: StackKeys, keep: list[object]) -> queue.SimpleQueue[tuple[str, str]]:
     events: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
     prefix = keys.alive("")
 

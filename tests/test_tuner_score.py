@@ -67,9 +67,7 @@ def test_reached_branch_hand_computed() -> None:
 
 
 def test_reached_branch_caps_at_one() -> None:
-    b = scenario_score(
-        metrics(path_length=9.0, elapsed_s=5.0, commands=np.ones((10, 3)), scan_min_distances=[3.0])
-    )
+    b = scenario_score(metrics(path_length=9.0, elapsed_s=5.0, commands=np.ones((10, 3)), scan_min_distances=[3.0]))
     assert (b.eta, b.tau, b.smoothness, b.obstacle) == pytest.approx((1.0, 1.0, 1.0, 1.0))
     assert b.score == pytest.approx(1.0)
 

@@ -52,9 +52,16 @@ class TrackerNode:
     def stop_robot(self) -> None:
         """On shutdown in real time: one zero command, so the robot does not coast on the last one."""
         if not self.shell.lockstep:
-            self.shell.publish(self.shell.keys.cmd_vel, VelocityCommand(
-                header=Header(stamp=time.time(), episode=self.shell.episode, frame_id="base_link"),
-                vx=0.0, vy=0.0, omega=0.0, reason="tracker shutting down"))
+            self.shell.publish(
+                self.shell.keys.cmd_vel,
+                VelocityCommand(
+                    header=Header(stamp=time.time(), episode=self.shell.episode, frame_id="base_link"),
+                    vx=0.0,
+                    vy=0.0,
+                    omega=0.0,
+                    reason="tracker shutting down",
+                ),
+            )
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")

@@ -203,9 +203,7 @@ def _yaw_from_quaternion(q: Any, typename: str) -> float:
 
 def _pose(x: float, y: float, yaw: float) -> Any:
     position = _T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0)
-    orientation = _T["geometry_msgs/msg/Quaternion"](
-        x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw)
-    )
+    orientation = _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
     return _T["geometry_msgs/msg/Pose"](position=position, orientation=orientation)
 
 
@@ -249,8 +247,7 @@ def decode_pointcloud2(payload: bytes | bytearray | memoryview) -> CloudFrame:
         code = _FLOAT_FIELD_CODES.get(int(field.datatype))
         if code is None:
             raise CdrError(
-                f"{POINTCLOUD2}: field '{name}' has datatype {field.datatype}, "
-                "expected FLOAT32 (7) or FLOAT64 (8)"
+                f"{POINTCLOUD2}: field '{name}' has datatype {field.datatype}, expected FLOAT32 (7) or FLOAT64 (8)"
             )
         if int(field.count) < 1 or int(field.offset) + int(code[1]) > point_step:
             raise CdrError(
@@ -260,9 +257,7 @@ def decode_pointcloud2(payload: bytes | bytearray | memoryview) -> CloudFrame:
         formats.append(order + code)
         offsets.append(int(field.offset))
 
-    point_dtype = np.dtype(
-        {"names": ["x", "y", "z"], "formats": formats, "offsets": offsets, "itemsize": point_step}
-    )
+    point_dtype = np.dtype({"names": ["x", "y", "z"], "formats": formats, "offsets": offsets, "itemsize": point_step})
     # One strided view over the raw bytes: rows may be padded (row_step > width*point_step).
     view = np.ndarray(shape=(height, width), dtype=point_dtype, buffer=data, strides=(row_step, point_step))
     points = np.empty((height * width, 3), dtype=np.float32)
@@ -391,9 +386,7 @@ def encode_odometry(
         header=_header(stamp_s, frame_id),
         child_frame_id=child_frame_id,
         pose=_T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(x, y, yaw), covariance=zeros36),
-        twist=_T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=_twist(vx, vy, omega), covariance=zeros36.copy()
-        ),
+        twist=_T["geometry_msgs/msg/TwistWithCovariance"](twist=_twist(vx, vy, omega), covariance=zeros36.copy()),
     )
     return _serialize(msg, ODOMETRY)
 

@@ -239,8 +239,9 @@ class Ros2Adapter:
 
     def stop_robot(self) -> None:
         """On shutdown: a zero Twist (and StopMove) so the robot never coasts on the last command."""
-        self.on_command(VelocityCommand(header=Header(stamp=time.time()), vx=0.0, vy=0.0, omega=0.0,
-                                        reason="adapter shutting down"))
+        self.on_command(
+            VelocityCommand(header=Header(stamp=time.time()), vx=0.0, vy=0.0, omega=0.0, reason="adapter shutting down")
+        )
 
     def on_command(self, command: VelocityCommand) -> None:
         vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.shell.params.limits)

@@ -138,9 +138,7 @@ def write_study_report(study: optuna.Study, out_dir: Path, base_params: StackPar
         "best_theta": best_theta,
         "best_params_file": BEST_PARAMS_TOML,
         "convergence_figure": CONVERGENCE_PNG,
-        "sensitivity": _sensitivity_section(
-            study, seed if isinstance(seed, int) else 0, out_dir / SENSITIVITY_PNG
-        ),
+        "sensitivity": _sensitivity_section(study, seed if isinstance(seed, int) else 0, out_dir / SENSITIVITY_PNG),
     }
     (out_dir / SUMMARY_JSON).write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -148,9 +148,7 @@ def study_observations(study: optuna.Study, bounds: Bounds = TUNABLE_BOUNDS) -> 
     return np.array(rows, dtype=np.float64).reshape(-1, len(names)), np.array(values, dtype=np.float64)
 
 
-def fanova_importance(
-    study: optuna.Study, bounds: Bounds = TUNABLE_BOUNDS, seed: int = 0
-) -> dict[str, float]:
+def fanova_importance(study: optuna.Study, bounds: Bounds = TUNABLE_BOUNDS, seed: int = 0) -> dict[str, float]:
     """fANOVA importance of each parameter of ``bounds`` (sums to 1), in ``bounds`` order."""
     names = list(bounds)
     n = study_observations(study, bounds)[0].shape[0]

@@ -38,10 +38,7 @@ def paper_gamma(n: int) -> int:
 
 def suggest_theta(trial: optuna.Trial) -> dict[str, float]:
     """Sample the 11 tunable weights for ``trial``, in ``TUNABLE_NAMES`` order."""
-    return {
-        name: trial.suggest_float(name, low, high, log=log)
-        for name, (low, high, log) in TUNABLE_BOUNDS.items()
-    }
+    return {name: trial.suggest_float(name, low, high, log=log) for name, (low, high, log) in TUNABLE_BOUNDS.items()}
 
 
 def build_sampler(
