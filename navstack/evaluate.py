@@ -48,6 +48,7 @@ import tomli_w
 import zenoh
 
 from navstack.errors import UsageError
+from navstack.mission import result_figures
 from services.sim.world import World, WorldError, load_world
 from services.tuner.farm import (
     DISPATCH_GRACE_S,
@@ -404,22 +405,17 @@ def episode_record(outcome: Outcome) -> dict[str, Any]:
         score: float | None = scenario_score(episode_metrics(r)).score
     except ScoreInputError:
         score = None
-    return record | {
-        "success": r.success,
-        "collision": r.collision,
-        "timed_out": r.timed_out,
-        "goals_reached": r.goals_reached,
-        "goal_count": r.goal_count,
-        "time_to_goal_s": r.time_to_goal_s,
-        "path_length_m": r.path_length_m,
-        "elapsed_s": r.elapsed_s,
-        "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
-        "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
-        "mpc_plans": int(solve.size),
-        "mpc_cost_median": float(np.median(cost)) if cost.size else None,
-        "score": score,
-        "wall_s": r.wall_s,
-    }
+    return (
+        record
+        | result_figures(r)
+        | {
+            "goals_reached": r.goals_reached,
+            "goal_count": r.goal_count,
+            "mpc_plans": int(solve.size),
+            "mpc_cost_median": float(np.median(cost)) if cost.size else None,
+            "score": score,
+        }
+    )
 
 
 def _mean(values: Sequence[float | None]) -> float | None:

@@ -127,23 +127,29 @@ def summarize(runs: list[TaskRun]) -> dict[str, Any]:
     }
 
 
-def task_record(run: TaskRun) -> dict[str, Any]:
-    result = run.result
+def result_figures(result: EpisodeResult) -> dict[str, Any]:
+    """The per-episode figures every report shares (run JSON, eval results)."""
     solve = np.asarray(result.mpc_solve_ms)
+    return {
+        "success": result.success,
+        "collision": result.collision,
+        "timed_out": result.timed_out,
+        "time_to_goal_s": result.time_to_goal_s,
+        "path_length_m": result.path_length_m,
+        "elapsed_s": result.elapsed_s,
+        "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
+        "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
+        "wall_s": result.wall_s,
+    }
+
+
+def task_record(run: TaskRun) -> dict[str, Any]:
     return {
         "world": run.world.name,
         "task": run.task.name,
-        "success": result.success,
-        "collision": result.collision,
-        "time_to_goal_s": result.time_to_goal_s,
-        "path_length_m": result.path_length_m,
-        "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
-        "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
+        **result_figures(run.result),
         "score": run.score,
-        "timed_out": result.timed_out,
-        "stack_failure": result.stack_failure,
-        "elapsed_s": result.elapsed_s,
-        "wall_s": result.wall_s,
+        "stack_failure": run.result.stack_failure,
     }
 
 
