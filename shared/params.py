@@ -92,6 +92,15 @@ class GridParams(_Section):
     inflation_m: float = Field(0.30, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
     p_thresh: float = Field(0.45, gt=0.0, lt=1.0, description="hard obstacle threshold on P(c)")
     bridge_gap_m: float = Field(0.7, ge=0.0, le=2.0, description="join neighbouring returns closer than this [m]")
+    bridge_angle_deg: float = Field(
+        4.0, ge=0.0, le=30.0, description="...and returns up to bridge_max_m apart within this bearing [deg]"
+    )
+    bridge_max_m: float = Field(1.2, ge=0.0, le=5.0, description="longest join by bearing [m]")
+    memory_s: float = Field(
+        1.0, ge=0.0, le=10.0, description="returns are remembered this long unless seen through [s]"
+    )
+    memory_bearing_deg: float = Field(1.0, gt=0.0, le=10.0, description="bearing bin of the see-through test [deg]")
+    memory_clear_m: float = Field(0.3, ge=0.0, description="a newer return this much farther clears an old one [m]")
     ground_z_m: float = Field(0.05, description="returns below this height are ground [m]")
     max_z_m: float = Field(1.5, description="returns above this height are ignored [m]")
     self_radius_m: float = Field(0.30, ge=0.0, description="returns closer than this to the robot are its body [m]")
@@ -116,6 +125,13 @@ class PlannerParams(_Section):
     resample_m: float = Field(0.20, gt=0.0, description="path resampling spacing [m]")
     smooth_width: int = Field(5, ge=1, description="moving-average window (odd) in samples")
     waypoint_reached_m: float = Field(1.0, gt=0.0, description="graph waypoints this close count as reached [m]")
+    centre_clearance_m: float = Field(
+        0.5, ge=0.0, description="path samples nearer a hard cell than this move away from it [m]"
+    )
+    centre_max_shift_m: float = Field(0.2, ge=0.0, le=1.0, description="...by at most this [m]")
+    goal_margin_m: float = Field(
+        1.5, ge=0.0, description="a goal this close outside the grid is planned to before the graph (eq. 7) [m]"
+    )
 
 
 class TrackerParams(_Section):

@@ -12,6 +12,7 @@ from scipy.special import ndtr
 from services.mapper.grid import (
     OccupancyGrid,
     build_grid,
+    RecentReturns,
     densify,
     filter_cloud,
     nearest_return_distance,
@@ -21,7 +22,7 @@ from services.planner.astar import astar
 from shared.params import GridParams
 
 PARAMS = GridParams()
-NO_BRIDGES = GridParams(bridge_gap_m=0.0)  # the raw eq. 6 mapping, returns as they are
+NO_BRIDGES = GridParams(bridge_gap_m=0.0, bridge_max_m=0.0)  # the raw eq. 6 mapping, returns as they are
 
 
 def brute_force_distance(centers: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -221,8 +222,45 @@ def test_a_grazing_wall_blocks_the_grid() -> None:
     # Returns 0.6 m apart along a wall: discs of the contact radius alone leave gaps A* would use.
     wall = np.column_stack([np.full(16, 1.0), np.arange(-4.5, 4.51, 0.6), np.full(16, 0.5)])
     thin = GridParams(inflation_m=0.15)  # hard radius ~0.19 m: 0.6 m apart, the discs leave gaps
-    for params, closed in ((thin.model_copy(update={"bridge_gap_m": 0.0}), False), (thin, True)):
+    for params, closed in ((thin.model_copy(update={"bridge_gap_m": 0.0, "bridge_max_m": 0.0}), False), (thin, True)):
         grid = build_grid(wall, (0.0, 0.0), params)
         column = grid.blocked[:, grid.world_to_cell((1.0, 0.0))[0]]
         inside = [grid.world_to_cell((1.0, y))[1] for y in (-4.4, 4.4)]
         assert bool(column[inside[0] : inside[1] + 1].all()) is closed
+
+
+def test_far_grazing_returns_are_joined_by_bearing_but_a_door_face_on_stays_open() -> None:
+    # A corridor wall at y = 0.5 seen from the origin, returns 0.8 m apart from x = 2.5 to 4.9 (grazing),
+    # and a wall at x = 4 with a 1.0 m door (y in [-2.5, -1.5]) seen face-on, returns 0.1 m apart.
+    grazing = np.column_stack([np.arange(2.5, 4.91, 0.8), np.full(4, 0.5)])
+    door_wall = np.array(
+        [[4.0, y] for y in np.arange(-4.0, -2.49, 0.1)] + [[4.0, y] for y in np.arange(-1.5, 0.01, 0.1)]
+    )
+    cloud = np.vstack([grazing, door_wall])
+    for params, gap_closed in ((GridParams(bridge_max_m=0.0), False), (GridParams(), True)):
+        grid = build_grid(cloud, (0.0, 0.0), params)
+        wall_row = grid.blocked[grid.world_to_cell((0.0, 0.5))[1]]
+        across = [grid.world_to_cell((x, 0.5))[0] for x in (2.6, 4.8)]
+        assert bool(wall_row[across[0] : across[1] + 1].all()) is gap_closed
+        assert not grid.blocked[grid.world_to_cell((4.0, -2.0))[::-1]]  # the door's centre
+
+
+def test_recent_returns_keep_what_is_out_of_view_and_forget_what_a_ray_passed_through() -> None:
+    memory = RecentReturns(horizon_s=1.0, step_m=0.05, bearing_bin_rad=math.radians(1.0), clear_margin_m=0.3)
+    wall = np.column_stack([np.linspace(1.0, 3.0, 21), np.full(21, 1.0)])  # y = 1, x in [1, 3]
+    person = np.array([[2.0, 0.0]])
+    first = memory.update(0.0, np.vstack([wall, person]), (0.0, 0.0))
+    assert len(first) == 22
+    # Next scan: the wall returned nothing (edge-on), the person has gone and a ray along the
+    # x axis now reaches a wall at x = 4.
+    beyond = np.array([[4.0, 0.0]])
+    second = memory.update(0.1, beyond, (0.0, 0.0))
+    remembered = {tuple(np.round(p, 6)) for p in second}
+    assert all(tuple(np.round(p, 6)) in remembered for p in wall)  # the unseen wall is kept
+    assert tuple(np.round(person[0], 6)) not in remembered  # seen through: cleared
+    assert tuple(np.round(beyond[0], 6)) in remembered
+    # Older than the horizon: gone; time going backwards (a new episode): everything forgotten.
+    assert len(memory.update(1.05, np.zeros((0, 2)), (0.0, 0.0))) == 1  # only the 0.1 s scan is left
+    assert len(memory.update(0.0, np.zeros((0, 2)), (0.0, 0.0))) == 0
+    with pytest.raises(ValueError):
+        RecentReturns(horizon_s=1.0, step_m=0.0, bearing_bin_rad=0.1, clear_margin_m=0.3)

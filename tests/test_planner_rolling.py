@@ -141,3 +141,32 @@ def test_goal_at_the_robot() -> None:
     grid = grid_of(np.zeros((0, 3)))
     result = plan_step(grid, ROBOT, ROBOT, None, PLANNER, P)
     assert result.source == "goal" and result.path is not None and len(result.path) == 1
+
+
+def test_a_goal_just_off_the_grid_wins_over_a_graph_route_elsewhere() -> None:
+    # The goal lies 0.5 m beyond the grid's east edge; the graph offers a frontier to the north-west.
+    grid = grid_of(walls(*box(-3.0, 3.0, 0.3)))
+    goal = (grid.bounds[2] + 0.5, 0.0)
+    frontier = [(-4.5, 4.5)]
+    near = plan_step(grid, ROBOT, goal, frontier, PLANNER, P)
+    assert near.source == "goal" and near.path is not None
+    assert near.path[-1][0] > grid.bounds[2] - 2 * grid.resolution  # ends on the east border
+    far = plan_step(grid, ROBOT, goal, frontier, PLANNER.model_copy(update={"goal_margin_m": 0.0}), P)
+    assert far.source == "graph"
+
+
+def test_a_path_through_a_door_is_moved_onto_its_centre_line() -> None:
+    # A wall at x = 2 with a 1.0 m door at y in [0.3, 1.3] (centre line y = 0.8); goal beyond it.
+    door = walls((2.0, -4.0, 2.0, 0.3), (2.0, 1.3, 2.0, 4.0))
+    grid = grid_of(door)
+    goal = (4.0, 0.8)
+    centred = plan_step(grid, ROBOT, goal, None, PLANNER, P)
+    raw = plan_step(grid, ROBOT, goal, None, PLANNER.model_copy(update={"centre_max_shift_m": 0.0}), P)
+    assert centred.path is not None and raw.path is not None
+
+    def offset_in_door(path: np.ndarray) -> float:
+        return float(abs(np.interp(2.0, path[:, 0], path[:, 1]) - 0.8))
+
+    assert offset_in_door(centred.path) < 0.05
+    assert offset_in_door(centred.path) < offset_in_door(raw.path)
+    assert not path_blocked(centred.path, grid, P)

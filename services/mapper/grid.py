@@ -23,7 +23,22 @@ blocked discs with gaps is no wall: A* slipped through and the robot oscillated 
 ``densify`` therefore joins each return to its nearest neighbours closer than ``bridge_gap_m``
 with points every half cell before the distances are taken. Openings narrower than the gap are
 closed; with the defaults (0.7 m) those are narrower than the robot plus its contact radius on
-each side anyway, so no passable door is lost.
+each side anyway, so no passable door is lost. Far along a grazing wall the returns are sparser
+still (0.9 m apart at 4 m on E2's corridor, with the non-repetitive azimuth), and A* planned
+through the gaps into a room the corridor has no door to, then away again a second later. So
+two returns up to ``bridge_max_m`` apart are joined too when, seen from the robot, they lie
+within ``bridge_angle_deg`` of each other: such an opening is narrower than two azimuth steps
+of the LiDAR, i.e. not observed as open. A 1.0 m door seen face-on stays open out to 14 m
+(with 4 degrees), one seen at 20 degrees incidence out to 4.9 m; nearer, it opens.
+
+Short memory. A wall seen edge-on returns nothing: standing in a doorway the robot lost the
+corridor wall beside the door, A* planned through where it had been a second before, and the
+path flipped between the door and the phantom gap until the robot hit the jamb (E2
+e2_dead_end). ``RecentReturns`` therefore keeps the returns of the last ``memory_s`` seconds
+(thinned to one per half cell) and adds them to the scan, except where a newer ray has passed
+through them: an older return is cleared when the newest scan has a return farther away in
+the same bearing bin, so a pedestrian leaves no trail. This departs from the paper's grid
+"rebuilt from each scan" in the amount of evidence only; the grid is still rebuilt every scan.
 
 Conventions: the grid is square, of side ``2 * half_width_m``, its lower-left corner snapped to a
 multiple of the resolution so that cells do not shift by fractions of a cell from scan to scan.
@@ -231,27 +246,97 @@ def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArr
     return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
 
 
-def densify(points_xy: FloatArray, max_gap: float, step: float, neighbours: int = 4) -> FloatArray:
+def densify(
+    points_xy: FloatArray,
+    max_gap: float,
+    step: float,
+    neighbours: int = 4,
+    *,
+    viewpoint: ArrayLike | None = None,
+    max_angle: float = 0.0,
+    angular_max_gap: float = 0.0,
+) -> FloatArray:
     """Points (thinned to one per ``step`` cell) plus points every ``step`` on each segment joining a
-    point to one of its ``neighbours`` nearest within ``max_gap``."""
-    if len(points_xy) < 2 or max_gap <= step:
+    point to one of its ``neighbours`` nearest, when the two are closer than ``max_gap``, or closer
+    than ``angular_max_gap`` and within ``max_angle`` [rad] of each other seen from ``viewpoint``."""
+    reach = max(max_gap, angular_max_gap if viewpoint is not None else 0.0)
+    if len(points_xy) < 2 or reach <= step:
         return points_xy
     # One point per half-step cell first: returns of stacked rings share (x, y) and would use up the neighbours.
     _, first = np.unique(np.floor(points_xy / step).astype(np.int64), axis=0, return_index=True)
     points_xy = points_xy[np.sort(first)]
     k = min(neighbours + 1, len(points_xy))
-    distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=max_gap)
-    pairs = (np.isfinite(distance) & (distance > step))[:, 1:]
-    rows, cols = np.nonzero(pairs)
+    distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=reach)
+    joined = np.isfinite(distance) & (distance > step)
+    if viewpoint is not None:
+        bearing = np.arctan2(*(points_xy - np.asarray(viewpoint, dtype=float)).T[::-1])
+        other = bearing[np.minimum(index, len(points_xy) - 1)]  # missing neighbours are masked below
+        apart = np.abs(np.angle(np.exp(1j * (other - bearing[:, None]))))
+        joined &= (distance <= max_gap) | (apart <= max_angle)
+    rows, cols = np.nonzero(joined[:, 1:])
     if len(rows) == 0:
         return points_xy
     a, b = points_xy[rows], points_xy[index[rows, cols + 1]]
-    fractions = np.arange(1, math.ceil(max_gap / step)) * step / max_gap  # up to max_gap in steps
     lengths = distance[rows, cols + 1]
-    t = fractions[None, :] * (max_gap / lengths[:, None])  # (pairs, S) along each segment, in [0, 1) used
+    t = np.arange(1, math.ceil(reach / step))[None, :] * (step / lengths[:, None])  # (pairs, S) along each segment
     inside = t < 1.0
     filled = a[:, None, :] + t[..., None] * (b - a)[:, None, :]
     return np.vstack([points_xy, filled[inside]])
+
+
+class RecentReturns:
+    """The returns of the last ``horizon_s`` seconds that no newer ray has seen through.
+
+    ``update`` takes each filtered scan (world frame) and returns the scan's returns plus the
+    remembered ones; see "Short memory" in the module docstring. Time going backwards (a new
+    episode) forgets everything.
+    """
+
+    def __init__(self, horizon_s: float, step_m: float, bearing_bin_rad: float, clear_margin_m: float) -> None:
+        if horizon_s < 0 or step_m <= 0 or bearing_bin_rad <= 0 or clear_margin_m < 0:
+            raise ValueError("RecentReturns needs horizon_s >= 0, step_m > 0, bearing_bin_rad > 0, clear_margin_m >= 0")
+        self.horizon_s = horizon_s
+        self.step_m = step_m
+        self.bearing_bin_rad = bearing_bin_rad
+        self.clear_margin_m = clear_margin_m
+        self._scans: list[tuple[float, FloatArray]] = []  # (stamp [s], thinned (M, 2) world xy)
+
+    @classmethod
+    def from_params(cls, params: GridParams) -> RecentReturns:
+        return cls(
+            params.memory_s, params.resolution_m / 2.0, math.radians(params.memory_bearing_deg), params.memory_clear_m
+        )
+
+    def clear(self) -> None:
+        self._scans = []
+
+    def _polar(self, points_xy: FloatArray, robot: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
+        offset = points_xy - robot
+        bins = np.floor((np.arctan2(offset[:, 1], offset[:, 0]) + math.pi) / self.bearing_bin_rad).astype(np.intp)
+        return bins, np.hypot(offset[:, 0], offset[:, 1])
+
+    def update(self, stamp_s: float, points_xy: ArrayLike, robot_xy: ArrayLike) -> FloatArray:
+        current = _as_points(points_xy)[:, :2]
+        robot = np.asarray(_as_xy(robot_xy, "robot_xy"))
+        if not math.isfinite(stamp_s):
+            raise ValueError(f"stamp_s must be finite, got {stamp_s!r}")
+        if self._scans and stamp_s < self._scans[-1][0]:
+            self.clear()
+        _, first = np.unique(np.floor(current / self.step_m).astype(np.int64), axis=0, return_index=True)
+        thinned = current[np.sort(first)]
+        bins, ranges = self._polar(thinned, robot)
+        farthest = np.full(math.ceil(2 * math.pi / self.bearing_bin_rad) + 1, -np.inf)
+        np.maximum.at(farthest, bins, ranges)
+        kept: list[tuple[float, FloatArray]] = []
+        for stamp, old in self._scans:
+            if stamp_s - stamp > self.horizon_s:
+                continue
+            old_bins, old_ranges = self._polar(old, robot)
+            seen_through = farthest[old_bins] > old_ranges + self.clear_margin_m
+            if not seen_through.all():
+                kept.append((stamp, old[~seen_through]))
+        self._scans = [*kept, (stamp_s, thinned)] if self.horizon_s > 0 else []
+        return np.vstack([current, *(old for _, old in kept)])
 
 
 def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> OccupancyGrid:
@@ -268,7 +353,14 @@ def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> O
     cells = np.column_stack([ix.ravel(), iy.ravel()])
     centers = _centers(origin, params.resolution_m, cells)
     # Beyond r_c + 8 sigma, P = 2 * (1 - Phi(8)) < 1e-15: treated as no return at all.
-    returns = densify(cloud[:, :2], params.bridge_gap_m, params.resolution_m / 2.0)
+    returns = densify(
+        cloud[:, :2],
+        params.bridge_gap_m,
+        params.resolution_m / 2.0,
+        viewpoint=center_xy,
+        max_angle=math.radians(params.bridge_angle_deg),
+        angular_max_gap=params.bridge_max_m,
+    )
     distance = nearest_return_distance(centers, returns, _contact_radius(params) + 8.0 * params.sigma_m)
     prob = occupancy_from_distance(distance, params).reshape(n, n).astype(np.float32)
     return OccupancyGrid(origin_xy=origin, resolution=params.resolution_m, prob=prob, p_thresh=params.p_thresh)

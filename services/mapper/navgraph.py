@@ -13,10 +13,16 @@ leave a dead end that is larger than the grid.
   ends are on the current grid is re-checked each update: re-weighted, or removed when blocked.
 * Frontier nodes: free cells on the border ring of the grid, visible from the robot, next to a
   cell never seen in any scan, at least ``frontier_spacing_m`` from every other node, joined to
-  the robot's node. The set of seen cells (``explored``) is kept at grid resolution for the whole
-  run: without it the ring would offer the inside of a dead end again as soon as the robot had
-  left it. A frontier is dropped when the robot comes within ``frontier_spacing_m``, when its
+  the robot's node; when that node cannot see the frontier but the robot can (it has turned a
+  corner: E3's north lane had no frontier and the route led into a shelf aisle), the edge runs
+  through the robot and costs both legs. The next update's re-check finds it bent and drops
+  it, and the frontier with it unless the robot still sees it: such frontiers live while seen.
+  The set of seen cells (``explored``) is kept at grid resolution for the whole run: without
+  it the ring would offer the inside of a dead end again as soon as the robot had left it.
+  A frontier is dropped when the robot comes within ``frontier_spacing_m``, when its
   cell turns out blocked, when all its neighbours have been seen, or when it loses its edges.
+  The one the last route ended at is kept although its neighbours have been seen: dropping it
+  as its surroundings came into view on the approach made the route swing back and forth.
 * ``route``: Dijkstra from the robot itself (a temporary vertex joined to every node it sees), to
   the goal when the goal is attached (in line of sight of a node on the grid, or within
   ``node_spacing_m`` of a visited node), else to the frontier minimising path cost plus
@@ -128,6 +134,7 @@ class NavGraph:
         self._frontiers: set[int] = set()
         self._adjacency: dict[int, dict[int, float]] = {}
         self._explored: set[tuple[int, int]] = set()  # global cell indices ever seen
+        self._target: int | None = None  # the frontier the last route ended at
         self._resolution: float | None = None
         self._next_id = 0
 
@@ -219,8 +226,7 @@ class NavGraph:
 
         robot_node = self._robot_node(grid, robot)
         self._prune_frontiers(grid, robot)
-        self._add_frontiers(grid, robot_node, visible)
-        return robot_node
+        return self._add_frontiers(grid, robot, robot_node, visible)
 
     def _robot_node(self, grid: OccupancyGrid, robot: XY) -> int:
         """The nearest visited node in line of sight within node_spacing_m (a new one if none),
@@ -247,7 +253,10 @@ class NavGraph:
             stale = (
                 math.hypot(xy[0] - robot[0], xy[1] - robot[1]) < self._params.frontier_spacing_m
                 or not self._adjacency[node]
-                or not self._next_to_unexplored(self._global_key(grid, grid.world_to_cell(xy)))
+                or (
+                    node != self._target
+                    and not self._next_to_unexplored(self._global_key(grid, grid.world_to_cell(xy)))
+                )
             )
             if grid.contains(xy):
                 ix, iy = grid.world_to_cell(xy)
@@ -255,7 +264,9 @@ class NavGraph:
             if stale:
                 self._remove_node(node)
 
-    def _add_frontiers(self, grid: OccupancyGrid, robot_node: int, visible: np.ndarray) -> None:
+    def _add_frontiers(self, grid: OccupancyGrid, robot: XY, robot_node: int, visible: np.ndarray) -> int:
+        """Frontier nodes joined to the robot's node, or through the robot where only the robot
+        sees them (see the module docstring). Returns the robot's node."""
         ny, nx = grid.shape
         ring = (
             [(ix, 0) for ix in range(nx)]
@@ -275,8 +286,12 @@ class NavGraph:
             if self._near_nodes(xy, spacing, frontiers=True):
                 continue
             cost = self._edge_cost(grid, anchor, xy)
+            if cost is None:  # round a corner from the node: through the robot, which sees both
+                seen = self._edge_cost(grid, robot, xy)
+                cost = None if seen is None else seen + (self._edge_cost(grid, robot, anchor) or 0.0)
             if cost is not None:
                 self._set_edge(self._add_node(xy, frontier=True), robot_node, cost)
+        return robot_node
 
     def plan(self, robot_xy: ArrayLike, goal_xy: ArrayLike, grid: OccupancyGrid) -> GraphRoute | None:
         """The route towards the goal, or None when neither the goal nor a frontier is reachable."""
@@ -302,6 +317,7 @@ class NavGraph:
                 for d, node in self._near_nodes(goal, self._params.node_spacing_m, frontiers=False)
                 if node in dist
             }
+        self._target = None
         if goal_links:
             cost, end = min((dist[node] + link, node) for node, link in goal_links.items())
             return self._route(prev, end, cost, goal)
@@ -313,6 +329,7 @@ class NavGraph:
         if not frontiers:
             return None
         _, end = min(frontiers)
+        self._target = end
         return self._route(prev, end, dist[end], None)
 
     def _attach(self, grid: OccupancyGrid, xy: XY, nodes: Iterable[int]) -> dict[int, float]:

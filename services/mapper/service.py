@@ -1,6 +1,7 @@
 """mapper service: cloud + pose in; the local occupancy grid (10 Hz) and the navigation graph out.
 
-The grid is rebuilt from each scan (``build_grid``); the graph persists for the episode, is
+The grid is rebuilt from each scan (``build_grid``) plus the returns of the last second that no
+newer ray has seen through (``RecentReturns``); the graph persists for the episode, is
 updated every ``graph.period_s`` and publishes the Dijkstra route towards the current goal,
 which the planner uses when the grid alone cannot reach the goal.
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from services.mapper.grid import OccupancyGrid, build_grid, filter_cloud
+from services.mapper.grid import OccupancyGrid, RecentReturns, build_grid, filter_cloud
 from services.mapper.navgraph import NavGraph
 from shared.runtime.clock import ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -35,6 +36,7 @@ class MapperNode:
     def __init__(self, shell: ServiceShell) -> None:
         self.shell = shell
         self.graph = NavGraph(shell.params.graph)
+        self.memory = RecentReturns.from_params(shell.params.grid)
         self.last_cloud: PointCloud | None = None
         self.next_graph_wall = 0.0
         shell.input("cloud", shell.keys.cloud, PointCloud)
@@ -46,6 +48,7 @@ class MapperNode:
 
     def on_episode(self, _: EpisodeStart) -> None:
         self.graph = NavGraph(self.shell.params.graph)
+        self.memory = RecentReturns.from_params(self.shell.params.grid)
         self.last_cloud = None
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
@@ -56,7 +59,8 @@ class MapperNode:
         self.last_cloud = cloud
         params = self.shell.params
         robot = (pose.x, pose.y)
-        grid = build_grid(filter_cloud(cloud.points, robot, params.grid), robot, params.grid)
+        returns = self.memory.update(cloud.header.stamp, filter_cloud(cloud.points, robot, params.grid), robot)
+        grid = build_grid(returns, robot, params.grid)
         header = Header(stamp=cloud.header.stamp, tick=tick, episode=self.shell.episode, frame_id="map")
         self.shell.publish(self.shell.keys.grid, grid_message(grid, header))
         if tick >= 0:

@@ -6,6 +6,10 @@ go in, one smoothed world-frame path comes out. The choices, in order:
 1. Goal on the grid: A* to the goal cell (a free proxy by BFS if it is blocked). If it is
    reached the path goes to the goal and the graph's waypoints are ignored: the graph never
    overrides a goal that the grid can reach (the authors' waypoints overrode it for good).
+   A goal less than ``goal_margin_m`` outside the grid is treated like one on it, through the
+   eq. 7 clip: a goal near the boundary otherwise leaves and re-enters the grid as the robot
+   moves by a cell, and the path flipped every second between "round the fence to the goal"
+   and "to the graph's frontier" (measured on e1_exploration: the robot dithered for 100 s).
 2. Otherwise, if the graph offers a route: leading waypoints within ``waypoint_reached_m`` of
    the robot count as passed (it does not turn back to a node it stands near). A* then plans
    to the last waypoint of the run that is still on the grid (the eq. 7 clip towards the next
@@ -15,7 +19,7 @@ go in, one smoothed world-frame path comes out. The choices, in order:
 3. Otherwise, goal off the grid: A* to the eq. 7 target, the robot-to-goal ray clipped to the
    grid. It counts only if the target (after the BFS proxy) is farther than
    ``waypoint_reached_m`` from the robot: a target pressed against the far wall of a dead end
-   is reachable but leads nowhere.
+   is reachable but leads nowhere (the same rule holds for a goal within the margin).
 4. Nothing reachable: source "none", no path; the service holds the robot and asks again.
 
 Why the graph comes before eq. 7 when the goal is off the grid: eq. 7 has no memory. In a dead
@@ -32,7 +36,14 @@ waypoint) whose cell was not replaced by a proxy, ends exactly on it; it is then
 ``resample_m`` and smoothed over ``smooth_width`` samples. A moving average cuts corners, by up
 to a cell where A* hugs an obstacle; if the smoothed path would enter a hard-obstacle cell the
 window is narrowed (5, 3, then 1 = resampling only), so that a fresh plan does not trip
-``path_blocked`` and the service's early replanning cannot fire on its own output.
+``path_blocked`` and the service's early replanning cannot fire on its own output. The window
+is narrowed too when the smoothed path comes closer to a hard cell than the raw one at its
+tightest (clearance interpolated between cell centres): a path bending through a 1.0 m door
+was smoothed 0.1 m towards the jamb, and the robot's corner hit it. Last, interior samples
+closer than ``centre_clearance_m`` to a hard cell climb the clearance field by up to
+``centre_max_shift_m`` (kept only if the result is not blocked): A* on 0.25 m cells cannot put
+a path on a door's centre line, and the 0.70 m body, turning in the door 0.38 m from a jamb,
+touched it (E2 e2_dead_end with theta_0).
 """
 
 from __future__ import annotations
@@ -44,12 +55,15 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import distance_transform_edt, map_coordinates
 
 from services.mapper.grid import OccupancyGrid
 from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
 from shared.params import PlannerParams
 
 Source = Literal["goal", "graph", "none"]
+CLEARANCE_SLACK_M = 0.02  # smoothing may take this much of the raw path's least clearance [m]
+CENTRE_STEP_M = 0.02  # gradient step of the centring [m]
 
 
 @dataclass(frozen=True)
@@ -70,6 +84,12 @@ def _xy(value: ArrayLike, name: str) -> tuple[float, float]:
 def _clear(grid: OccupancyGrid, a: tuple[float, float], b: tuple[float, float], p_thresh: float) -> bool:
     cells, _ = grid.segment_cells(a, b)
     return not bool(np.any(grid.prob[cells[:, 1], cells[:, 0]] >= p_thresh))
+
+
+def _outside_distance(grid: OccupancyGrid, xy: tuple[float, float]) -> float:
+    """Distance from ``xy`` to the grid's square [m] (0 inside)."""
+    x_min, y_min, x_max, y_max = grid.bounds
+    return math.hypot(max(x_min - xy[0], 0.0, xy[0] - x_max), max(y_min - xy[1], 0.0, xy[1] - y_max))
 
 
 def _plan_to(
@@ -97,11 +117,60 @@ def _plan_to(
         del raw[1]
     if len(raw) > 2 and grid.world_to_cell(end) == cells[-1] and _clear(grid, raw[-3], raw[-1], p_thresh):
         del raw[-2]
+    clearance = _clearance_field(grid, p_thresh)
+    keep = _clearance_along(clearance, grid, resample_and_smooth(raw, params.resample_m, 1)[1:-1]).min(initial=np.inf)
     for width in range(params.smooth_width, 0, -2):
         path = resample_and_smooth(raw, params.resample_m, width)
-        if not path_blocked(path, grid, p_thresh):
+        kept = _clearance_along(clearance, grid, path[1:-1]).min(initial=np.inf) >= keep - CLEARANCE_SLACK_M
+        if not path_blocked(path, grid, p_thresh) and kept:
             break
-    return path, end
+    centred = resample_and_smooth(_centre(path, clearance, grid, params), params.resample_m, 1)
+    return (path if path_blocked(centred, grid, p_thresh) else centred), end
+
+
+def _centre(
+    path: NDArray[np.float64], field: NDArray[np.float64], grid: OccupancyGrid, params: PlannerParams
+) -> NDArray[np.float64]:
+    """Interior samples with less than ``centre_clearance_m`` moved up the clearance gradient, by
+    at most ``centre_max_shift_m``: towards the middle of a door, away from a lone wall."""
+    if len(path) < 3 or not np.isfinite(field).all():
+        return path
+    capped = np.minimum(field, params.centre_clearance_m + grid.resolution)
+    grad_row, grad_col = np.gradient(capped)
+    start = path[1:-1]
+    points = start.copy()
+    step = CENTRE_STEP_M
+    for _ in range(math.ceil(params.centre_max_shift_m / step)):
+        low = _clearance_along(capped, grid, points) < params.centre_clearance_m
+        gradient = np.column_stack([_clearance_along(grad_col, grid, points), _clearance_along(grad_row, grid, points)])
+        norm = np.hypot(gradient[:, 0], gradient[:, 1])
+        move = low & (norm > 1e-9)
+        if not move.any():
+            break
+        points[move] += step * gradient[move] / norm[move, None]
+        shift = points - start
+        length = np.hypot(shift[:, 0], shift[:, 1])
+        over = length > params.centre_max_shift_m
+        points[over] = start[over] + shift[over] * (params.centre_max_shift_m / length[over, None])
+    return np.vstack([path[:1], points, path[-1:]])
+
+
+def _clearance_field(grid: OccupancyGrid, p_thresh: float) -> NDArray[np.float64]:
+    """Distance [m] from each cell centre to the nearest hard-obstacle cell centre (inf if none)."""
+    hard = grid.prob >= p_thresh
+    if not hard.any():
+        return np.full(grid.shape, np.inf)
+    return np.asarray(distance_transform_edt(~hard), dtype=float) * grid.resolution
+
+
+def _clearance_along(
+    field: NDArray[np.float64], grid: OccupancyGrid, points: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``field`` interpolated bilinearly between cell centres at the points (K, 2) [m]."""
+    if len(points) == 0 or not np.isfinite(field).all():
+        return np.full(len(points), np.inf)
+    index = (points - np.asarray(grid.origin_xy)) / grid.resolution - 0.5  # (col, row) in cell-centre units
+    return np.asarray(map_coordinates(field, [index[:, 1], index[:, 0]], order=1, mode="nearest"), dtype=float)
 
 
 def plan_step(
@@ -122,13 +191,12 @@ def plan_step(
     reach = params.waypoint_reached_m
 
     goal_inside = grid.contains(goal)
-    if goal_inside:
-        direct = _plan_to(grid, robot, goal, params, p_thresh)
-        if direct is not None:
-            return PlanResult(direct[0], direct[1], "goal", "goal on the grid and reachable")
-        notes = ["goal on the grid but unreachable"]
-    else:
-        notes = ["goal off the grid"]
+    goal_near = goal_inside or _outside_distance(grid, goal) <= params.goal_margin_m
+    direct = _plan_to(grid, robot, goal, params, p_thresh) if goal_near else None
+    if direct is not None and (goal_inside or math.dist(direct[1], robot) > reach):
+        where = "on the grid" if goal_inside else f"within {params.goal_margin_m} m of the grid"
+        return PlanResult(direct[0], direct[1], "goal", f"goal {where} and reachable")
+    notes = ["goal on the grid but unreachable" if goal_inside else "goal off the grid"]
 
     if graph_route:
         waypoints = [_xy(w, "graph waypoint") for w in graph_route]
@@ -144,8 +212,9 @@ def plan_step(
         notes.append("no graph route")
 
     if not goal_inside:
-        direct = _plan_to(grid, robot, goal, params, p_thresh)
-        if direct is not None and math.dist(direct[1], robot) > reach:
-            return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
+        if not goal_near:
+            direct = _plan_to(grid, robot, goal, params, p_thresh)
+            if direct is not None and math.dist(direct[1], robot) > reach:
+                return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
         notes.append("eq. 7 target unreachable" if direct is None else "eq. 7 target gives no progress (dead end)")
     return PlanResult(None, None, "none", "; ".join(notes))
