@@ -11,8 +11,8 @@ from scipy.special import ndtr
 
 from services.mapper.grid import (
     OccupancyGrid,
-    build_grid,
     RecentReturns,
+    build_grid,
     densify,
     filter_cloud,
     nearest_return_distance,
