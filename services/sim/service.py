@@ -61,6 +61,8 @@ from shared.schemas.keys import STACK_SERVICES
 
 READY_TIMEOUT_S = 20.0
 REALTIME_CMD_TIMEOUT_S = 0.5
+MPC_PERIOD_TICKS = ticks(0.1)  # the MPC plans every this many ticks (10 Hz, paper section III.D)
+LAST_PLAN_TIMEOUT_S = 0.5  # lock-step: wall clock to wait for the plan of the episode's last MPC tick
 
 
 class StackFailure(Exception):
@@ -218,18 +220,40 @@ class SimNode:
                 self.shell.bad_messages += 1
                 self.shell.report_error(str(error))
 
-    def _collect_plans(self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]]) -> None:
-        """Solve time and (t, objective) of every accepted plan of ``episode`` received so far."""
+    def _collect_plans(
+        self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]], last_tick: int | None = None
+    ) -> int:
+        """Solve time and (t, objective) of every accepted plan of ``episode`` received so far (up
+        to ``last_tick`` if given); returns the newest plan tick of the episode seen (-1: none)."""
+        newest = -1
         while True:
             try:
                 plan = decode(self._plans.get_nowait(), MpcPlan)
             except queue.Empty:
-                return
+                return newest
             except MessageError:
                 continue
-            if plan.header.episode == episode and plan.success and not plan.held:
+            if plan.header.episode != episode or (last_tick is not None and plan.header.tick > last_tick):
+                continue
+            newest = max(newest, plan.header.tick)
+            if plan.success and not plan.held:
                 solve_ms.append(plan.solve_ms)
                 costs.append((plan.header.stamp, plan.cost))
+
+    def _collect_last_plans(
+        self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]], last_tick: int
+    ) -> None:
+        """The plans still on their way after the last tick. In lock-step, the plan of the last MPC
+        tick left before the last command, but on another key: it may arrive after it. Waiting
+        for it makes the plan count and the cost series the same run after run."""
+        newest = self._collect_plans(episode, solve_ms, costs, last_tick)
+        if last_tick < 0:
+            return
+        due = last_tick - last_tick % MPC_PERIOD_TICKS
+        deadline = time.monotonic() + LAST_PLAN_TIMEOUT_S
+        while newest < due and time.monotonic() < deadline:
+            time.sleep(0.002)
+            newest = max(newest, self._collect_plans(episode, solve_ms, costs, last_tick))
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
         plant = plant_profile(request.plant)
@@ -271,7 +295,11 @@ class SimNode:
         try:
             if self._bridge is None:
                 self._await_ready(episode)
-            self._run_ticks(sim, tracker, episode, lockstep, lambda: self._collect_plans(episode, solve_ms, costs))
+            last_tick = self._run_ticks(
+                sim, tracker, episode, lockstep, lambda: self._collect_plans(episode, solve_ms, costs)
+            )
+            if lockstep:
+                self._collect_last_plans(episode, solve_ms, costs, last_tick)
         except StackFailure as error:
             failure = str(error)
             self.shell.report_error(f"episode {episode}: {failure}")
@@ -303,8 +331,9 @@ class SimNode:
         )
 
     def _run_ticks(
-        self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, collect_plans: Callable[[], None]
-    ) -> None:
+        self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, collect_plans: Callable[[], int]
+    ) -> int:
+        """Step the episode to its end; returns the last tick stepped (-1: none)."""
         keys = self.shell.keys
         cloud_every = ticks(0.1)
         goal_sent = -1
@@ -376,6 +405,7 @@ class SimNode:
             if tick % 40 == 0:
                 collect_plans()
             tick += 1
+        return tick - 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
