@@ -127,13 +127,13 @@ def _task_means(records: Sequence[dict[str, Any]], name: str, world: str, metric
     return {task: float(np.mean(v)) for task, v in values.items()}
 
 
-def _why(results: dict[str, Any], first: str, second: str, world: str, metric: str) -> str:
+def _why(results: dict[str, Any], first: str, second: str, world: str, metric: str, plant: str = "nominal") -> str:
     """Which tasks make the difference: lost successes with their reason, or the largest task deltas."""
     records = results["episodes"]
     if metric == "success_rate":
         lost = []
         for r in records:
-            if r["params_set"] != second or r["plant"] != "nominal" or r["success"]:
+            if r["params_set"] != second or r["plant"] != plant or r["success"]:
                 continue
             if world != "overall" and r["world"] != world:
                 continue
@@ -195,7 +195,8 @@ def verdict(results: dict[str, Any]) -> list[str]:
         if pb["successes"] <= pa["successes"]:
             out.append(
                 f"{second} does not beat {first} under the perturbed plant on {perturbed['world']}: "
-                f"{pb['successes']}/{pb['episodes']} against {pa['successes']}/{pa['episodes']} successes."
+                f"{pb['successes']}/{pb['episodes']} against {pa['successes']}/{pa['episodes']} successes"
+                f"{_why(results, first, second, perturbed['world'], 'success_rate', plant='perturbed')}."
             )
     if not out:
         out.append(f"{second} beats {first} in every column of Table I.")
