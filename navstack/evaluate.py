@@ -30,13 +30,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import queue
 import re
 import shlex
 import signal
 import socket
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -50,19 +48,11 @@ import zenoh
 from navstack.errors import UsageError
 from navstack.mission import result_figures
 from services.sim.world import World, WorldError, load_world
-from services.tuner.farm import (
-    DISPATCH_GRACE_S,
-    EPISODE_GRACE_S,
-    FARM_WORKERS_ALL,
-    Dispatcher,
-    Job,
-    JobKey,
-    parse_farm_token,
-    slot_jobs_key,
-)
+from services.tuner.farm import Assignment, Dispatcher, Job, JobKey
+from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
-from shared.schemas import EpisodeResult, JobResult, MessageError, decode, encode
+from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
 
 METRICS = ("success_rate", "path_length_m", "mpc_solve_ms_mean", "time_to_goal_s", "collisions")
@@ -196,8 +186,8 @@ class Outcome:
     attempts: int = 0
 
 
-class FarmRun:
-    """Hands episodes to farm slots and gathers their results (one thread; callbacks only queue).
+class FarmRun(FarmClient):
+    """Hands episodes to farm slots and gathers their results (see :class:`FarmClient`).
 
     The scheduling rules are the tuner's (:class:`services.tuner.farm.Dispatcher`): a slot whose
     liveliness token vanishes gives its episode back to the queue's front; an error reply, a
@@ -214,29 +204,17 @@ class FarmRun:
         poll: Callable[[], object] = lambda: None,
         stream: Any = None,
     ) -> None:
-        from services.tuner.tuner import Progress
-
-        self.session = session
+        super().__init__(session, Dispatcher(), Progress(stream), poll)
         self.episodes = {e.index: e for e in episodes}
         self.sets = {s.name: (s.params.mpc.theta(), s.toml) for s in sets}
         self.study = study
-        self.poll = poll
-        self.progress = Progress(stream)
-        self.dispatcher = Dispatcher()
-        self.events: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self.outcomes: dict[int, Outcome] = {}
-        self.stop = threading.Event()
-        self._flight: dict[str, zenoh.CancellationToken] = {}
-        self._subscriber = session.liveliness().declare_subscriber(
-            FARM_WORKERS_ALL,
-            lambda s: self.events.put(("token", s.kind == zenoh.SampleKind.PUT, str(s.key_expr))),
-            history=True,
-        )
 
-    def _send(self, attempt: str, slot: tuple[str, int], episode: Episode) -> None:
+    def job_for(self, assignment: Assignment) -> tuple[TuningJob, float]:
+        episode = self.episodes[assignment.job.key.trial]
         theta, base_toml = self.sets[episode.params_set]
         job = TuningJob(
-            job_id=attempt,
+            job_id=assignment.attempt,
             study=self.study,
             trial=episode.index,
             world=episode.world_ref,
@@ -247,80 +225,14 @@ class FarmRun:
             plant=episode.plant,
             record_trace=episode.record_trace,
         )
-        token = zenoh.CancellationToken()
-        self._flight[attempt] = token
+        return job, episode.time_budget_s
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                self.events.put(("reply", attempt, reply.ok.payload.to_bytes(), ""))
-            else:
-                reason = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "empty reply"
-                self.events.put(("reply", attempt, None, reason))
+    def on_result(self, job: Job, result: EpisodeResult, worker: str) -> None:
+        self._done(Outcome(self.episodes[job.key.trial], result, worker=worker, attempts=job.attempts))
 
-        self.session.get(
-            slot_jobs_key(*slot),
-            zenoh.handlers.Callback(on_reply, lambda: self.events.put(("end", attempt, None, ""))),
-            payload=encode(job),
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=episode.time_budget_s + EPISODE_GRACE_S + DISPATCH_GRACE_S,
-            cancellation_token=token,
-        )
-
-    def _forget(self, attempt: str) -> bool:
-        token = self._flight.pop(attempt, None)
-        if token is not None and not token.is_cancelled:
-            token.cancel()
-        return token is not None
-
-    def _handle(self, event: tuple[Any, ...]) -> None:
-        kind, *rest = event
-        if kind == "token":
-            present, key = rest
-            parsed = parse_farm_token(key)
-            if parsed is None or parsed[1] is None:
-                return
-            slot = (parsed[0], parsed[1])
-            if present:
-                self.dispatcher.add_slot(slot)
-            else:
-                for attempt in self.dispatcher.remove_slot(slot):
-                    self._forget(attempt)
-                    self.progress.say(f"worker slot {slot[0]}/{slot[1]} vanished: {attempt} runs again")
-            return
-        attempt, payload, error = rest
-        if not self._forget(attempt):
-            return  # already answered, or abandoned
-        if kind == "end":
-            self._failed(attempt, "no answer from the worker slot (timeout or worker gone)", "")
-            return
-        if payload is None:
-            self._failed(attempt, f"worker replied an error: {error}", "")
-            return
-        try:
-            answer = decode(payload, JobResult, "job result")
-        except MessageError as bad:
-            self._failed(attempt, str(bad), "")
-            return
-        result = answer.result
-        if answer.error or result is None or result.stack_failure:
-            reason = answer.error or (f"stack failure: {result.stack_failure}" if result else "no result")
-            self._failed(attempt, reason, answer.worker)
-            return
-        job = self.dispatcher.complete(attempt)
-        if job is not None:
-            self._done(Outcome(self.episodes[job.key.trial], result, worker=answer.worker, attempts=job.attempts))
-
-    def _failed(self, attempt: str, reason: str, worker: str) -> None:
-        failure = self.dispatcher.fail(attempt, reason)
-        if failure is None:
-            return
-        if failure.retried:
-            self.progress.say(f"{attempt} failed ({reason}); it runs again")
-        else:
-            episode = self.episodes[failure.job.key.trial]
-            self._done(
-                Outcome(episode, None, f"{failure.job.attempts} attempts, last: {reason}", worker, failure.job.attempts)
-            )
+    def on_given_up(self, job: Job, reason: str, worker: str) -> None:
+        episode = self.episodes[job.key.trial]
+        self._done(Outcome(episode, None, f"{job.attempts} attempts, last: {reason}", worker, job.attempts))
 
     def _done(self, outcome: Outcome) -> None:
         self.outcomes[outcome.episode.index] = outcome
@@ -357,15 +269,8 @@ class FarmRun:
             while len(self.outcomes) < len(self.episodes):
                 if self.stop.is_set():
                     raise KeyboardInterrupt
-                try:
-                    self._handle(self.events.get(timeout=0.2))
-                    while True:
-                        self._handle(self.events.get_nowait())
-                except queue.Empty:
-                    pass
-                self.poll()
-                for assignment in self.dispatcher.assign():
-                    self._send(assignment.attempt, assignment.slot, self.episodes[assignment.job.key.trial])
+                self.pump()
+                self.dispatch()
                 if self.dispatcher.slots:
                     last_slot = time.monotonic()
                 elif time.monotonic() - last_slot > NO_SLOT_TIMEOUT_S:
@@ -373,10 +278,7 @@ class FarmRun:
                 self.progress.show(self._status(started))
             self.progress.show(self._status(started), force=True)
         finally:
-            for attempt in list(self._flight):
-                self._forget(attempt)
-            self._subscriber.undeclare()
-            self.progress.close()
+            self.close()
         return [self.outcomes[i] for i in sorted(self.outcomes)]
 
 

@@ -3,7 +3,8 @@
 One trial is the paper's theta evaluated on every scenario of the suite (eq. 16). The tuner asks
 Optuna for a theta (the paper's TPE, :func:`services.tuner.space.build_sampler`), splits the
 trial into one job per scenario, and hands the jobs to idle worker slots over Zenoh
-(:class:`services.tuner.farm.Dispatcher`); a trial therefore spreads over many workers, and with
+(:class:`services.tuner.farm.Dispatcher`, through the :class:`services.tuner.farm_client.FarmClient`
+that ``navstack eval`` drives too); a trial therefore spreads over many workers, and with
 the constant liar several trials run at once when there are more slots than scenarios. Each
 finished job is scored at once (eq. 19) and stored in the trial's user attributes
 (``job:<world>/<task>``); when all jobs of a trial are in, the weighted score is told to Optuna.
@@ -32,10 +33,8 @@ import argparse
 import importlib.util
 import math
 import os
-import queue
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,19 +49,15 @@ from optuna.trial import TrialState
 from deploy.supervisor import LaunchFile, ProcessSpec, Supervisor
 from navstack.stack import connect_endpoint
 from services.tuner.farm import (
-    DISPATCH_GRACE_S,
-    EPISODE_GRACE_S,
-    FARM_WORKERS_ALL,
     MAX_ATTEMPTS,
     Assignment,
     Dispatcher,
     FarmError,
     Job,
     JobKey,
-    parse_farm_token,
-    slot_jobs_key,
     suite_weights,
 )
+from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.report import ReportError, write_study_report
 from services.tuner.score import ScoreInputError, aggregate, episode_metrics, scenario_score
 from services.tuner.space import (
@@ -74,15 +69,13 @@ from services.tuner.space import (
 )
 from shared.params import TUNABLE_NAMES, ParamsError, StackParams, load_params
 from shared.runtime.zenoh_config import ConfigError, open_session
-from shared.schemas import JobResult, MessageError, decode, encode
+from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
 
 JOB_ATTR_PREFIX = "job:"  # user attribute of one scored scenario: "job:<world>/<task>"
 RERUN_OF_ATTR = "rerun_of"  # user attribute of a trial re-queued from one left RUNNING
 FAIL_REASON_ATTR = "fail_reason"
 MAX_FAILED_IN_ROW = 3  # trials failing back to back: something is wrong with the farm, stop
-PROGRESS_PERIOD_S = 0.5  # [s] refresh of the live status line on a terminal
-LOG_PERIOD_S = 15.0  # [s] status line period when stderr is not a terminal
 
 
 @dataclass(frozen=True)
@@ -245,38 +238,6 @@ def progress_line(
     )
 
 
-class Progress:
-    """One live line on a terminal (redrawn with ``\\r``), a periodic line in a log file."""
-
-    def __init__(self, stream: Any = None) -> None:
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last = 0.0
-        self._shown = False
-
-    def show(self, line: str, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last < (PROGRESS_PERIOD_S if self.tty else LOG_PERIOD_S):
-            return
-        self._last = now
-        if self.tty:
-            self.stream.write(f"\r{line}\x1b[K")
-            self._shown = True
-        else:
-            self.stream.write(f"{line}\n")
-        self.stream.flush()
-
-    def say(self, text: str) -> None:
-        """A permanent line (a finished trial) above the live one."""
-        self.stream.write(f"\r\x1b[K{text}\n" if self.tty and self._shown else f"{text}\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.tty and self._shown:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 # --- the tuner -----------------------------------------------------------------------------------
 
 
@@ -297,11 +258,10 @@ class TuneConfig:
     max_attempts: int = MAX_ATTEMPTS
 
 
-class FarmTuner:
+class FarmTuner(FarmClient):
     """Runs a study to ``n_trials`` COMPLETE trials over the workers reachable on ``session``.
 
-    All state lives on the thread that calls :meth:`run`; Zenoh callbacks only put events on a
-    queue (tokens appearing and vanishing, job answers, finished queries).
+    All state lives on the thread that calls :meth:`run` (see :class:`FarmClient`).
     """
 
     def __init__(
@@ -312,33 +272,18 @@ class FarmTuner:
         progress: Progress,
         poll: Callable[[], object] = lambda: None,
     ) -> None:
+        super().__init__(session, Dispatcher(config.max_attempts), progress, poll)
         self.study = study
-        self.session = session
         self.config = config
-        self.progress = progress
-        self.poll = poll
         self.scenarios = {s.name: s for s in config.scenarios}
-        self.dispatcher = Dispatcher(config.max_attempts)
-        self.events: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self.open: dict[int, OpenTrial] = {}
-        self.workers: set[str] = set()
-        self._cancel: dict[str, zenoh.CancellationToken] = {}
-        self._flight: dict[str, Assignment] = {}
-        self.stop = threading.Event()
         self.n_complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
         self._failed_in_row = 0
         self._started = time.monotonic()
         self._completed_here = 0
-        self._subscriber = session.liveliness().declare_subscriber(FARM_WORKERS_ALL, self._on_token, history=True)
 
-    # Zenoh callbacks: hand over, never block
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        self.events.put(("token", sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr)))
-
-    def _send(self, assignment: Assignment) -> None:
+    def job_for(self, assignment: Assignment) -> tuple[TuningJob, float]:
         key = assignment.job.key
-        scenario = self.scenarios[key.scenario]
-        open_trial = self.open[key.trial]
         job = TuningJob(
             job_id=assignment.attempt,
             study=self.study.study_name,
@@ -346,85 +291,12 @@ class FarmTuner:
             world=key.world,
             task=key.task,
             seed=self.config.seed,
-            theta=open_trial.theta,
+            theta=self.open[key.trial].theta,
             base_params_toml=self.config.base_params_toml,
         )
-        attempt = assignment.attempt
-        token = zenoh.CancellationToken()
-        self._cancel[attempt] = token
-        self._flight[attempt] = assignment
+        return job, self.scenarios[key.scenario].time_budget_s
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            ok, err = reply.ok, reply.err
-            if ok is not None:
-                self.events.put(("reply", attempt, ok.payload.to_bytes(), ""))
-            else:
-                reason = err.payload.to_bytes().decode(errors="replace") if err is not None else "empty reply"
-                self.events.put(("reply", attempt, None, reason))
-
-        self.session.get(
-            slot_jobs_key(*assignment.slot),
-            zenoh.handlers.Callback(on_reply, lambda: self.events.put(("end", attempt))),
-            payload=encode(job),
-            consolidation=zenoh.ConsolidationMode.NONE,  # hand the reply over at once
-            timeout=scenario.time_budget_s + EPISODE_GRACE_S + DISPATCH_GRACE_S,
-            cancellation_token=token,
-        )
-
-    # event handling
-    def _handle(self, event: tuple[Any, ...]) -> None:
-        kind = event[0]
-        if kind == "token":
-            _, present, key = event
-            parsed = parse_farm_token(key)
-            if parsed is None:
-                return
-            worker, slot = parsed
-            if slot is None:
-                (self.workers.add if present else self.workers.discard)(worker)
-            elif present:
-                self.dispatcher.add_slot((worker, slot))
-            else:
-                for attempt in self.dispatcher.remove_slot((worker, slot)):
-                    self._forget(attempt)
-                    self.progress.say(f"worker slot {worker}/{slot} vanished: job {attempt} runs again")
-        elif kind == "reply":
-            _, attempt, payload, error = event
-            if attempt not in self._flight:
-                return
-            self._forget(attempt)
-            self._answer(attempt, payload, error)
-        elif kind == "end":
-            attempt = event[1]
-            if attempt in self._flight:  # finished without an answer: timed out or the worker died
-                self._forget(attempt)
-                self._failed(attempt, "no answer from the worker slot (timeout or worker gone)")
-
-    def _forget(self, attempt: str) -> None:
-        token = self._cancel.pop(attempt, None)
-        self._flight.pop(attempt, None)
-        if token is not None and not token.is_cancelled:
-            token.cancel()
-
-    def _answer(self, attempt: str, payload: bytes | None, error: str) -> None:
-        if payload is None:
-            self._failed(attempt, f"worker replied an error: {error}")
-            return
-        try:
-            answer = decode(payload, JobResult, "job result")
-        except MessageError as bad:
-            self._failed(attempt, str(bad))
-            return
-        result = answer.result
-        if answer.error or result is None:
-            self._failed(attempt, f"{answer.worker}: {answer.error or 'no result'}")
-            return
-        if result.stack_failure:
-            self._failed(attempt, f"{answer.worker}: stack failure: {result.stack_failure}")
-            return
-        job = self.dispatcher.complete(attempt)
-        if job is None:
-            return
+    def on_result(self, job: Job, result: EpisodeResult, worker: str) -> None:
         try:
             breakdown = scenario_score(episode_metrics(result))
         except ScoreInputError as bad:
@@ -441,28 +313,20 @@ class FarmTuner:
             "elapsed_s": result.elapsed_s,
             "wall_s": result.wall_s,
             "attempts": job.attempts,
-            "worker": answer.worker,
+            "worker": worker,
         }
         open_trial = self.open[job.key.trial]
         open_trial.trial.set_user_attr(JOB_ATTR_PREFIX + job.key.scenario, record)
         self._scored(open_trial, job.key.scenario, breakdown.score)
 
-    def _failed(self, attempt: str, reason: str) -> None:
-        failure = self.dispatcher.fail(attempt, reason)
-        if failure is None:
-            return
-        if failure.retried:
-            self.progress.say(f"job {attempt} failed ({reason}); it runs again")
-        else:
-            self._give_up(
-                failure.job, f"{failure.job.key.scenario} failed {failure.job.attempts} times, last: {reason}"
-            )
+    def on_given_up(self, job: Job, reason: str, worker: str) -> None:
+        self._give_up(job, f"{job.key.scenario} failed {job.attempts} times, last: {reason}")
 
     def _give_up(self, job: Job, reason: str) -> None:
         trial_number = job.key.trial
         open_trial = self.open.pop(trial_number)
         for attempt in self.dispatcher.drop_trial(trial_number):
-            self._forget(attempt)
+            self.forget(attempt)
         open_trial.trial.set_user_attr(FAIL_REASON_ATTR, reason)
         self.study.tell(open_trial.trial, state=TrialState.FAIL)
         self._failed_in_row += 1
@@ -534,24 +398,14 @@ class FarmTuner:
         self._started = time.monotonic()
         try:
             while self.n_complete < self.config.n_trials and not self.stop.is_set():
-                try:
-                    self._handle(self.events.get(timeout=0.2))
-                    while True:
-                        self._handle(self.events.get_nowait())
-                except queue.Empty:
-                    pass
-                self.poll()
+                self.pump()
                 while self._wants_trial():
                     self._ask()
-                for assignment in self.dispatcher.assign():
-                    self._send(assignment)
+                self.dispatch()
                 self._status()
             self._status(force=True)
         finally:
-            for attempt in list(self._cancel):
-                self._forget(attempt)
-            self._subscriber.undeclare()
-            self.progress.close()
+            self.close()
         return self.n_complete >= self.config.n_trials
 
     @property
