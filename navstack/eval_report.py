@@ -402,7 +402,51 @@ def _study_section(out: Path, args: argparse.Namespace, base: ParamsSet) -> list
         lines.append(f"![GP sensitivity](study/{sensitivity['figure']})")
     else:
         lines.append(f"No sensitivity chart: {sensitivity['reason']}.")
-    return lines
+    return lines + score_terms(study)
+
+
+SCORE_TERMS = ("eta", "smoothness", "obstacle", "tau")  # eq. 19's terms of a successful episode
+TERM_MEANING = {"eta": "path efficiency", "smoothness": "command smoothness", "obstacle": "clearance", "tau": "time"}
+
+
+def score_terms(study: Any) -> list[str]:
+    """The eq. 19 terms of the baseline trial and the best trial, averaged over the study's
+    scenarios: what the tuning could see. A term at 1.0 for both carries no signal (a saturated
+    time term cannot reward a faster robot)."""
+    from services.tuner.space import BASELINE_ATTR
+    from services.tuner.tuner import JOB_ATTR_PREFIX
+
+    baseline = next((t for t in study.trials if t.user_attrs.get(BASELINE_ATTR) and t.value is not None), None)
+    if baseline is None:
+        return []
+    rows = []
+    for label, trial in (
+        (f"baseline (trial {baseline.number})", baseline),
+        (f"best (trial {study.best_trial.number})", study.best_trial),
+    ):
+        jobs = [v for k, v in trial.user_attrs.items() if k.startswith(JOB_ATTR_PREFIX)]
+        rows.append((label, {term: float(np.mean([job[term] for job in jobs])) for term in (*SCORE_TERMS, "score")}))
+    (_, first), (_, best) = rows
+    lines = [
+        "",
+        "Score terms (eq. 19) on the tuning scenarios, mean over the scenarios:",
+        "",
+        "| Trial | " + " | ".join(f"{t} ({TERM_MEANING[t]})" for t in SCORE_TERMS) + " | J_s |",
+        "|---|" + "---|" * (len(SCORE_TERMS) + 1),
+        *(f"| {label} | " + " | ".join(f"{v[t]:.4f}" for t in (*SCORE_TERMS, "score")) + " |" for label, v in rows),
+        "",
+    ]
+    saturated = [t for t in SCORE_TERMS if first[t] == 1.0 and best[t] == 1.0]
+    moves = sorted(((best[t] - first[t], t) for t in SCORE_TERMS if t not in saturated), reverse=True)
+    sentence = "The best trial gains on " + ", ".join(f"{t} ({d:+.4f})" for d, t in moves if d > 0) if moves else ""
+    if any(d < 0 for d, _ in moves):
+        sentence += "; it gives up " + ", ".join(f"{t} ({d:+.4f})" for d, t in moves if d < 0)
+    if saturated:
+        sentence += (
+            f"{'; ' if sentence else ''}{', '.join(f'{t} ({TERM_MEANING[t]})' for t in saturated)} is 1.0 for "
+            "both on every scenario, so the score could not tell the two apart on it"
+        )
+    return lines + ([sentence[0].upper() + sentence[1:] + "."] if sentence else [])
 
 
 def write_report(
