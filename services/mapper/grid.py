@@ -288,8 +288,9 @@ class RecentReturns:
     """The returns of the last ``horizon_s`` seconds that no newer ray has seen through.
 
     ``update`` takes each filtered scan (world frame) and returns the scan's returns plus the
-    remembered ones; see "Short memory" in the module docstring. Time going backwards (a new
-    episode) forgets everything.
+    remembered ones, thinned to one per ``step_m`` cell (``build_grid`` keeps one per half cell
+    anyway: with ``from_params`` the grid is the same as from all of them); see "Short memory" in
+    the module docstring. Time going backwards (a new episode) forgets everything.
     """
 
     def __init__(self, horizon_s: float, step_m: float, bearing_bin_rad: float, clear_margin_m: float) -> None:
@@ -299,7 +300,8 @@ class RecentReturns:
         self.step_m = step_m
         self.bearing_bin_rad = bearing_bin_rad
         self.clear_margin_m = clear_margin_m
-        self._scans: list[tuple[float, FloatArray]] = []  # (stamp [s], thinned (M, 2) world xy)
+        self._points = np.zeros((0, 2))  # remembered returns, world xy [m], oldest scan first
+        self._stamps = np.zeros(0)  # the stamp of each one's scan [s]
 
     @classmethod
     def from_params(cls, params: GridParams) -> RecentReturns:
@@ -308,7 +310,7 @@ class RecentReturns:
         )
 
     def clear(self) -> None:
-        self._scans = []
+        self._points, self._stamps = np.zeros((0, 2)), np.zeros(0)
 
     def _polar(self, points_xy: FloatArray, robot: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
         offset = points_xy - robot
@@ -320,23 +322,20 @@ class RecentReturns:
         robot = np.asarray(_as_xy(robot_xy, "robot_xy"))
         if not math.isfinite(stamp_s):
             raise ValueError(f"stamp_s must be finite, got {stamp_s!r}")
-        if self._scans and stamp_s < self._scans[-1][0]:
+        if len(self._stamps) and stamp_s < self._stamps[-1]:
             self.clear()
         _, first = np.unique(np.floor(current / self.step_m).astype(np.int64), axis=0, return_index=True)
         thinned = current[np.sort(first)]
         bins, ranges = self._polar(thinned, robot)
         farthest = np.full(math.ceil(2 * math.pi / self.bearing_bin_rad) + 1, -np.inf)
         np.maximum.at(farthest, bins, ranges)
-        kept: list[tuple[float, FloatArray]] = []
-        for stamp, old in self._scans:
-            if stamp_s - stamp > self.horizon_s:
-                continue
-            old_bins, old_ranges = self._polar(old, robot)
-            seen_through = farthest[old_bins] > old_ranges + self.clear_margin_m
-            if not seen_through.all():
-                kept.append((stamp, old[~seen_through]))
-        self._scans = [*kept, (stamp_s, thinned)] if self.horizon_s > 0 else []
-        return np.vstack([current, *(old for _, old in kept)])
+        old_bins, old_ranges = self._polar(self._points, robot)
+        keep = (stamp_s - self._stamps <= self.horizon_s) & ~(farthest[old_bins] > old_ranges + self.clear_margin_m)
+        kept = self._points[keep]
+        if self.horizon_s > 0:
+            self._points = np.vstack([kept, thinned])
+            self._stamps = np.concatenate([self._stamps[keep], np.full(len(thinned), stamp_s)])
+        return np.vstack([thinned, kept])
 
 
 def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> OccupancyGrid:
