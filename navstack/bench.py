@@ -1,4 +1,4 @@
-"""``navstack bench sim|mpc``: benchmarks that print figures (and write JSON when asked)."""
+"""``navstack bench sim|mpc|grid``: benchmarks that print figures (and write JSON when asked)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,13 @@ def bench(args: argparse.Namespace) -> int:
 
         try:
             figures = bench_sim(world=args.world)
+        except WorldError as error:
+            raise UsageError(str(error)) from None
+    elif args.bench == "grid":
+        from services.mapper.bench import bench_grid
+
+        try:
+            figures = bench_grid(world=args.world)
         except WorldError as error:
             raise UsageError(str(error)) from None
     else:

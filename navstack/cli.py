@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sim.add_argument("--json", type=Path)
     bench_mpc = bench_sub.add_parser("mpc", help="closed-loop MPC solvers side by side")
     bench_mpc.add_argument("--json", type=Path)
+    bench_grid = bench_sub.add_parser("grid", help="occupancy grid per scan: scan only, bridging, memory")
+    bench_grid.add_argument("--world", default="E2")
+    bench_grid.add_argument("--json", type=Path)
 
     world = sub.add_parser("world", help="inspect world files")
     world_sub = world.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
