@@ -226,7 +226,8 @@ class NavGraph:
 
         robot_node = self._robot_node(grid, robot)
         self._prune_frontiers(grid, robot)
-        return self._add_frontiers(grid, robot, robot_node, visible)
+        self._add_frontiers(grid, robot, robot_node, visible)
+        return robot_node
 
     def _robot_node(self, grid: OccupancyGrid, robot: XY) -> int:
         """The nearest visited node in line of sight within node_spacing_m (a new one if none),
@@ -264,9 +265,9 @@ class NavGraph:
             if stale:
                 self._remove_node(node)
 
-    def _add_frontiers(self, grid: OccupancyGrid, robot: XY, robot_node: int, visible: np.ndarray) -> int:
+    def _add_frontiers(self, grid: OccupancyGrid, robot: XY, robot_node: int, visible: np.ndarray) -> None:
         """Frontier nodes joined to the robot's node, or through the robot where only the robot
-        sees them (see the module docstring). Returns the robot's node."""
+        sees them (see the module docstring)."""
         ny, nx = grid.shape
         ring = (
             [(ix, 0) for ix in range(nx)]
@@ -291,7 +292,6 @@ class NavGraph:
                 cost = None if seen is None else seen + (self._edge_cost(grid, robot, anchor) or 0.0)
             if cost is not None:
                 self._set_edge(self._add_node(xy, frontier=True), robot_node, cost)
-        return robot_node
 
     def plan(self, robot_xy: ArrayLike, goal_xy: ArrayLike, grid: OccupancyGrid) -> GraphRoute | None:
         """The route towards the goal, or None when neither the goal nor a frontier is reachable."""
