@@ -246,6 +246,12 @@ def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArr
     return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
 
 
+def thin(points_xy: FloatArray, step: float) -> FloatArray:
+    """The first point (in input order) of each ``step`` x ``step`` cell that holds any."""
+    _, first = np.unique(np.floor(points_xy / step).astype(np.int64), axis=0, return_index=True)
+    return points_xy[np.sort(first)]
+
+
 def densify(
     points_xy: FloatArray,
     max_gap: float,
@@ -263,8 +269,7 @@ def densify(
     if len(points_xy) < 2 or reach <= step:
         return points_xy
     # One point per half-step cell first: returns of stacked rings share (x, y) and would use up the neighbours.
-    _, first = np.unique(np.floor(points_xy / step).astype(np.int64), axis=0, return_index=True)
-    points_xy = points_xy[np.sort(first)]
+    points_xy = thin(points_xy, step)
     k = min(neighbours + 1, len(points_xy))
     distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=reach)
     joined = np.isfinite(distance) & (distance > step)
@@ -324,8 +329,7 @@ class RecentReturns:
             raise ValueError(f"stamp_s must be finite, got {stamp_s!r}")
         if len(self._stamps) and stamp_s < self._stamps[-1]:
             self.clear()
-        _, first = np.unique(np.floor(current / self.step_m).astype(np.int64), axis=0, return_index=True)
-        thinned = current[np.sort(first)]
+        thinned = thin(current, self.step_m)
         bins, ranges = self._polar(thinned, robot)
         farthest = np.full(math.ceil(2 * math.pi / self.bearing_bin_rad) + 1, -np.inf)
         np.maximum.at(farthest, bins, ranges)

@@ -52,16 +52,19 @@ class TrackerNode:
     def stop_robot(self) -> None:
         """On shutdown in real time: one zero command, so the robot does not coast on the last one."""
         if not self.shell.lockstep:
-            self.shell.publish(
-                self.shell.keys.cmd_vel,
-                VelocityCommand(
-                    header=Header(stamp=time.time(), episode=self.shell.episode, frame_id="base_link"),
-                    vx=0.0,
-                    vy=0.0,
-                    omega=0.0,
-                    reason="tracker shutting down",
-                ),
-            )
+            self._publish(time.time(), -1, ZERO_COMMAND, "tracker shutting down")
+
+    def _publish(self, stamp: float, tick: int, command: tuple[float, float, float], reason: str) -> None:
+        self.shell.publish(
+            self.shell.keys.cmd_vel,
+            VelocityCommand(
+                header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
+                vx=command[0],
+                vy=command[1],
+                omega=command[2],
+                reason=reason,
+            ),
+        )
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")
@@ -93,16 +96,7 @@ class TrackerNode:
         self.stopped = bool(reason)
         stamp = tick_time(tick) if tick >= 0 else time.time()
         self.shell.count("stops" if reason else "commands")
-        self.shell.publish(
-            self.shell.keys.cmd_vel,
-            VelocityCommand(
-                header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
-                vx=command[0],
-                vy=command[1],
-                omega=command[2],
-                reason=reason,
-            ),
-        )
+        self._publish(stamp, tick, command, reason)
 
 
 def main() -> int:

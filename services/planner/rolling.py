@@ -98,8 +98,10 @@ def _plan_to(
     point: tuple[float, float],
     params: PlannerParams,
     p_thresh: float,
+    clearance: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
-    """Smoothed A* path from the robot towards ``point`` (eq. 7 clipped if off the grid), and its end."""
+    """Smoothed A* path from the robot towards ``point`` (eq. 7 clipped if off the grid), and its end;
+    ``clearance`` is the grid's ``_clearance_field``."""
     target_cell, inside = local_target(grid, robot, point)
     goal_cell = nearest_free(grid, target_cell, p_thresh)
     start_cell = nearest_free(grid, grid.world_to_cell(robot), p_thresh)
@@ -117,7 +119,6 @@ def _plan_to(
         del raw[1]
     if len(raw) > 2 and grid.world_to_cell(end) == cells[-1] and _clear(grid, raw[-3], raw[-1], p_thresh):
         del raw[-2]
-    clearance = _clearance_field(grid, p_thresh)
     keep = _clearance_along(clearance, grid, resample_and_smooth(raw, params.resample_m, 1)[1:-1]).min(initial=np.inf)
     for width in range(params.smooth_width, 0, -2):
         path = resample_and_smooth(raw, params.resample_m, width)
@@ -189,10 +190,11 @@ def plan_step(
     if not grid.contains(robot):
         return PlanResult(None, None, "none", f"robot {robot} is outside the grid {grid.bounds}")
     reach = params.waypoint_reached_m
+    clearance = _clearance_field(grid, p_thresh)  # one distance transform for every A* target below
 
     goal_inside = grid.contains(goal)
     goal_near = goal_inside or _outside_distance(grid, goal) <= params.goal_margin_m
-    direct = _plan_to(grid, robot, goal, params, p_thresh) if goal_near else None
+    direct = _plan_to(grid, robot, goal, params, p_thresh, clearance) if goal_near else None
     if direct is not None and (goal_inside or math.dist(direct[1], robot) > reach):
         where = "on the grid" if goal_inside else f"within {params.goal_margin_m} m of the grid"
         return PlanResult(direct[0], direct[1], "goal", f"goal {where} and reachable")
@@ -204,7 +206,7 @@ def plan_step(
             del waypoints[0]  # passed
         on_grid = list(itertools.takewhile(grid.contains, waypoints))
         for waypoint in reversed(on_grid or waypoints[:1]):
-            via = _plan_to(grid, robot, waypoint, params, p_thresh)
+            via = _plan_to(grid, robot, waypoint, params, p_thresh, clearance)
             if via is not None:
                 return PlanResult(via[0], via[1], "graph", f"{notes[0]}; following the graph towards {waypoint}")
         notes.append("graph waypoints unreachable" if waypoints else f"every graph waypoint within {reach} m")
@@ -213,7 +215,7 @@ def plan_step(
 
     if not goal_inside:
         if not goal_near:
-            direct = _plan_to(grid, robot, goal, params, p_thresh)
+            direct = _plan_to(grid, robot, goal, params, p_thresh, clearance)
             if direct is not None and math.dist(direct[1], robot) > reach:
                 return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
         notes.append("eq. 7 target unreachable" if direct is None else "eq. 7 target gives no progress (dead end)")
