@@ -17,6 +17,8 @@ from typing import Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from shared.footprint import Footprint
+
 # Search bounds of the 11 tunable parameters (REFERENCE_NOTES section 1, the authors' bounds).
 # log=True marks ranges that span more than a decade: the tuner samples those in log space.
 TUNABLE_BOUNDS: dict[str, tuple[float, float, bool]] = {
@@ -152,6 +154,17 @@ class RobotLimits(_Section):
     omega_max: float = Field(1.5, gt=0.0, description="|omega| bound [rad/s]")
 
 
+class RobotParams(_Section):
+    """The body's footprint: one rectangle for the sim's contact check, planner, MPC and monitor."""
+
+    length_m: float = Field(0.70, gt=0.0, le=5.0, description="footprint along body x [m]")
+    width_m: float = Field(0.31, gt=0.0, le=5.0, description="footprint along body y [m]")
+    margin_m: float = Field(0.05, ge=0.0, le=1.0, description="clearance kept on top of the rectangle [m]")
+
+    def footprint(self) -> Footprint:
+        return Footprint(length_m=self.length_m, width_m=self.width_m, margin_m=self.margin_m)
+
+
 class StackParams(_Section):
     """Everything a stack instance reads from its params file."""
 
@@ -161,6 +174,7 @@ class StackParams(_Section):
     planner: PlannerParams = PlannerParams()
     tracker: TrackerParams = TrackerParams()
     limits: RobotLimits = RobotLimits()
+    robot: RobotParams = RobotParams()
 
     def with_theta(self, theta: dict[str, float]) -> StackParams:
         """A copy with the tunable MPC values replaced (validated against the bounds)."""
