@@ -140,6 +140,8 @@ def result_figures(result: EpisodeResult) -> dict[str, Any]:
         "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
         "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
         "wall_s": result.wall_s,
+        "trajectory_digest": result.trajectory_digest,
+        "command_digest": result.command_digest,
     }
 
 

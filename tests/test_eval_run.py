@@ -119,6 +119,7 @@ def test_tiny_eval_through_the_farm(tmp_path: Path, other_params: Path) -> None:
         assert all(list(cell) == list(METRICS) for cell in table.values())
     episodes = results["episodes"]
     assert len(episodes) == 4 and all(e["ran"] for e in episodes)
+    assert all(len(e["trajectory_digest"]) == len(e["command_digest"]) == 64 for e in episodes)
     assert sorted((e["params_set"], e["plant"]) for e in episodes) == [
         ("baseline", "nominal"),
         ("baseline", "perturbed"),

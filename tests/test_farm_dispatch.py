@@ -32,6 +32,7 @@ from services.tuner.tuner import (
     recover_running_trials,
     storage_url,
 )
+from shared.digest import series_digest
 from shared.params import StackParams
 from shared.schemas.messages import EpisodeResult
 
@@ -136,6 +137,8 @@ def test_suite_weights_and_metrics_conversion() -> None:
         scan_min_distances=[1.0, 0.5],
         mpc_solve_ms=[],
         wall_s=1.0,
+        trajectory_digest=series_digest([(0.0, 0.0, 0.0, 0.0)]),
+        command_digest=series_digest([(0.1, 0.0, 0.0)] * 4),
     )
     metrics = episode_metrics(result)
     assert (metrics.reached, metrics.elapsed_s, metrics.d_final, metrics.path_length) == (True, 7.5, 0.2, 4.0)

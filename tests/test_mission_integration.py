@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from navstack.mission import params_toml, request_episode
 from navstack.stack import AliveWatcher, launch_variables, make_supervisor
+from shared.digest import series_digest
 from shared.params import StackParams
 from shared.schemas import EpisodeRequest, Health, StackKeys, decode
 from shared.schemas.keys import SERVICES
@@ -66,7 +67,10 @@ def test_navstack_run_smoke_writes_json_pictures_and_mcap(endpoint: str, tmp_pat
         "mpc_solve_ms_mean",
         "mpc_solve_ms_p95",
         "score",
+        "trajectory_digest",
+        "command_digest",
     }
+    assert all(len(task[k]) == 64 for k in ("trajectory_digest", "command_digest"))
     assert task["success"] and not task["collision"] and task["score"] > 0.35
     assert report["summary"]["success_rate"] == 1.0
     assert list((out / "png").glob("*.png"))
@@ -97,12 +101,16 @@ def stack(endpoint: str, tmp_path: Path) -> Iterator[tuple[zenoh.Session, StackK
 
 def test_two_lockstep_episodes_of_a_task_are_identical(stack: tuple[zenoh.Session, StackKeys, dict]) -> None:
     session, keys, _ = stack
-    request = EpisodeRequest(world="E1", task="e1_smoke", seed=3, params_toml=params_toml(StackParams()))
+    request = EpisodeRequest(
+        world="E1", task="e1_smoke", seed=3, params_toml=params_toml(StackParams()), record_trace=True
+    )
     first = request_episode(session, keys, request, 120.0)
     second = request_episode(session, keys, request, 120.0)
-    assert first.success and not first.stack_failure
+    assert first.success and not first.stack_failure and first.trajectory
     assert first.trajectory == second.trajectory
     assert first.commands == second.commands
+    assert first.trajectory_digest == second.trajectory_digest == series_digest(first.trajectory)
+    assert first.command_digest == second.command_digest == series_digest(first.commands)
     assert first.episode != second.episode
 
 

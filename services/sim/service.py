@@ -39,6 +39,7 @@ from services.sim.episode import EpisodeTracker, scan_min_distance
 from services.sim.physics import RobotState, Simulator
 from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
 from services.sim.world import Task, World, WorldError, load_world
+from shared.digest import series_digest
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import ServiceShell, main_for
 from shared.schemas import (
@@ -328,6 +329,8 @@ class SimNode:
             mpc_cost=costs,
             wall_s=time.monotonic() - wall_start,
             trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
+            trajectory_digest=series_digest(outcome.trajectory),
+            command_digest=series_digest(outcome.commands),
         )
 
     def _run_ticks(

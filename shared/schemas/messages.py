@@ -21,6 +21,7 @@ SCHEMA_VERSION = 1
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 XY = tuple[FiniteFloat, FiniteFloat]
 XYYaw = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+SHA256_HEX = r"^[0-9a-f]{64}$"
 
 
 class Message(BaseModel):
@@ -265,6 +266,10 @@ class EpisodeResult(Message):
     )
     wall_s: float
     trajectory: list[tuple[float, float, float, float]] = Field(default=[], description="t, x, y, yaw")
+    trajectory_digest: str = Field(
+        pattern=SHA256_HEX, description="series_digest of the (t, x, y, yaw) of every tick, recorded or not"
+    )
+    command_digest: str = Field(pattern=SHA256_HEX, description="series_digest of the (vx, vy, omega) of every tick")
 
     @property
     def solve_ms_mean(self) -> float:
