@@ -7,18 +7,33 @@ missing file prints one line saying what is wrong and exits 2; no traceback reac
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
-from navstack.errors import UsageError
+from navstack.errors import NoStackError, UsageError
+from shared.geometry import parse_pose
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
 
 FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # services.tuner.farm.DEFAULT_FARM_ENDPOINT
 
 
+def _version() -> str:
+    try:
+        return importlib.metadata.version("navstack")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # "-5,-8" is a pose, not an option: anything starting with "-" and a digit is a value.
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
+
     def error(self, message: str) -> NoReturn:
         print(f"{self.prog}: error: {message}", file=sys.stderr)
         raise SystemExit(2)
@@ -33,12 +48,9 @@ def _existing_file(text: str) -> Path:
 
 def _pose(text: str) -> tuple[float, ...]:
     try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
-    if len(values) not in (2, 3):
-        raise argparse.ArgumentTypeError(f"expected x,y or x,y,yaw, got {text!r}")
-    return values
+        return parse_pose(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _positive_int(text: str) -> int:
@@ -48,6 +60,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return value
 
 
@@ -81,8 +103,22 @@ def _add_zenoh(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="nav", help="key prefix of this stack instance (default nav)")
 
 
+def _add_client(parser: argparse.ArgumentParser) -> None:
+    """Options of a tool that joins a running stack."""
+    parser.add_argument("--namespace", default="nav", help="key prefix of the stack instance (default nav)")
+    parser.add_argument(
+        "--zenoh-connect",
+        default=DEFAULT_ENDPOINT,
+        help=f"endpoint of the stack's Zenoh router (default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--zenoh-config", type=_existing_file, help="Zenoh JSON5 config of this tool's session (credentials, TLS)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="navstack", description="Map-free navigation stack with a self-tuning nonlinear MPC.")
+    parser.add_argument("--version", action="version", version=f"navstack {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     up = sub.add_parser("up", help="start a launch profile's services under the supervisor")
@@ -92,6 +128,14 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--realtime", action="store_true", help="wall-clock loops instead of lock-step")
     up.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
     up.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    up.add_argument(
+        "--start", type=_pose, help="sim profile: where the robot stands, x,y[,yaw] (default: the world's spawn)"
+    )
+    up.add_argument(
+        "--episodes",
+        action="store_true",
+        help="sim profile: serve lock-step episodes on <ns>/sim/run instead of one live world taking goals",
+    )
     _add_zenoh(up)
 
     run = sub.add_parser("run", help="run a suite of missions through the real service processes")
@@ -107,6 +151,37 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", type=Path, help="record the run's bus traffic to an MCAP file")
     run.add_argument("--log-dir", type=Path, default=Path("logs"))
     _add_zenoh(run)
+
+    goal = sub.add_parser("goal", help="send a goal to a running stack (and follow it with --wait)")
+    goal.add_argument("pose", type=_pose, metavar="X,Y[,YAW]", help="goal in the map frame [m, m, rad]")
+    goal.add_argument("--tolerance", type=_positive_float, default=0.5, help="reached within this distance [m]")
+    goal.add_argument("--wait", action="store_true", help="show progress; exit 0 when reached, 1 on failure")
+    goal.add_argument(
+        "--stall-timeout",
+        type=_positive_float,
+        default=5.0,
+        help="--wait: fail when no pose arrives for this many seconds",
+    )
+    goal.add_argument(
+        "--progress-timeout",
+        type=_positive_float,
+        default=30.0,
+        help="--wait: fail when the distance left has not shrunk by 0.1 m for this many seconds",
+    )
+    _add_client(goal)
+    cancel = sub.add_parser("cancel", help="drop the goal of a running stack: the robot stops")
+    _add_client(cancel)
+    status = sub.add_parser("status", help="health of a running stack's services")
+    status.add_argument("--watch", action="store_true", help="refresh until Ctrl-C")
+    status.add_argument("--json", action="store_true", help="print one JSON object (a line per refresh)")
+    status.add_argument("--window", type=_positive_float, default=2.0, help="seconds to listen before reporting")
+    _add_client(status)
+    echo = sub.add_parser("echo", help="print the messages of a key, as ros2 topic echo")
+    echo.add_argument("key", help="key under the namespace (odom/pose, sensors/cloud, health/mapper, ...)")
+    echo.add_argument("--count", type=_slot_count, help="exit after this many messages (default: until Ctrl-C)")
+    echo.add_argument("--json", action="store_true", help="one JSON object per line")
+    echo.add_argument("--full", action="store_true", help="print large arrays in full instead of a summary")
+    _add_client(echo)
 
     tune = sub.add_parser("tune", help="Bayesian tuning of the MPC weights over a farm of sim+stack workers")
     _add_study(tune, required=False)  # required by the tuning run, checked there (report has its own)
@@ -242,6 +317,18 @@ def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
         from navstack.bench import bench
 
         return bench
+    if args.command in ("goal", "cancel"):
+        from navstack.goal_cmd import cancel, goal
+
+        return goal if args.command == "goal" else cancel
+    if args.command == "status":
+        from navstack.status_cmd import status
+
+        return status
+    if args.command == "echo":
+        from navstack.echo_cmd import echo
+
+        return echo
     if args.command == "tune":
         from services.tuner.tuner import tune_command
 
@@ -263,6 +350,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as error:
         print(f"navstack {args.command}: {error}", file=sys.stderr)
         return 2
+    except NoStackError as error:
+        print(f"navstack {args.command}: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("navstack: interrupted", file=sys.stderr)
         return 130

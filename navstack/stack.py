@@ -14,8 +14,9 @@ from pathlib import Path
 import zenoh
 
 from deploy.supervisor import LaunchError, Supervisor, load_launch
+from navstack.errors import NoStackError, UsageError
 from shared.runtime.zenoh_config import ConfigError, check_endpoint, open_session
-from shared.schemas import StackKeys
+from shared.schemas import ProcessStatus, StackKeys, SupervisorStatus, encode
 from shared.schemas.keys import check_namespace
 
 
@@ -29,8 +30,16 @@ def connect_endpoint(listen: str) -> str:
 
 
 def launch_variables(
-    namespace: str, zenoh_listen: str, params: Path | None, realtime: bool, world: str | None = None
+    namespace: str,
+    zenoh_listen: str,
+    params: Path | None,
+    realtime: bool,
+    world: str | None = None,
+    live_start: str | None = None,
 ) -> dict[str, str]:
+    """The launch profile's variables; ``live_start`` (``"x,y[,yaw]"``, or ``""`` for the world's
+    spawn) makes the sim one live real-time world instead of lock-step episodes on request."""
+    live = live_start is not None
     try:
         check_endpoint(zenoh_listen)
         check_namespace(namespace)
@@ -41,8 +50,10 @@ def launch_variables(
         "zenoh_listen": zenoh_listen,
         "zenoh_connect": connect_endpoint(zenoh_listen),
         "params": str(params.resolve()) if params else "",
-        "clock": "--realtime" if realtime else "--lockstep",
+        "clock": "--realtime" if realtime or live else "--lockstep",
         "world": world or "",
+        "sim_mode": "live" if live else "",
+        "start": live_start or "",
     }
 
 
@@ -90,3 +101,33 @@ class AliveWatcher:
 
 def monitor_session(zenoh_listen: str) -> zenoh.Session:
     return open_session("peer", connect=[connect_endpoint(zenoh_listen)])
+
+
+def client_session(connect: str, config_file: Path | None = None) -> zenoh.Session:
+    """The session of a tool (goal, status, echo, Foxglove): a client of the stack's router, with
+    its own identity when ``config_file`` (JSON5: credentials, TLS) is given."""
+    try:
+        return open_session("client", [connect], config_file=config_file)
+    except ConfigError as error:
+        raise UsageError(str(error)) from None
+    except zenoh.ZError:
+        raise NoStackError(f"no Zenoh router at {connect}: is the stack up?") from None
+
+
+class SupervisorAnnouncer:
+    """Answers ``<ns>/supervisor`` with what the supervisor runs, so ``navstack status`` can list
+    a service that died (its liveliness token and health are gone with it) and its restarts."""
+
+    def __init__(self, session: zenoh.Session, keys: StackKeys, profile: str, supervisor: Supervisor) -> None:
+        self._profile = profile
+        self._supervisor = supervisor
+        self._key = keys.supervisor
+        self._queryable = session.declare_queryable(keys.supervisor, self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        processes = [
+            ProcessStatus(name=c.spec.name, pid=c.pid, restarts=c.restarts)
+            for c in self._supervisor.children
+            if not c.spec.router
+        ]
+        query.reply(self._key, encode(SupervisorStatus(profile=self._profile, processes=processes)))

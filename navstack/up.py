@@ -10,7 +10,7 @@ import time
 
 from deploy.supervisor import LaunchError, load_launch
 from navstack.errors import UsageError
-from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
+from navstack.stack import AliveWatcher, SupervisorAnnouncer, launch_variables, make_supervisor, monitor_session
 from shared.schemas import StackKeys
 
 STATUS_PERIOD_S = 5.0
@@ -19,7 +19,10 @@ STATUS_PERIOD_S = 5.0
 def up(args: argparse.Namespace) -> int:
     try:
         launch = load_launch(args.profile)
-        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, args.world)
+        live_start = None if args.profile != "sim" or args.episodes else (",".join(map(str, args.start or ())))
+        variables = launch_variables(
+            args.namespace, args.zenoh_listen, args.params, args.realtime, args.world, live_start
+        )
         if args.world:
             from services.sim.world import WorldError, load_world
 
@@ -37,7 +40,9 @@ def up(args: argparse.Namespace) -> int:
     supervisor.start()
     session = monitor_session(args.zenoh_listen)
     try:
-        watcher = AliveWatcher(session, StackKeys(args.namespace))
+        keys = StackKeys(args.namespace)
+        announcer = SupervisorAnnouncer(session, keys, args.profile, supervisor)  # noqa: F841 - serves until closed
+        watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(expected, 20.0, supervisor)
         if missing:
             print(

@@ -75,7 +75,7 @@ class MapperNode:
     def publish_graph(self, robot: tuple[float, float], grid: OccupancyGrid, header: Header) -> None:
         self.graph.update(robot, grid)
         goal: Goal | None = self.shell.latest("goal")
-        route = self.graph.route(robot, (goal.x, goal.y), grid) if goal is not None else None
+        route = self.graph.route(robot, (goal.x, goal.y), grid) if goal is not None and not goal.cancel else None
         snapshot = self.graph.snapshot()
         self.shell.publish(
             self.shell.keys.graph,

@@ -74,8 +74,9 @@ class PlannerNode:
         params = self.shell.params
         now = grid_msg.header.stamp
         header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
-        if goal is None:
-            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason="no goal"))
+        if goal is None or goal.cancel:
+            reason = "goal cancelled" if goal is not None else "no goal"
+            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason=reason))
             return
         grid = grid_from_message(grid_msg, params.grid.p_thresh)
         stale = now - self.planned_at >= params.planner.period_s - 1e-9

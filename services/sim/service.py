@@ -14,6 +14,11 @@ errors, LiDAR and extra traffic; an unknown name is refused with an error reply.
    Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
    than 0.5 s).
 
+With ``--mode live`` (``navstack up --profile sim``) there are no episodes: the robot stands at
+``--start`` (default: the world's first spawn or task start) and the world runs in real time until
+shutdown, on a wall-clock loop of the shell. Goals come from the bus (``navstack goal``, Foxglove,
+``goal_pose``) straight to the stack, as on a robot; collisions are counted and reported in health.
+
 With ``--bridge`` (real time only) the sim speaks as a Go2 behind zenoh-bridge-ros2dds instead:
 raw CDR odometry, clouds and goals on the bridge's keys, Twist commands from ``cmd_vel``, and no
 EpisodeStart, Ready or clock (``services.sim.bridge_io``).
@@ -40,8 +45,9 @@ from services.sim.physics import RobotState, Simulator
 from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
 from services.sim.world import Task, World, WorldError, load_world
 from shared.digest import series_digest
+from shared.geometry import parse_pose
 from shared.runtime.clock import TICK_S, tick_time, ticks
-from shared.runtime.service import ServiceShell, main_for
+from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import (
     Clock,
     EpisodeRequest,
@@ -63,6 +69,7 @@ from shared.schemas.keys import STACK_SERVICES
 READY_TIMEOUT_S = 20.0
 REALTIME_CMD_TIMEOUT_S = 0.5
 MPC_PERIOD_TICKS = ticks(0.1)  # the MPC plans every this many ticks (10 Hz, paper section III.D)
+LIVE_WORLD = "E2"  # the live world when none is named
 LAST_PLAN_TIMEOUT_S = 0.5  # lock-step: wall clock to wait for the plan of the episode's last MPC tick
 
 
@@ -113,8 +120,11 @@ class SimNode:
             session.declare_subscriber(keys.plan, self._feeder(self._plans)),
         ]
         shell.queryable(keys.episode_run, self.on_request)
+        self.live = shell.options.extra.get("mode") == "live"
         default_world = shell.options.extra.get("world")
-        if default_world:
+        if self.live:
+            self._start_live(default_world or LIVE_WORLD, shell.options.extra.get("start"))
+        elif default_world:
             self._world(default_world)
 
     @staticmethod
@@ -148,6 +158,10 @@ class SimNode:
 
     def on_request(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
+        if self.live:
+            self.shell.report_error(f"{key}: episode request refused, this sim runs live")
+            query.reply_err(b"this sim runs live (navstack up): run episodes with navstack run")
+            return
         try:
             request = decode(query.payload.to_bytes() if query.payload else b"", EpisodeRequest, key)
             result = self.run_episode(request)
@@ -333,6 +347,48 @@ class SimNode:
             command_digest=series_digest(outcome.commands),
         )
 
+    # --- live ---------------------------------------------------------------------------------------
+
+    def _start_live(self, world_ref: str, start: tuple[float, ...] | None) -> None:
+        world = self._world(world_ref)
+        if start is None:
+            start = world.spawns[0].pose if world.spawns else (world.tasks[0].start if world.tasks else (0.0, 0.0))
+        self.shell.lockstep = False
+        self._live = self._simulator(world, plant_profile("nominal"))
+        self._live.reset(world.adhoc_task(start, [start[:2]], name="live"), seed=0)
+        self._live_tick = 0
+        self._live_command: VelocityCommand | None = None
+        self._live_contact = False
+        self._command_arrival = -math.inf
+        self.shell.add_loop(Loop("live", 1, TICK_S, {}, self._live_step))
+
+    def _live_step(self, _tick: int, _inputs: dict[str, object]) -> None:
+        """One real-time tick of the live world: odometry, a cloud every 0.1 s, the newest command."""
+        sim, tick, keys = self._live, self._live_tick, self.shell.keys
+        header = Header(stamp=time.time(), tick=-1, episode=0, frame_id="odom")
+        odom = sim.odometry()
+        self.shell.publish(
+            keys.odom_raw,
+            Pose2D(header=header, x=odom.x, y=odom.y, psi=odom.yaw, vx=odom.vx, vy=odom.vy, omega=odom.omega),
+        )
+        if tick % ticks(0.1) == 0:
+            self.shell.publish(
+                keys.cloud, PointCloud.from_points(header.model_copy(update={"frame_id": "map"}), sim.scan())
+            )
+        self.shell.publish(keys.clock, Clock(tick=tick, t=tick_time(tick), episode=0))
+        self._live_command = self._newest_command(self._live_command)
+        if time.monotonic() - self._command_arrival > REALTIME_CMD_TIMEOUT_S:
+            self._live_command = None
+        command = self._live_command
+        contact = sim.step((command.vx, command.vy, command.omega) if command else (0.0, 0.0, 0.0), TICK_S)
+        if contact and not self._live_contact:
+            self.shell.count("collisions")
+            self.shell.report_error(f"collision at x={sim.state.x:.2f} y={sim.state.y:.2f}")
+        self._live_contact = contact
+        for target in (self._ready, self._plans):  # nobody reads these in live mode
+            self._drain(target)
+        self._live_tick += 1
+
     def _run_ticks(
         self, sim: Simulator, tracker: EpisodeTracker, episode: int, lockstep: bool, collect_plans: Callable[[], int]
     ) -> int:
@@ -411,8 +467,22 @@ class SimNode:
         return tick - 1
 
 
+def _start_pose(text: str) -> tuple[float, ...]:
+    try:
+        return parse_pose(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", help="world to preload (name or file)")
+    parser.add_argument(
+        "--mode",
+        choices=("episodes", "live"),
+        default="episodes",
+        help="episodes: lock-step episodes on request (default); live: one real-time world, goals from the bus",
+    )
+    parser.add_argument("--start", type=_start_pose, help="live: robot start x,y[,yaw] (default: world spawn)")
     parser.add_argument("--bridge", action="store_true", help="speak as a Go2 behind zenoh-bridge-ros2dds (real time)")
     parser.add_argument(
         "--stall-timeout", type=float, default=5.0, help="lock-step: seconds of wall clock to wait for a tick's cmd_vel"

@@ -101,6 +101,11 @@ class StackKeys:
     def alive_all(self) -> str:
         return self._key("alive/*")
 
+    @property
+    def supervisor(self) -> str:
+        """Queryable of ``navstack up``/``run``: the SupervisorStatus of the instance's processes."""
+        return self._key("supervisor")
+
     def health(self, service: str) -> str:
         return self._key(f"health/{service}")
 

@@ -146,13 +146,19 @@ class PathMsg(Message):
 
 
 class Goal(Message):
-    """A navigation goal; a new ``goal_id`` replaces the previous goal (and releases graph waypoints)."""
+    """A navigation goal; a new ``goal_id`` replaces the previous goal (and releases graph waypoints).
+
+    ``cancel`` drops goal ``goal_id`` (``navstack cancel``): the planner publishes no path, so
+    the MPC and the tracker stop the robot, until a new goal arrives.
+    """
 
     header: Header
     goal_id: int = Field(ge=0)
     x: FiniteFloat
     y: FiniteFloat
     tolerance_m: float = Field(0.5, gt=0.0, allow_inf_nan=False)
+    yaw: FiniteFloat | None = Field(None, description="requested heading [rad]; shown, not yet tracked")
+    cancel: bool = False
 
 
 class MpcPlan(Message):
@@ -193,6 +199,20 @@ class Health(Message):
     counts: dict[str, int] = {}
     bad_messages: int = 0
     last_error: str = ""
+
+
+class ProcessStatus(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str
+    pid: int | None = Field(description="None while the process is down")
+    restarts: int = Field(ge=0)
+
+
+class SupervisorStatus(Message):
+    """What the supervisor of a stack instance runs (the reply of ``<ns>/supervisor``)."""
+
+    profile: str
+    processes: list[ProcessStatus]
 
 
 class Clock(Message):
