@@ -73,6 +73,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {value}")
+    return value
+
+
 def _slot_count(text: str) -> int:
     value = _positive_int(text)
     if value < 1:
@@ -284,6 +294,11 @@ def build_parser() -> argparse.ArgumentParser:
     show = world_sub.add_parser("show", help="draw the world top-down")
     show.add_argument("world", help="world name or file")
     show.add_argument("--png", type=Path, required=True)
+    generate = world_sub.add_parser("generate", help="generate a world (clutter: posts and boxes, a proven route)")
+    generate.add_argument("kind", choices=["clutter"], help="generator")
+    generate.add_argument("--seed", type=_positive_int, required=True, help="world seed (clutter suite: 0-99)")
+    generate.add_argument("--density", type=_fraction, help="fraction of lattice cells filled (default: the seed's)")
+    generate.add_argument("--out", type=Path, help="write the world TOML here (default: print it)")
     return parser
 
 

@@ -24,7 +24,7 @@ import zenoh
 from deploy.supervisor import LaunchError
 from navstack.errors import UsageError
 from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
-from services.sim.world import Task, World, WorldError, load_world
+from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.score import episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, StackKeys, decode, encode
@@ -111,6 +111,18 @@ def _tasks(args: argparse.Namespace, world: World) -> list[Task]:
     return world.suite(args.suite)
 
 
+def planned_runs(args: argparse.Namespace) -> list[tuple[str, World | None, Task | None]]:
+    """(world reference for the sim, world, task) per episode. A family's worlds (``clutter``) are
+    generated one at a time as they run: None here."""
+    members = family_worlds(args.world, args.suite)
+    if members is None:
+        world = load_world(args.world)
+        return [(args.world, world, task) for task in _tasks(args, world)]
+    if args.goal or args.start:
+        raise UsageError(f"--start/--goal need one world, not the family {args.world!r}")
+    return [(ref, None, None) for ref in members]
+
+
 def summarize(runs: list[TaskRun]) -> dict[str, Any]:
     def mean(values: list[float]) -> float | None:
         finite = [v for v in values if v is not None and math.isfinite(v)]
@@ -180,10 +192,10 @@ def params_toml(params: StackParams) -> str:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        world = load_world(args.world)
-        tasks = _tasks(args, world)
+        planned = planned_runs(args)
         params = load_params(args.params)
-        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, args.world)
+        first = planned[0][0] if planned else args.world  # the sim preloads it
+        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, first)
         supervisor = make_supervisor("sim", variables, args.log_dir / args.namespace)
     except (WorldError, ParamsError, LaunchError) as error:
         raise UsageError(str(error)) from None
@@ -212,10 +224,15 @@ def run(args: argparse.Namespace) -> int:
 
             snapshots = Snapshots(session, keys)
         progress = Progress(session, keys, sys.stderr.isatty())
-        for index, task in enumerate(tasks, 1):
-            label = f"[{index}/{len(tasks)}] {world.name}/{task.name}"
+        for index, (ref, loaded, chosen) in enumerate(planned, 1):
+            try:
+                world = loaded or load_world(ref)
+            except WorldError as error:
+                raise UsageError(str(error)) from None
+            task = chosen or world.tasks[0]
+            label = f"[{index}/{len(planned)}] {world.name}/{task.name}"
             request = EpisodeRequest(
-                world=args.world,
+                world=ref,
                 task=task.name,
                 seed=args.seed,
                 params_toml=params_toml(params),

@@ -7,6 +7,8 @@ into suites. Worlds come from three sources:
 * our TOML format (``services/sim/worlds/E1.toml`` ... ; layout documented in
   ``services/sim/worlds/README.md``), validated with pydantic models that forbid unknown keys;
 * Gazebo SDF files (``.world`` / ``.sdf``) through :mod:`services.sim.sdf` (geometry only);
+* generated clutter worlds ``clutter-N`` (:mod:`services.sim.clutter`: seed N, a field of posts
+  and boxes with a proven route for the footprint), built on load;
 * the authors' reference worlds ``office``, ``warehouse`` and ``open``, read at run time from the
   reference directory (env ``NAVSTACK_REFERENCE_WORLDS``, else ``<repo>/../shared/reference_worlds``;
   that data is GPL and never copied into this repository), with their tasks taken from
@@ -14,7 +16,8 @@ into suites. Worlds come from three sources:
 
 Every world has the suites ``all`` (every task, derived) and ``smoke`` (one short task); the
 shipped tuning worlds E1 and E2 also have ``train``. :func:`select_tasks` with ``world=None``
-means the tuning worlds E1 + E2. A malformed file raises :class:`WorldError` naming the file and
+means the tuning worlds E1 + E2; the world family ``clutter`` means one generated world per seed
+of its suite (:func:`family_worlds`). A malformed file raises :class:`WorldError` naming the file and
 the element or key.
 """
 
@@ -25,12 +28,14 @@ import math
 import os
 import tomllib
 from collections.abc import Sequence
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any, Literal, Self
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from services.sim import clutter
 
 CRUISE_SPEED = 0.6  # [m/s] nominal robot speed used for default time budgets
 DEFAULT_BUDGET_FACTOR = 3.0  # default budget = factor * nominal travel time (+ a fixed allowance)
@@ -324,6 +329,7 @@ TaskKind = Literal[
     "traverse",
     "mixed",
     "adhoc",
+    "clutter",
 ]
 
 
@@ -355,6 +361,9 @@ class Task(_Model):
     )
     weight: float = Field(1.0, ge=0.0, description="scenario weight w_s in the tuner's score (eq. 16)")
     dynamic: list[DynamicObstacle] = Field(default_factory=list, description="obstacles of this task only")
+    reference_route_m: float | None = Field(
+        None, gt=0.0, description="length of a proven footprint route (generated worlds; T_opt = it / v_max) [m]"
+    )
 
     @model_validator(mode="after")
     def _fill_budget(self) -> Self:
@@ -690,8 +699,17 @@ def _load_reference(name: str) -> World:
 # entry points
 
 
+@lru_cache(maxsize=4)
+def _clutter_world(seed: int) -> World:
+    try:
+        data = clutter.world_data(clutter.generate(seed))
+    except clutter.ClutterError as error:
+        raise WorldError(str(error)) from None
+    return parse_world(data, f"generated: navstack world generate clutter --seed {seed}")
+
+
 def load_world(ref: str | Path, model_path: Sequence[Path] | None = None) -> World:
-    """A world from a name (E1, E2, E3, office, warehouse, open) or a .toml / .world / .sdf / .json path.
+    """A world from a name (E1, E2, E3, office, warehouse, open, clutter-N) or a .toml / .world / .sdf / .json path.
 
     ``model_path`` lists directories searched for SDF ``<include>`` models (default: the Gazebo
     resource path environment variables).
@@ -703,11 +721,13 @@ def load_world(ref: str | Path, model_path: Sequence[Path] | None = None) -> Wor
         if name in SHIPPED_WORLDS:
             return _load_toml(WORLDS_DIR / f"{name}.toml")
         return _load_reference(name)
+    seed = None if isinstance(ref, Path) else clutter.parse_world_name(text)
+    if seed is not None:
+        return _clutter_world(seed)
     path = Path(ref)
     if not path.is_file():
-        raise WorldError(
-            f"{text}: no such world file, and not a world name ({', '.join(SHIPPED_WORLDS + REFERENCE_WORLDS)})"
-        )
+        names = ", ".join((*SHIPPED_WORLDS, *REFERENCE_WORLDS, f"{clutter.WORLD_PREFIX}N"))
+        raise WorldError(f"{text}: no such world file, and not a world name ({names})")
     suffix = path.suffix.lower()
     if suffix == ".toml":
         return _load_toml(path)
@@ -718,8 +738,27 @@ def load_world(ref: str | Path, model_path: Sequence[Path] | None = None) -> Wor
     raise WorldError(f"{path}: unknown world file type {suffix!r} (expected .toml, .world, .sdf or .json)")
 
 
+def family_worlds(world: str | Path, suite: str) -> list[str] | None:
+    """The world names of a world family's suite, or None when ``world`` is one world.
+
+    ``clutter`` is the family of generated clutter worlds, one world (and task) per seed:
+    suites ``clutter`` (seeds 0-99, evaluation only; also ``all``), ``clutter-train`` (100-199),
+    ``smoke`` (seed 0, the most open field) and ``NAME:K`` (the first K seeds of NAME).
+    """
+    if isinstance(world, Path) or str(world).lower() != clutter.FAMILY:
+        return None
+    try:
+        return [clutter.world_name(seed) for seed in clutter.suite_seeds(suite)]
+    except clutter.ClutterError as error:
+        raise WorldError(str(error)) from None
+
+
 def select_tasks(world: str | Path | None, suite: str) -> list[tuple[World, Task]]:
-    """The (world, task) pairs of ``suite``; ``world=None`` means the tuning worlds E1 and E2."""
+    """The (world, task) pairs of ``suite``; ``world=None`` means the tuning worlds E1 and E2, a
+    family (``clutter``) every task of each of its suite's worlds."""
+    members = None if world is None else family_worlds(world, suite)
+    if members is not None:
+        return [(w, t) for w in map(load_world, members) for t in w.tasks]
     worlds = [load_world(w) for w in TUNING_WORLDS] if world is None else [load_world(world)]
     missing = [w.name for w in worlds if suite not in w.suites]
     if missing:

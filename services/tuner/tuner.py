@@ -92,6 +92,7 @@ class Scenario:
 
 def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
     """The scenarios of ``suite`` (``world`` None: the tuning worlds E1 and E2)."""
+    from services.sim.clutter import is_evaluation_world
     from services.sim.world import WorldError, select_tasks
 
     try:
@@ -100,6 +101,9 @@ def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
         raise FarmError(str(error)) from None
     if not pairs:
         raise FarmError(f"suite '{suite}' has no tasks")
+    held_out = [w.name for w, _ in pairs if is_evaluation_world(w.name)]
+    if held_out:
+        raise FarmError(f"{held_out[0]}: the clutter evaluation seeds are never tuned on (use clutter-train)")
     weights = suite_weights([task.weight for _, task in pairs])
     return [
         Scenario(w.name, t.name, weight, float(t.time_budget_s)) for (w, t), weight in zip(pairs, weights, strict=True)
