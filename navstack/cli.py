@@ -19,6 +19,7 @@ from shared.geometry import parse_pose
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
 
 FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # services.tuner.farm.DEFAULT_FARM_ENDPOINT
+FOXGLOVE_PORT = 8765  # Foxglove's usual WebSocket port
 
 
 def _version() -> str:
@@ -126,6 +127,32 @@ def _add_client(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _port(text: str) -> int:
+    value = _positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port (0-65535), got {value}")
+    return value
+
+
+def _add_foxglove(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--foxglove",
+        type=_port,
+        nargs="?",
+        const=FOXGLOVE_PORT,
+        metavar="PORT",
+        help=f"serve the stack live to Foxglove over WebSocket on PORT (default {FOXGLOVE_PORT}; off unless given)",
+    )
+    parser.add_argument(
+        "--foxglove-host", default="127.0.0.1", help="address the Foxglove server listens on (default 127.0.0.1)"
+    )
+    parser.add_argument(
+        "--foxglove-zenoh-config",
+        type=_existing_file,
+        help="Zenoh JSON5 config of the Foxglove bridge's session, its own credentials (default: none)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="navstack", description="Map-free navigation stack with a self-tuning nonlinear MPC.")
     parser.add_argument("--version", action="version", version=f"navstack {_version()}")
@@ -146,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="sim profile: serve lock-step episodes on <ns>/sim/run instead of one live world taking goals",
     )
+    _add_foxglove(up)
     _add_zenoh(up)
 
     run = sub.add_parser("run", help="run a suite of missions through the real service processes")
@@ -158,7 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--goal", type=_pose, action="append", help="ad-hoc goal x,y (repeatable, in order)")
     run.add_argument("--json", type=Path, help="write per-task results and a summary as JSON")
     run.add_argument("--png", type=Path, help="write one picture per task into this folder")
-    run.add_argument("--record", type=Path, help="record the run's bus traffic to an MCAP file")
+    run.add_argument(
+        "--record", type=Path, help="record the run to an MCAP file: Foxglove schemas and raw messages, sim time"
+    )
+    _add_foxglove(run)
     run.add_argument("--log-dir", type=Path, default=Path("logs"))
     _add_zenoh(run)
 

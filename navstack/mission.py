@@ -2,7 +2,8 @@
 
 Starts the router, the sim and the stack services through the supervisor, asks the sim for one
 episode per task over Zenoh (``<ns>/sim/run``), shows a progress line per task, prints a results
-table and writes JSON, pictures and an MCAP recording when asked.
+table and writes JSON, pictures and an MCAP recording (Foxglove schemas, sim time) when asked;
+``--foxglove`` serves the same channels live.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import zenoh
 
 from deploy.supervisor import LaunchError
 from navstack.errors import UsageError
-from navstack.stack import AliveWatcher, launch_variables, make_supervisor, monitor_session
+from navstack.stack import AliveWatcher, connect_endpoint, launch_variables, make_supervisor, monitor_session
 from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.score import episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
@@ -214,10 +215,10 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 1
-        if args.record:
-            from navstack.record import McapRecorder
+        if args.record or args.foxglove is not None:
+            from navstack.foxglove_bridge import open_bridge
 
-            recorder = McapRecorder(session, keys, args.record)
+            recorder = open_bridge(args, keys, params.robot.footprint(), connect_endpoint(args.zenoh_listen))
         snapshots = None
         if args.png:
             from navstack.pictures import Snapshots

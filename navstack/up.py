@@ -10,7 +10,15 @@ import time
 
 from deploy.supervisor import LaunchError, load_launch
 from navstack.errors import UsageError
-from navstack.stack import AliveWatcher, SupervisorAnnouncer, launch_variables, make_supervisor, monitor_session
+from navstack.stack import (
+    AliveWatcher,
+    SupervisorAnnouncer,
+    connect_endpoint,
+    launch_variables,
+    make_supervisor,
+    monitor_session,
+)
+from shared.params import load_params
 from shared.schemas import StackKeys
 
 STATUS_PERIOD_S = 5.0
@@ -41,6 +49,13 @@ def up(args: argparse.Namespace) -> int:
     session = monitor_session(args.zenoh_listen)
     try:
         keys = StackKeys(args.namespace)
+        bridge = None
+        if args.foxglove is not None:
+            from navstack.foxglove_bridge import open_bridge
+
+            bridge = open_bridge(
+                args, keys, load_params(args.params).robot.footprint(), connect_endpoint(args.zenoh_listen)
+            )
         announcer = SupervisorAnnouncer(session, keys, args.profile, supervisor)  # noqa: F841 - serves until closed
         watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(expected, 20.0, supervisor)
@@ -66,6 +81,8 @@ def up(args: argparse.Namespace) -> int:
                 print(f"navstack up: {line} restarts={restarts}", file=sys.stderr, flush=True)
             stop.wait(0.1)
     finally:
+        if bridge is not None:
+            bridge.close()
         supervisor.stop()
         session.close()
     print("navstack up: stopped", file=sys.stderr)

@@ -6,6 +6,7 @@ import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -36,3 +37,16 @@ def router(endpoint: str) -> Iterator[zenoh.Session]:
 
 def peer(endpoint: str) -> zenoh.Session:
     return open_session("peer", connect=[endpoint])
+
+
+def decode_protobuf(schema_name: str, schema_data: bytes, payload: bytes) -> Any:
+    """A protobuf message (Foxglove's well-known schemas) decoded from its FileDescriptorSet schema."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    message = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))()
+    message.ParseFromString(payload)
+    return message

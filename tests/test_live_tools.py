@@ -3,9 +3,12 @@ goal --wait, cancel, status through a killed and restarted service, echo; and wi
 
 from __future__ import annotations
 
+import base64
 import json
+import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -13,11 +16,13 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from websockets.sync.client import connect
+from websockets.typing import Subprotocol
 
 from navstack.topics import message_dict, message_line
 from shared.schemas import Header, PointCloud
 from shared.schemas.keys import SERVICES
-from tests.conftest import REPO, free_port
+from tests.conftest import REPO, decode_protobuf, free_port
 
 pytestmark = pytest.mark.integration
 START = (-8.0, -8.0)  # E1's first spawn: open ground to the east
@@ -44,13 +49,16 @@ def wait_for(predicate: Any, timeout_s: float, what: str) -> Any:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+FOXGLOVE_PORT = free_port()
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     logs = tmp_path_factory.mktemp("live")
     up = subprocess.Popen(
         [sys.executable, "-m", "navstack.cli", "up", "--profile", "sim", "--world", "E1"]
-        + ["--zenoh-listen", endpoint, "--log-dir", str(logs)],
+        + ["--zenoh-listen", endpoint, "--log-dir", str(logs), "--foxglove", str(FOXGLOVE_PORT)],
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=open(logs / "up.err", "wb"),  # noqa: SIM115 - closed with the process
@@ -115,6 +123,74 @@ def test_cancel_stops_the_robot_and_fails_the_waiting_goal(live: str) -> None:
     finally:
         waiting.kill()
         waiting.wait()
+
+
+def test_foxglove_client_decodes_cloud_grid_transform_and_sends_a_goal(live: str) -> None:
+    """A Foxglove WebSocket client (foxglove.sdk.v1): subscribe, decode, and drive the robot by
+    publishing a PoseStamped on /goal_pose, as the 3D panel's goal tool does."""
+    wanted = {"/nav/cloud": "foxglove.PointCloud", "/nav/grid": "foxglove.Grid", "/nav/tf": "foxglove.FrameTransform"}
+    with connect(f"ws://127.0.0.1:{FOXGLOVE_PORT}", subprotocols=[Subprotocol("foxglove.sdk.v1")]) as ws:
+        channels: dict[str, dict[str, Any]] = {}
+        while not set(wanted) <= set(channels):
+            message = json.loads(ws.recv(timeout=10))
+            if message["op"] == "advertise":
+                channels.update({c["topic"]: c for c in message["channels"]})
+        by_subscription = {}
+        for sub_id, topic in enumerate(wanted, 1):
+            assert channels[topic]["schemaName"] == wanted[topic] and channels[topic]["encoding"] == "protobuf"
+            by_subscription[sub_id] = (topic, base64.b64decode(channels[topic]["schema"]))
+        ws.send(
+            json.dumps(
+                {
+                    "op": "subscribe",
+                    "subscriptions": [
+                        {"id": i, "channelId": channels[t]["id"]} for i, (t, _) in by_subscription.items()
+                    ],
+                }
+            )
+        )
+        ws.send(
+            json.dumps(
+                {
+                    "op": "advertise",
+                    "channels": [
+                        {
+                            "id": 1,
+                            "topic": "/goal_pose",
+                            "encoding": "json",
+                            "schemaName": "geometry_msgs/msg/PoseStamped",
+                        }
+                    ],
+                }
+            )
+        )
+        received: dict[str, Any] = {}
+        goal: tuple[float, float] | None = None
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline:
+            frame = ws.recv(timeout=10)
+            if not isinstance(frame, bytes) or frame[0] != 1:
+                continue
+            sub_id, _receive_ns = struct.unpack_from("<IQ", frame, 1)
+            topic, schema = by_subscription[sub_id]
+            received[topic] = decode_protobuf(wanted[topic], schema, frame[13:])
+            if topic != "/nav/tf":
+                continue
+            x, y = received[topic].translation.x, received[topic].translation.y
+            if goal is None:
+                goal = (x + 1.5, y)
+                pose = {
+                    "header": {"frame_id": "odom"},
+                    "pose": {"position": {"x": goal[0], "y": goal[1], "z": 0.0}, "orientation": {"w": 1.0}},
+                }
+                ws.send(b"\x01" + struct.pack("<I", 1) + json.dumps(pose).encode())
+            elif math.hypot(goal[0] - x, goal[1] - y) < 0.6 and set(received) == set(wanted):
+                break
+        assert goal is not None and math.hypot(goal[0] - x, goal[1] - y) < 0.6, (goal, x, y)
+    cloud, grid, tf = received["/nav/cloud"], received["/nav/grid"], received["/nav/tf"]
+    assert cloud.point_stride == 12 and len(cloud.data) >= 12 and len(cloud.data) % 12 == 0
+    assert grid.column_count > 0 and grid.cell_size.x > 0 and grid.fields[0].name == "probability"
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("odom", "base_link")
 
 
 def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
