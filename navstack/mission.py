@@ -137,6 +137,25 @@ def summarize(runs: list[TaskRun]) -> dict[str, Any]:
         "time_to_goal_s": mean([r.result.time_to_goal_s for r in runs if r.result.time_to_goal_s is not None]),
         "mpc_solve_ms_mean": mean([r.result.solve_ms_mean for r in runs]),
         "score": mean([r.score for r in runs]),
+        **safety_summary([r.result for r in runs]),
+    }
+
+
+def safety_summary(results: list[EpisodeResult]) -> dict[str, Any]:
+    """Clearance, recoveries and the clutter metric over episodes (run JSON summary, eval worlds).
+
+    ``clutter_metric``: mean over the episodes on worlds with a proven route (None without one);
+    ``min_clearance_m``: the least over all episodes; ``min_clearance_m_p5_successes``: its 5th
+    percentile over the successful episodes (the clutter target: >= 0.03 m in 95% of successes).
+    """
+    metrics = [r.clutter_metric for r in results if r.clutter_metric is not None]
+    clearances = [r.min_clearance_m for r in results if r.min_clearance_m is not None]
+    ok = [r.min_clearance_m for r in results if r.success and r.min_clearance_m is not None]
+    return {
+        "clutter_metric": float(np.mean(metrics)) if metrics else None,
+        "min_clearance_m": min(clearances, default=None),
+        "min_clearance_m_p5_successes": float(np.percentile(ok, 5)) if ok else None,
+        "recoveries": sum(r.recoveries for r in results),
     }
 
 
@@ -155,6 +174,9 @@ def result_figures(result: EpisodeResult) -> dict[str, Any]:
         "wall_s": result.wall_s,
         "trajectory_digest": result.trajectory_digest,
         "command_digest": result.command_digest,
+        "min_clearance_m": result.min_clearance_m,
+        "clutter_metric": result.clutter_metric,
+        "recoveries": result.recoveries,
     }
 
 
@@ -169,21 +191,27 @@ def task_record(run: TaskRun) -> dict[str, Any]:
 
 
 def print_table(runs: list[TaskRun]) -> None:
-    header = f"{'world':<10} {'task':<24} {'ok':<4} {'coll':<5} {'TTG s':>7} {'PL m':>7} {'TSM ms':>7} {'score':>6}"
+    header = (
+        f"{'world':<11} {'task':<24} {'ok':<4} {'coll':<5} {'TTG s':>7} {'PL m':>7} {'TSM ms':>7} {'score':>6} "
+        f"{'clear m':>7}"
+    )
     print(header)
     print("-" * len(header))
     for run in runs:
         r = task_record(run)
         ttg = f"{r['time_to_goal_s']:.1f}" if r["time_to_goal_s"] is not None else "-"
         tsm = f"{r['mpc_solve_ms_mean']:.2f}" if r["mpc_solve_ms_mean"] is not None else "-"
+        clear = f"{r['min_clearance_m']:.3f}" if r["min_clearance_m"] is not None else "-"
         print(
-            f"{r['world']:<10} {r['task']:<24} {'yes' if r['success'] else 'NO':<4} "
-            f"{'yes' if r['collision'] else 'no':<5} {ttg:>7} {r['path_length_m']:>7.2f} {tsm:>7} {r['score']:>6.3f}"
+            f"{r['world']:<11} {r['task']:<24} {'yes' if r['success'] else 'NO':<4} "
+            f"{'yes' if r['collision'] else 'no':<5} {ttg:>7} {r['path_length_m']:>7.2f} {tsm:>7} {r['score']:>6.3f} "
+            f"{clear:>7}"
         )
     s = summarize(runs)
+    metric = f", mean clutter metric {s['clutter_metric']:.3f}" if s["clutter_metric"] is not None else ""
     print(
         f"success {s['success_rate'] * 100:.0f}% of {s['tasks']}, collisions {s['collisions']}, "
-        f"mean score {s['score']:.3f}"
+        f"mean score {s['score']:.3f}{metric}"
     )
 
 

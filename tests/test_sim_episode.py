@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.episode import EpisodeError, EpisodeTracker, scan_min_distance
+from services.sim.episode import EpisodeError, EpisodeTracker, clutter_metric, scan_min_distance
 from services.sim.physics import RobotState
 from services.sim.world import Task
+from shared.footprint import Footprint
 
 TASK = Task(name="t", kind="straight", start=(0.0, 0.0, 0.0), goals=[(4.0, 0.0), (4.0, 3.0)], time_budget_s=30.0)
 
@@ -85,7 +86,17 @@ def test_scan_min_distance_matches_dense_boundary_sampling() -> None:
     c, s = math.cos(0.7), math.sin(0.7)
     world_edges = edges @ np.array([[c, s], [-s, c]]) + [1.0, -2.0]
     brute = np.min(np.linalg.norm(points[:, None, :2] - world_edges[None], axis=2))
-    assert scan_min_distance(points, state) == pytest.approx(brute, abs=2e-3)
+    assert scan_min_distance(points, state, Footprint()) == pytest.approx(brute, abs=2e-3)
     low_and_high = np.array([[1.5, -2.0, 0.01], [1.5, -2.0, 3.0]])
-    assert scan_min_distance(low_and_high, state) == math.inf
-    assert scan_min_distance(np.array([[1.0, -2.0, 0.3]]), state) == 0.0
+    assert scan_min_distance(low_and_high, state, Footprint()) == math.inf
+    assert scan_min_distance(np.array([[1.0, -2.0, 0.3]]), state, Footprint()) == 0.0
+
+
+def test_clutter_metric_is_barns_clipped_time_ratio() -> None:
+    # T_opt = 10 m / 1 m/s = 10 s: at or under 2 T_opt the score is 0.5, at or over 8 T_opt 0.125
+    assert clutter_metric(True, 15.0, 10.0, 1.0) == pytest.approx(0.5)
+    assert clutter_metric(True, 40.0, 10.0, 1.0) == pytest.approx(0.25)
+    assert clutter_metric(True, 200.0, 10.0, 1.0) == pytest.approx(0.125)
+    assert clutter_metric(True, 40.0, 10.0, 0.5) == pytest.approx(0.5)  # T_opt 20 s
+    assert clutter_metric(False, 15.0, 10.0, 1.0) == 0.0
+    assert clutter_metric(True, None, 10.0, 1.0) == 0.0

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from services.sim.lidar import LidarConfig
-from services.sim.physics import RobotConfig, SimError, Simulator, se2_integrate, wrap_angle
+from services.sim.physics import CONTACT_REACH_M, RobotConfig, SimError, Simulator, se2_integrate, wrap_angle
 from services.sim.world import Box, Cylinder, DynamicObstacle, Task, World
+from shared.footprint import Footprint
 
 NO_LAG = RobotConfig(tau_v_s=0.0, tau_w_s=0.0, accel_max=1e6, alpha_max=1e6)
 SMALL_LIDAR = LidarConfig(channels=4, azimuth_samples=90)
@@ -85,6 +86,20 @@ def test_collision_with_wall_at_analytic_distance() -> None:
         assert 2.9 - 0.35 - 0.05 <= sim.state.x <= 2.9 - 0.35
         assert sim.state.vx == 0.0 and sim.clearance() <= 0.05
         assert sim.step((0.5, 0.0, 0.0), 0.02)  # still blocked
+
+
+def test_the_body_is_the_params_footprint_and_min_clearance_is_its_closest_approach() -> None:
+    post = Cylinder(center=(2.0, 0.4), radius=0.05, height=1.0)  # beside the path: 0.35 - 0.05 from its centre line
+    default, long = Footprint(), Footprint(length_m=0.70, width_m=0.75)
+    for body, hits in ((default, False), (long, True)):
+        with Simulator(_world(post), NO_LAG, SMALL_LIDAR, footprint=body) as sim:
+            sim.reset(_task())
+            assert sim.min_clearance == CONTACT_REACH_M  # the post is 1.66 m away: beyond the cap
+            collided = any(sim.step((0.5, 0.0, 0.0), 0.02) for _ in range(250))
+            assert collided == hits
+            # closest approach: passing the post side on, 0.4 - 0.05 - half width (sub-steps of 1 cm)
+            expected = 0.0 if hits else 0.4 - 0.05 - body.half_width_m
+            assert sim.min_clearance == pytest.approx(expected, abs=1e-3)
 
 
 def test_low_obstacle_collides_and_high_one_does_not() -> None:

@@ -9,7 +9,8 @@ an :class:`EpisodeOutcome` with what eqs. 16-19 of the paper need (computed by t
 
 :func:`scan_min_distance` gives the per-scan obstacle distance the paper's danger/warning
 fractions are built on: the horizontal distance from the robot's footprint rectangle to the
-nearest LiDAR return between the ground filter height and the height cap.
+nearest LiDAR return between the ground filter height and the height cap. :func:`clutter_metric`
+is the clutter benchmark's score of a run against its proven route.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from services.sim.physics import RobotState
 from services.sim.world import Task, polyline_length
+from shared.footprint import Footprint
 
 GROUND_Z_M = 0.05  # [m] returns at or below are ground (GridParams.ground_z_m default)
 MAX_Z_M = 1.5  # [m] returns above are ignored (GridParams.max_z_m default)
@@ -62,8 +64,7 @@ class EpisodeOutcome:
 def scan_min_distance(
     points: np.ndarray,
     state: RobotState,
-    length_m: float = 0.70,
-    width_m: float = 0.31,
+    footprint: Footprint,
     ground_z: float = GROUND_Z_M,
     max_z: float = MAX_Z_M,
 ) -> float:
@@ -74,14 +75,15 @@ def scan_min_distance(
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     pts = pts[(pts[:, 2] > ground_z) & (pts[:, 2] <= max_z)]
-    if len(pts) == 0:
-        return math.inf
-    c, s = math.cos(state.yaw), math.sin(state.yaw)
-    dx, dy = pts[:, 0] - state.x, pts[:, 1] - state.y
-    bx, by = c * dx + s * dy, -s * dx + c * dy  # body frame
-    ox = np.maximum(np.abs(bx) - length_m / 2.0, 0.0)
-    oy = np.maximum(np.abs(by) - width_m / 2.0, 0.0)
-    return float(np.hypot(ox, oy).min())
+    return max(footprint.clearance((state.x, state.y, state.yaw), pts[:, :2]), 0.0)
+
+
+def clutter_metric(success: bool, time_s: float | None, route_m: float, v_max: float) -> float:
+    """success * T_opt / clip(T, 2 T_opt, 8 T_opt), T_opt = route_m / v_max (BARN's score; at most 0.5)."""
+    if not success or time_s is None:
+        return 0.0
+    t_opt = route_m / v_max
+    return float(t_opt / min(max(time_s, 2.0 * t_opt), 8.0 * t_opt))
 
 
 class EpisodeTracker:

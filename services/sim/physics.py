@@ -4,10 +4,14 @@ Each step turns the body-frame command (vx, vy, omega) into the base velocity th
 saturation, an optional first-order lag (tau_v, tau_w; the 6-state model of the reference MPC)
 and acceleration limits, then integrates the pose exactly on SE(2) (constant twist over the
 step), in sub-steps of at most ``max_substep_m`` / ``max_substep_rad`` so the robot cannot jump
-through a thin wall. After each sub-step the robot box is placed with
-``resetBasePositionAndOrientation`` and checked with ``getClosestPoints`` against the obstacles
+through a thin wall. The robot body is the bare rectangle of the stack's footprint
+(:class:`shared.footprint.Footprint`, the params file's ``[robot]`` section; its margin is the
+stack's, not the body's), ``height_m`` tall. After each sub-step the box is placed with
+``resetBasePositionAndOrientation`` and measured with ``getClosestPoints`` against the obstacles
 near it; touching or penetrating one is a collision: the robot stays at the last free pose with
-zero velocity and ``step`` returns True.
+zero velocity and ``step`` returns True. The least distance measured since ``reset`` is
+``min_clearance`` (the episode's ``min_clearance_m``, exact primitive geometry, capped at
+``CONTACT_REACH_M``).
 
 Each Simulator holds two pybullet clients (so several Simulators can live in one process): a
 contact client with the static solids as exact primitive bodies, the dynamic obstacles and the
@@ -32,9 +36,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
 from services.sim.world import DynamicObstacle, Task, World
+from shared.footprint import Footprint
 from shared.geometry import wrap_angle
 
 PARKED_Z = -1000.0  # [m] where a dynamic obstacle waits before it appears
+CONTACT_REACH_M = 1.0  # [m] solids farther than this from the body are not measured (min_clearance cap)
 
 
 class SimError(RuntimeError):
@@ -42,12 +48,10 @@ class SimError(RuntimeError):
 
 
 class RobotConfig(BaseModel):
-    """Footprint, motion response and odometry errors of the simulated robot."""
+    """Motion response and odometry errors of the simulated robot (its footprint: the params' ``[robot]``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    length_m: float = Field(0.70, gt=0.0, description="footprint along body x [m]")
-    width_m: float = Field(0.31, gt=0.0, description="footprint along body y [m]")
     height_m: float = Field(0.40, gt=0.0, description="body box height from the ground [m]")
     vx_max: float = Field(1.5, gt=0.0, description="|vx| saturation [m/s]")
     vy_max: float = Field(1.0, gt=0.0, description="|vy| saturation [m/s]")
@@ -103,10 +107,16 @@ class Simulator:
     """One world in two pybullet clients of its own (contact and rays); see the module docstring."""
 
     def __init__(
-        self, world: World, robot: RobotConfig | None = None, lidar: LidarConfig | None = None, seed: int = 0
+        self,
+        world: World,
+        robot: RobotConfig | None = None,
+        lidar: LidarConfig | None = None,
+        seed: int = 0,
+        footprint: Footprint | None = None,
     ) -> None:
         self.world = world
         self.robot = robot or RobotConfig()
+        self.footprint = footprint or Footprint()
         self.lidar_config = lidar or LidarConfig()
         self.seed = int(seed)
         self.client = p.connect(p.DIRECT)  # contact client
@@ -118,7 +128,7 @@ class Simulator:
         self._static_bodies = [primitive_body(self.client, s) for s in solids]
         self._static_aabbs = np.array([s.aabb() for s in solids]).reshape(-1, 6)
         self.mesh_triangles = add_merged_mesh(self.ray_client, solids)
-        half = [self.robot.length_m / 2, self.robot.width_m / 2, self.robot.height_m / 2]
+        half = [self.footprint.half_length_m, self.footprint.half_width_m, self.robot.height_m / 2]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
         self._robot_body = p.createMultiBody(0, shape, physicsClientId=self.client)
         self._dynamic: list[tuple[DynamicObstacle, int, int]] = []  # (obstacle, contact body, ray body)
@@ -128,6 +138,7 @@ class Simulator:
         self._odom_scale = 1.0
         self._odom_bias = 0.0
         self._robot_xy = (0.0, 0.0)
+        self.min_clearance = CONTACT_REACH_M
         self._place_robot(0.0, 0.0, 0.0)
 
     # --- episode ----------------------------------------------------------------------------
@@ -157,6 +168,8 @@ class Simulator:
         self._odom = self._state
         self._place_robot(self._state.x, self._state.y, self._state.yaw)
         self._move_dynamic(0.0)
+        self.min_clearance = CONTACT_REACH_M
+        self._contact_distance()
         return self._state
 
     @property
@@ -194,7 +207,7 @@ class Simulator:
             nx, ny, nyaw = se2_integrate(x, y, yaw, vx, vy, omega, h)
             self._move_dynamic(s.t + k * h)
             self._place_robot(nx, ny, nyaw)
-            if self._in_contact():
+            if self._contact_distance() <= 0.0:
                 # stay at the last free pose for the rest of the step; the clock still advances dt
                 self._move_dynamic(s.t + dt)
                 self._place_robot(x, y, yaw)
@@ -247,17 +260,20 @@ class Simulator:
 
     def _nearby_bodies(self, margin: float) -> list[int]:
         """Static bodies whose AABB lies within ``margin`` of the robot's circumscribed disc, plus dynamic."""
-        reach = math.hypot(self.robot.length_m, self.robot.width_m) / 2.0 + margin
+        reach = self.footprint.circumscribed_radius_m + margin
         x, y = self._robot_xy
         a = self._static_aabbs
         near = (a[:, 0] <= x + reach) & (a[:, 3] >= x - reach) & (a[:, 1] <= y + reach) & (a[:, 4] >= y - reach)
         return [self._static_bodies[i] for i in np.nonzero(near)[0]] + [b for _, b, _ in self._dynamic]
 
-    def _in_contact(self) -> bool:
-        for body in self._nearby_bodies(0.01):
-            if p.getClosestPoints(self._robot_body, body, 0.0, physicsClientId=self.client):
-                return True
-        return False
+    def _contact_distance(self) -> float:
+        """Least distance [m] from the body to a solid within CONTACT_REACH_M (<= 0: contact); kept in min_clearance."""
+        best = CONTACT_REACH_M
+        for body in self._nearby_bodies(CONTACT_REACH_M):
+            for point in p.getClosestPoints(self._robot_body, body, CONTACT_REACH_M, physicsClientId=self.client):
+                best = min(best, point[8])
+        self.min_clearance = min(self.min_clearance, max(best, 0.0))
+        return best
 
     def clearance(self) -> float:
         """Ground-truth distance from the robot box to the nearest obstacle [m], capped at clearance_cap_m."""

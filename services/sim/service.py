@@ -23,8 +23,14 @@ With ``--bridge`` (real time only) the sim speaks as a Go2 behind zenoh-bridge-r
 raw CDR odometry, clouds and goals on the bridge's keys, Twist commands from ``cmd_vel``, and no
 EpisodeStart, Ready or clock (``services.sim.bridge_io``).
 
-The queues for commands, readiness and plans are fed straight from Zenoh callbacks, because an
-episode runs on the main thread from start to end.
+The robot's body is the footprint of the episode's params (``[robot]``), so the stack keeps clear
+exactly what collides. Besides the tuner's metrics, the result reports ``min_clearance_m`` (the
+body's least distance to any solid, true geometry), ``clutter_metric`` on worlds whose task
+carries a proven route (``reference_route_m``; v_max is the params' ``limits.vx_max``) and
+``recoveries`` (the stack's RecoveryEvents on ``<ns>/plan/recovery`` during the episode).
+
+The queues for commands, readiness, plans and recoveries are fed straight from Zenoh callbacks,
+because an episode runs on the main thread from start to end.
 """
 
 from __future__ import annotations
@@ -34,18 +40,21 @@ import math
 import queue
 import sys
 import time
+import tomllib
 from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from services.sim.bridge_io import BridgeIO
-from services.sim.episode import EpisodeTracker, scan_min_distance
+from services.sim.episode import EpisodeTracker, clutter_metric, scan_min_distance
 from services.sim.physics import RobotState, Simulator
 from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
 from services.sim.world import Task, World, WorldError, load_world
 from shared.digest import series_digest
+from shared.footprint import Footprint
 from shared.geometry import parse_pose
+from shared.params import ParamsError, StackParams, parse_params
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import (
@@ -60,6 +69,7 @@ from shared.schemas import (
     PointCloud,
     Pose2D,
     Ready,
+    RecoveryEvent,
     VelocityCommand,
     decode,
     encode,
@@ -103,11 +113,12 @@ class SimNode:
         self.episode = 0
         self._worlds: dict[str, World] = {}
         self._sim: Simulator | None = None
-        self._sim_key: tuple[str, str] | None = None
+        self._sim_key: tuple[str, str, Footprint] | None = None
         self._plant_tasks: dict[tuple[str, str, str], Task] = {}
         self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._ready: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._plans: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._recoveries: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         session = shell.session
         keys = shell.keys
         self._bridge = BridgeIO(session) if shell.options.extra.get("bridge") else None
@@ -118,6 +129,7 @@ class SimNode:
             session.declare_subscriber(command_key, self._feeder(self._commands)),
             session.declare_subscriber(keys.ready_all, self._feeder(self._ready)),
             session.declare_subscriber(keys.plan, self._feeder(self._plans)),
+            session.declare_subscriber(keys.recovery, self._feeder(self._recoveries)),
         ]
         shell.queryable(keys.episode_run, self.on_request)
         self.live = shell.options.extra.get("mode") == "live"
@@ -136,14 +148,37 @@ class SimNode:
             self._worlds[ref] = load_world(ref)
         return self._worlds[ref]
 
-    def _simulator(self, world: World, plant: PlantProfile) -> Simulator:
-        key = (world.source or world.name, plant.name)
+    def _simulator(self, world: World, plant: PlantProfile, footprint: Footprint) -> Simulator:
+        key = (world.source or world.name, plant.name, footprint)
         if self._sim is None or self._sim_key != key:
             if self._sim is not None:
                 self._sim.close()
-            self._sim = Simulator(world, plant.robot, plant.lidar)
+            self._sim = Simulator(world, plant.robot, plant.lidar, footprint=footprint)
             self._sim_key = key
         return self._sim
+
+    def _episode_params(self, request: EpisodeRequest) -> StackParams:
+        """The params the stack runs the episode with: its body is the sim's body (``[robot]``)."""
+        if not request.params_toml:
+            return self.shell.params
+        try:
+            return parse_params(tomllib.loads(request.params_toml), "episode params")
+        except tomllib.TOMLDecodeError as error:
+            raise ParamsError(f"episode params: not TOML: {error}") from None
+
+    def _count_recoveries(self, episode: int) -> int:
+        """RecoveryEvents of ``episode`` received so far (drained)."""
+        count = 0
+        while True:
+            try:
+                event = decode(self._recoveries.get_nowait(), RecoveryEvent, self.shell.keys.recovery)
+            except queue.Empty:
+                return count
+            except MessageError as error:
+                self.shell.bad_messages += 1
+                self.shell.report_error(str(error))
+                continue
+            count += event.header.episode == episode
 
     def _plant_task(self, world: World, task: Task, plant: PlantProfile, adhoc: bool) -> Task:
         """The task with the plant's extra traffic; cached, since placing a pedestrian runs an A*."""
@@ -165,7 +200,7 @@ class SimNode:
         try:
             request = decode(query.payload.to_bytes() if query.payload else b"", EpisodeRequest, key)
             result = self.run_episode(request)
-        except (MessageError, WorldError, PlantError) as error:
+        except (MessageError, WorldError, PlantError, ParamsError) as error:
             self.shell.bad_messages += isinstance(error, MessageError)
             self.shell.report_error(str(error))
             query.reply_err(str(error).encode())
@@ -272,6 +307,7 @@ class SimNode:
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
         plant = plant_profile(request.plant)
+        params = self._episode_params(request)
         world = self._world(request.world)
         if request.goals:
             start = request.start or (0.0, 0.0, 0.0)
@@ -283,10 +319,10 @@ class SimNode:
         episode = self.episode
         lockstep = self.shell.lockstep
         wall_start = time.monotonic()
-        sim = self._simulator(world, plant)
+        sim = self._simulator(world, plant, params.robot.footprint())
         sim.reset(task, seed=request.seed)
         tracker = EpisodeTracker(task)
-        for target in (self._commands, self._ready, self._plans):
+        for target in (self._commands, self._ready, self._plans, self._recoveries):
             self._drain(target)
         keys = self.shell.keys
         if self._bridge is None:  # a robot behind the bridge gets no EpisodeStart
@@ -320,19 +356,22 @@ class SimNode:
             self.shell.report_error(f"episode {episode}: {failure}")
         self._collect_plans(episode, solve_ms, costs)
         outcome = tracker.outcome()
+        success = outcome.success and not failure
+        time_to_goal = outcome.time_to_goal_s if not failure else None
+        route = task.reference_route_m
         self.shell.count("episodes")
         return EpisodeResult(
             episode=episode,
             world=request.world,
             task=task.name,
             seed=request.seed,
-            success=outcome.success and not failure,
+            success=success,
             collision=outcome.collision,
             timed_out=outcome.timed_out,
             stack_failure=failure,
             goals_reached=outcome.goals_reached,
             goal_count=len(task.goals),
-            time_to_goal_s=outcome.time_to_goal_s if not failure else None,
+            time_to_goal_s=time_to_goal,
             path_length_m=outcome.path_length_m,
             elapsed_s=outcome.elapsed_s,
             d0=outcome.d0,
@@ -345,6 +384,11 @@ class SimNode:
             trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
             trajectory_digest=series_digest(outcome.trajectory),
             command_digest=series_digest(outcome.commands),
+            min_clearance_m=sim.min_clearance,
+            clutter_metric=None
+            if route is None
+            else clutter_metric(success, time_to_goal, route, params.limits.vx_max),
+            recoveries=self._count_recoveries(episode),
         )
 
     # --- live ---------------------------------------------------------------------------------------
@@ -354,7 +398,7 @@ class SimNode:
         if start is None:
             start = world.spawns[0].pose if world.spawns else (world.tasks[0].start if world.tasks else (0.0, 0.0))
         self.shell.lockstep = False
-        self._live = self._simulator(world, plant_profile("nominal"))
+        self._live = self._simulator(world, plant_profile("nominal"), self.shell.params.robot.footprint())
         self._live.reset(world.adhoc_task(start, [start[:2]], name="live"), seed=0)
         self._live_tick = 0
         self._live_command: VelocityCommand | None = None
@@ -385,7 +429,7 @@ class SimNode:
             self.shell.count("collisions")
             self.shell.report_error(f"collision at x={sim.state.x:.2f} y={sim.state.y:.2f}")
         self._live_contact = contact
-        for target in (self._ready, self._plans):  # nobody reads these in live mode
+        for target in (self._ready, self._plans, self._recoveries):  # nobody reads these in live mode
             self._drain(target)
         self._live_tick += 1
 
@@ -436,7 +480,7 @@ class SimNode:
             scan_min: float | None = None
             if tick % cloud_every == 0:
                 points = sim.scan()
-                scan_min = scan_min_distance(points, sim.state, sim.robot.length_m, sim.robot.width_m)
+                scan_min = scan_min_distance(points, sim.state, sim.footprint)
                 if bridge is not None:
                     bridge.publish_cloud(points, sim.state, t)
                 else:

@@ -63,6 +63,11 @@ class StackKeys:
         return self._key("plan/path")
 
     @property
+    def recovery(self) -> str:
+        """RecoveryEvent: a recovery behaviour started (counted in the episode's result)."""
+        return self._key("plan/recovery")
+
+    @property
     def plan(self) -> str:
         return self._key("control/plan")
 

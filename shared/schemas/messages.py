@@ -290,10 +290,29 @@ class EpisodeResult(Message):
         pattern=SHA256_HEX, description="series_digest of the (t, x, y, yaw) of every tick, recorded or not"
     )
     command_digest: str = Field(pattern=SHA256_HEX, description="series_digest of the (vx, vy, omega) of every tick")
+    min_clearance_m: float | None = Field(
+        None, ge=0.0, description="least distance from the body to any solid during the run, true geometry [m]; cap 1"
+    )
+    clutter_metric: float | None = Field(
+        None, ge=0.0, le=0.5, description="success * T_opt / clip(T, 2 T_opt, 8 T_opt) on a world with a proven route"
+    )
+    recoveries: int = Field(0, ge=0, description="recovery behaviours the stack started (RecoveryEvent) this episode")
 
     @property
     def solve_ms_mean(self) -> float:
         return float(np.mean(self.mpc_solve_ms)) if self.mpc_solve_ms else math.nan
+
+
+class RecoveryEvent(Message):
+    """A recovery behaviour started (no progress for a while); the sim counts them per episode.
+
+    Publish it on ``<ns>/plan/recovery`` before the tick's own output, stamped with the tick's
+    header, so that in lock-step it reaches the sim before the episode's last command.
+    """
+
+    header: Header
+    behaviour: str = Field(min_length=1, description="what the stack does: back_up, turn, wait, replan, ...")
+    reason: str = ""
 
 
 class TuningJob(Message):
