@@ -29,8 +29,20 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class _Formatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the text already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        flag = action.nargs == 0  # store_true and the like: off unless given
+        if not action.option_strings or flag or action.required or "default" in text:
+            return text
+        return f"{text} (default: {'none' if action.default is None else '%(default)s'})"
+
+
 class _Parser(argparse.ArgumentParser):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kwargs)
         # "-5,-8" is a pose, not an option: anything starting with "-" and a digit is a value.
         self._negative_number_matcher = re.compile(r"^-\.?\d")
@@ -160,8 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     up = sub.add_parser("up", help="start a launch profile's services under the supervisor")
     up.add_argument("--profile", default="sim", help="launch profile in deploy/launch (sim, go2, ...)")
-    up.add_argument("--world", help="world name or file for the sim profile")
-    up.add_argument("--params", type=_existing_file, help="stack params TOML")
+    up.add_argument("--world", help="world name or file for the sim profile (default: E2)")
+    up.add_argument(
+        "--params",
+        type=_existing_file,
+        help="stack params TOML (default: the profile's default_params, else the built-in baseline)",
+    )
     up.add_argument("--realtime", action="store_true", help="wall-clock loops instead of lock-step")
     up.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
     up.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
@@ -181,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--suite", default="all", help="task suite of the world (all, smoke, train, ...)")
     run.add_argument("--params", type=_existing_file, help="stack params TOML (default params/baseline.toml)")
     run.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
-    run.add_argument("--seed", type=_positive_int, default=0)
+    run.add_argument("--seed", type=_positive_int, default=0, help="episode seed")
     run.add_argument("--start", type=_pose, help="ad-hoc start x,y[,yaw] (with --goal)")
     run.add_argument("--goal", type=_pose, action="append", help="ad-hoc goal x,y (repeatable, in order)")
     run.add_argument("--json", type=Path, help="write per-task results and a summary as JSON")
@@ -190,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", type=Path, help="record the run to an MCAP file: Foxglove schemas and raw messages, sim time"
     )
     _add_foxglove(run)
-    run.add_argument("--log-dir", type=Path, default=Path("logs"))
+    run.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
     _add_zenoh(run)
 
     goal = sub.add_parser("goal", help="send a goal to a running stack (and follow it with --wait)")
@@ -228,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study(tune, required=False)  # required by the tuning run, checked there (report has its own)
     tune.add_argument("--trials", type=_positive_int, help="finish when the study holds this many COMPLETE trials")
     tune.add_argument("--suite", default="train", help="task suite of the worlds (default train: E1+E2)")
-    tune.add_argument("--world", help="one world instead of the tuning worlds E1+E2")
+    tune.add_argument("--world", help="one world instead of the tuning worlds (default: E1+E2)")
     tune.add_argument("--seed", type=_positive_int, default=0, help="sampler and episode seed (default 0)")
     tune.add_argument(
         "--workers",
@@ -309,13 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)
     bench_sim = bench_sub.add_parser("sim", help="LiDAR ray casting and sim stepping speed")
-    bench_sim.add_argument("--world", default="E2")
-    bench_sim.add_argument("--json", type=Path)
+    bench_sim.add_argument("--world", default="E2", help="world to cast rays in")
+    bench_sim.add_argument("--json", type=Path, help="also write the figures as JSON here")
     bench_mpc = bench_sub.add_parser("mpc", help="closed-loop MPC solvers side by side")
-    bench_mpc.add_argument("--json", type=Path)
+    bench_mpc.add_argument("--json", type=Path, help="also write the figures as JSON here")
     bench_grid = bench_sub.add_parser("grid", help="occupancy grid per scan: scan only, bridging, memory")
-    bench_grid.add_argument("--world", default="E2")
-    bench_grid.add_argument("--json", type=Path)
+    bench_grid.add_argument("--world", default="E2", help="world whose scans are mapped")
+    bench_grid.add_argument("--json", type=Path, help="also write the figures as JSON here")
 
     world = sub.add_parser("world", help="inspect world files")
     world_sub = world.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
@@ -324,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--json", action="store_true", help="print JSON")
     show = world_sub.add_parser("show", help="draw the world top-down")
     show.add_argument("world", help="world name or file")
-    show.add_argument("--png", type=Path, required=True)
+    show.add_argument("--png", type=Path, required=True, help="picture to write")
     generate = world_sub.add_parser("generate", help="generate a world (clutter: posts and boxes, a proven route)")
     generate.add_argument("kind", choices=["clutter"], help="generator")
     generate.add_argument("--seed", type=_positive_int, required=True, help="world seed (clutter suite: 0-99)")

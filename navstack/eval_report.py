@@ -2,7 +2,7 @@
 
 Everything here is computed from the run (``results.json`` and the episodes' results): the
 table cells, the percentage changes, the sentences saying where the second params set does not
-beat the first and on which tasks the difference arises, the issue's targets as pass/fail.
+beat the first and on which tasks the difference arises, the evaluation's targets as pass/fail.
 
 Figures (matplotlib ``Figure`` with the Agg canvas, no pyplot state):
 
@@ -204,7 +204,7 @@ def verdict(results: dict[str, Any]) -> list[str]:
 
 
 def targets(results: dict[str, Any]) -> list[str]:
-    """The issue's targets for the second set against the first, each marked met or missed."""
+    """The evaluation's targets for the second set against the first, each marked met or missed."""
     sets = list(results["params_sets"])
     if len(sets) < 2:
         return []
@@ -522,7 +522,8 @@ def write_report(
     lines += [f"- {sentence}" for sentence in verdict(results)]
     goal_lines = targets(results)
     if goal_lines:
-        lines += ["", "Targets of issue 7:", "", *goal_lines]
+        first, second = list(results["params_sets"])[:2]
+        lines += ["", f"Targets of {second} against {first}:", "", *goal_lines]
     not_run = [r for r in results["episodes"] if not r["ran"]]
     if not_run:
         lines += ["", "## Episodes the farm could not run (counted as failures)", ""]

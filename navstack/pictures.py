@@ -77,8 +77,9 @@ class Snapshots:
 
 
 def draw_world(ax: Any, world: World, task: Task | None = None) -> None:
-    for solid in world.solids():
-        ax.add_patch(Polygon(solid.footprint, closed=True, facecolor="0.55", edgecolor="0.3", lw=0.5))
+    for i, solid in enumerate(world.solids()):
+        label = "obstacle" if i == 0 else None
+        ax.add_patch(Polygon(solid.footprint, closed=True, facecolor="0.55", edgecolor="0.3", lw=0.5, label=label))
     if task is not None:
         ax.plot(*task.start[:2], marker="o", color="tab:purple", ms=9, label="start")
         goals = np.asarray(task.goals)
@@ -94,8 +95,11 @@ def draw_world(ax: Any, world: World, task: Task | None = None) -> None:
     ax.set_ylabel("y [m]")
 
 
-def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapshots, png: Path) -> None:
-    figure = Figure(figsize=(9, 8))
+def task_figure(world: World, task: Task, result: EpisodeResult, snapshots: Any) -> Figure:
+    """The mission picture; ``snapshots.get(name)`` gives the newest grid, graph, path, plan and cloud
+    (or None). Every mark has a legend entry, the grid a colour bar; both sit outside the map, so
+    neither hides the robot or a goal."""
+    figure = Figure(figsize=(10, 8.5))
     FigureCanvasAgg(figure)
     ax = figure.add_subplot()
     grid: OccupancyGridMsg | None = snapshots.get("grid")
@@ -106,29 +110,27 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
             grid.origin_y,
             grid.origin_y + grid.height * grid.resolution,
         )
-        ax.imshow(grid.prob, origin="lower", extent=extent, cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0)
+        image = ax.imshow(grid.prob, origin="lower", extent=extent, cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0)
+        figure.colorbar(image, ax=ax, fraction=0.04, pad=0.02, label="occupancy probability (local grid)")
     draw_world(ax, world, task)
     graph: NavGraphMsg | None = snapshots.get("graph")
     if graph is not None:
         nodes = {n.id: n for n in graph.nodes}
-        for edge in graph.edges:
-            a, b = nodes.get(edge.u), nodes.get(edge.v)
-            if a is not None and b is not None:
-                ax.plot([a.x, b.x], [a.y, b.y], color="tab:cyan", lw=0.6, zorder=2)
-        for node in graph.nodes:
-            ax.plot(
-                node.x,
-                node.y,
-                "s" if node.frontier else "o",
-                color="tab:olive" if node.frontier else "tab:cyan",
-                ms=4,
-                zorder=3,
-            )
+        edges = [(nodes[e.u], nodes[e.v]) for e in graph.edges if e.u in nodes and e.v in nodes]
+        for i, (a, b) in enumerate(edges):
+            ax.plot([a.x, b.x], [a.y, b.y], color="tab:cyan", lw=0.6, zorder=2, label="graph edge" if i == 0 else None)
+        for frontier, marker, color, label in (
+            (False, "o", "tab:cyan", "graph node"),
+            (True, "s", "tab:olive", "frontier node"),
+        ):
+            xy = np.array([(n.x, n.y) for n in graph.nodes if n.frontier == frontier]).reshape(-1, 2)
+            if len(xy):
+                ax.plot(xy[:, 0], xy[:, 1], marker, color=color, ms=4, ls="none", zorder=3, label=label)
     cloud: PointCloud | None = snapshots.get("cloud")
     if cloud is not None and cloud.count:
         points = cloud.points[cloud.points[:, 2] > GROUND_Z_M]  # obstacles, not the floor rings
         points = points[:: max(1, len(points) // 3000)]
-        ax.scatter(points[:, 0], points[:, 1], s=1, color="gold", zorder=4, label="LiDAR")
+        ax.scatter(points[:, 0], points[:, 1], s=1, color="gold", zorder=4, label="LiDAR returns (last scan)")
     trajectory = np.asarray(result.trajectory)
     if trajectory.size:
         ax.plot(trajectory[:, 1], trajectory[:, 2], color="tab:red", lw=1.6, zorder=5, label="executed")
@@ -136,13 +138,17 @@ def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapsh
     path: PathMsg | None = snapshots.get("path")
     if path is not None and path.points:
         points = np.asarray(path.points)
-        ax.plot(points[:, 0], points[:, 1], ":", color="0.2", lw=1.4, zorder=5, label=f"A* ({path.source})")
+        ax.plot(points[:, 0], points[:, 1], ":", color="0.2", lw=1.4, zorder=5, label=f"A* path ({path.source})")
     plan: MpcPlan | None = snapshots.get("plan")
     if plan is not None and plan.states:
         states = np.asarray(plan.states)
         ax.plot(states[:, 0], states[:, 1], color="tab:orange", lw=1.4, zorder=6, label="MPC prediction")
     verdict = "success" if result.success else ("collision" if result.collision else "failed")
     ax.set_title(f"{world.name} / {task.name}: {verdict}, PL {result.path_length_m:.1f} m, t {result.elapsed_s:.1f} s")
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=4, fontsize=7, frameon=False)
     figure.tight_layout()
-    figure.savefig(png, dpi=110)
+    return figure
+
+
+def draw_task(world: World, task: Task, result: EpisodeResult, snapshots: Snapshots, png: Path) -> None:
+    task_figure(world, task, result, snapshots).savefig(png, dpi=110)

@@ -160,7 +160,7 @@ def test_tiny_eval_through_the_farm(tmp_path: Path, other_params: Path) -> None:
     change = _row(report, "change other vs baseline (%)")
     expected = percent_change(a["path_length_m"], b["path_length_m"])
     assert expected is not None and change[1] == f"{expected:+.1f}"
-    assert "## Verdict" in report and "Targets of issue 7" in report
+    assert "## Verdict" in report and "Targets of " in report and "issue" not in report.lower()
     for png in ("mpc_cost_E2.png", "trajectories_E2.png", "trajectories_E2_perturbed.png", "study/convergence.png"):
         assert (out / png).stat().st_size > 10_000, png
         assert png in report
