@@ -103,6 +103,16 @@ def _slot_count(text: str) -> int:
     return value
 
 
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {value}")
+    return value
+
+
 def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
     parser.add_argument("--study", required=required, help="Optuna study name")
     parser.add_argument(
@@ -266,9 +276,29 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument(
         "--worker-config",
         type=_existing_file,
-        help="Zenoh JSON5 config for the local workers (deploy/farm/worker-auth.json5)",
+        action="append",
+        help="Zenoh JSON5 config of a local worker, once per worker (make-secrets.sh: worker-<id>.json5)",
     )
     tune.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="local workers' logs")
+    tune.add_argument(
+        "--verify-fraction",
+        type=_fraction,
+        default=0.1,
+        help="share of jobs re-run on another worker to catch a lying one (default 0.1; the best trial's always)",
+    )
+    tune.add_argument(
+        "--verify-tolerance",
+        type=float,
+        default=0.02,
+        help="score difference a re-run on another host may show (default 0.02; same host: exact)",
+    )
+    tune.add_argument(
+        "--storage-retry",
+        type=float,
+        default=300.0,
+        metavar="SECONDS",
+        help="how long to keep retrying an unreachable study storage before giving up (default 300)",
+    )
     tune_sub = tune.add_subparsers(dest="tune_command", parser_class=_Parser)
     report = tune_sub.add_parser("report", help="convergence and sensitivity plots, best params file")
     _add_study(report)
@@ -289,6 +319,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     worker.add_argument("--profile", default="sim", help="launch profile of a slot (default sim)")
     worker.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="slot logs go to DIR/<id>/<slot>")
+    worker.add_argument(
+        "--fault-lie",
+        action="store_true",
+        help="fault injection for tests: report every episode better than it ran (the farm must catch it)",
+    )
 
     evaluate = sub.add_parser("eval", help="compare params sets on worlds through the farm (Table I)")
     evaluate.add_argument(

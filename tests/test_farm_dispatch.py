@@ -22,6 +22,7 @@ from services.tuner.farm import (
     worker_token,
 )
 from services.tuner.score import episode_metrics
+from services.tuner.space import BASELINE_ATTR, suggest_theta
 from services.tuner.tuner import (
     JOB_ATTR_PREFIX,
     RERUN_OF_ATTR,
@@ -183,16 +184,16 @@ def test_prepare_study_records_its_settings_and_refuses_others() -> None:
 def test_recover_requeues_running_trials_with_their_params_and_scores_once() -> None:
     _, study = _study()
     trial = study.ask()
-    from services.tuner.space import suggest_theta
-
     theta = suggest_theta(trial)
-    trial.set_user_attr(JOB_ATTR_PREFIX + "E1/a", {"score": 0.5})
+    honest = {"score": 0.5, "worker": "w/0", "fingerprint": {"success": True}}
+    trial.set_user_attr(JOB_ATTR_PREFIX + "E1/a", honest)
+    trial.set_user_attr(JOB_ATTR_PREFIX + "E2/b", {**honest, "worker": "liar/0"})  # a flagged worker's
     half_done = trial.number
     other = study.ask()  # a trial whose rerun was already queued by an earlier, interrupted recovery
     suggest_theta(other)
     study.enqueue_trial(dict(study.trials[other.number].params), user_attrs={RERUN_OF_ATTR: other.number})
 
-    assert recover_running_trials(study) == [half_done, other.number]
+    assert recover_running_trials(study, flagged={"liar"}) == [half_done, other.number]
     states = {t.number: t.state for t in study.get_trials()}
     assert states[half_done] == states[other.number] == TrialState.FAIL
     reruns = {
@@ -201,7 +202,8 @@ def test_recover_requeues_running_trials_with_their_params_and_scores_once() -> 
         if RERUN_OF_ATTR in t.user_attrs
     }
     assert sorted(reruns) == [half_done, other.number]  # one rerun each, none twice
-    assert reruns[half_done].user_attrs[JOB_ATTR_PREFIX + "E1/a"] == {"score": 0.5}
+    assert reruns[half_done].user_attrs[JOB_ATTR_PREFIX + "E1/a"] == honest
+    assert JOB_ATTR_PREFIX + "E2/b" not in reruns[half_done].user_attrs  # the liar's score is not carried
     assert recover_running_trials(study) == []
     rerun = study.ask()  # waiting trials come back in queue order
     while rerun.user_attrs.get(RERUN_OF_ATTR) != half_done:
@@ -222,4 +224,50 @@ def test_progress_line_and_durations() -> None:
     ):
         assert part in line
     assert "best -" in progress_line(0, 5, None, 0, 0, 0, 0, 0.0, math.inf)
+    noted = progress_line(0, 5, None, 0, 0, 0, 0, 0.0, math.inf, ["storage unreachable, retrying (3 s)"])
+    assert noted.endswith("| storage unreachable, retrying (3 s)")
     assert format_duration(59.6) == "01:00" and format_duration(math.inf) == "--:--"
+
+
+def test_recover_requeues_an_enqueued_trial_asked_without_its_params_and_spares_kept_ones() -> None:
+    _, study = _study()
+    baseline = study.ask()  # the queued theta_0, asked, then the storage failed before suggest_theta
+    running = study.ask()
+    suggest_theta(running)
+    assert recover_running_trials(study, keep={running.number}) == [baseline.number]
+    assert study.trials[running.number].state == TrialState.RUNNING
+    (again,) = study.get_trials(states=(TrialState.WAITING,))
+    assert again.user_attrs[RERUN_OF_ATTR] == baseline.number and again.user_attrs[BASELINE_ATTR] is True
+    assert again.system_attrs["fixed_params"] == pytest.approx(StackParams().mpc.theta())
+
+
+def test_checks_go_to_other_workers_and_a_banned_worker_gets_nothing() -> None:
+    d = Dispatcher()
+    for slot in (("a", 0), ("b", 0), ("c", 0)):
+        d.add_slot(slot)
+    check = Job(JobKey(0, "E1", "t"), exclude=frozenset({"a"}))
+    d.submit(check)
+    (assignment,) = d.assign()
+    assert assignment.slot == ("b", 0) and d.slot_of(assignment.attempt) == ("b", 0)
+    assert d.ban("b") == [assignment.attempt]  # its job goes back to the queue
+    assert d.slots == 2 and d.queued == 1
+    d.add_slot(("b", 1))  # a banned worker's tokens are ignored
+    assert d.slots == 2
+    (again,) = d.assign()
+    assert again.slot == ("c", 0) and again.job is check
+    assert d.complete(again.attempt) is check
+
+
+def test_a_job_no_present_worker_may_run_is_homeless_and_can_be_withdrawn() -> None:
+    d = Dispatcher()
+    d.add_slot(("a", 0))
+    check = Job(JobKey(0, "E1", "t"), exclude=frozenset({"a"}))
+    first = Job(JobKey(1, "E1", "t"))
+    d.submit(check)
+    d.submit(first)
+    assert d.runnable_now == 1 and d.homeless() == [check]
+    (assignment,) = d.assign()
+    assert assignment.job is first  # the check waits, the younger job runs
+    assert d.runnable_now == 0 and d.idle_slots == 0
+    d.withdraw(check)
+    assert d.queued == 0 and d.homeless() == []

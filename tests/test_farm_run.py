@@ -1,13 +1,16 @@
 """The tuning farm with real processes: tuner, workers, sim+stack slots, Zenoh, SQLite and PostgreSQL.
 
 Every test runs the ``smoke`` suite (one short task in E1 and one in E2, so a trial is two jobs)
-for one or two trials. Workers are killed with SIGKILL, the tuner too; the study in storage must
-still end with exactly the asked number of COMPLETE trials, each scored from both scenarios.
+for one or two trials. Workers are killed with SIGKILL, the tuner too, the PostgreSQL server is
+restarted under a running study, and a worker lies about its results; the study in storage must
+still end with exactly the asked number of COMPLETE trials, each scored from both scenarios by
+honest workers.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,7 +25,7 @@ from optuna.trial import TrialState
 
 from services.tuner.farm import FarmError
 from services.tuner.score import aggregate
-from services.tuner.tuner import JOB_ATTR_PREFIX, RERUN_OF_ATTR, open_storage
+from services.tuner.tuner import FLAGGED_ATTR, JOB_ATTR_PREFIX, RERUN_OF_ATTR, TAINTED_ATTR, open_storage
 from shared.params import TUNABLE_NAMES, load_params
 from shared.runtime.zenoh_config import open_session
 from tests.conftest import REPO, free_port
@@ -42,10 +45,10 @@ class Processes:
         self.root = root
         self.started: list[subprocess.Popen[bytes]] = []
 
-    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+    def start(self, name: str, *args: str, module: str = "navstack.cli") -> subprocess.Popen[bytes]:
         log = open(self.root / f"{name}.log", "wb")  # noqa: SIM115 - owned by the child
         process = subprocess.Popen(
-            [sys.executable, "-m", "navstack.cli", *args],
+            [sys.executable, "-m", module, *args],
             cwd=self.root,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -90,10 +93,20 @@ def procs(tmp_path: Path) -> Iterator[Processes]:
     processes.stop_all()
 
 
+TAG = uuid.uuid4().hex[:6]  # worker ids unique on this machine (slot processes are found by them)
+DOOMED, SURVIVOR, HONEST_1, HONEST_2, LIAR = (f"{name}-{TAG}" for name in ("doomed", "survivor", "h1", "h2", "liar"))
+
+
 @pytest.fixture(scope="module")
 def secrets(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """make-secrets.sh output: router-auth.json5, tuner-auth.json5, worker-<id>.json5 per worker."""
     out = tmp_path_factory.mktemp("farm-secrets")
-    subprocess.run(["bash", str(REPO / "deploy/farm/make-secrets.sh"), str(out)], check=True, capture_output=True)
+    subprocess.run(
+        ["bash", str(REPO / "deploy/farm/make-secrets.sh"), str(out)],
+        check=True,
+        capture_output=True,
+        env={**os.environ, "FARM_WORKERS": ",".join((DOOMED, SURVIVOR, HONEST_1, HONEST_2, LIAR))},
+    )
     return out
 
 
@@ -164,8 +177,7 @@ def test_two_local_workers_on_postgresql_then_report(procs: Processes, tmp_path:
 def test_sigkilled_worker_has_its_job_run_elsewhere(procs: Processes, secrets: Path, tmp_path: Path) -> None:
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    tag = uuid.uuid4().hex[:6]
-    doomed, survivor = f"doomed-{tag}", f"survivor-{tag}"
+    doomed, survivor = DOOMED, SURVIVOR
     tuner = procs.start(
         "tuner",
         *_tune(
@@ -180,9 +192,12 @@ def test_sigkilled_worker_has_its_job_run_elsewhere(procs: Processes, secrets: P
             str(secrets / "router-auth.json5"),
         ),
     )
-    worker_args = ("worker", "--connect", endpoint, "--zenoh-config", str(secrets / "worker-auth.json5"))
-    victim = procs.start("doomed", *worker_args, "--id", doomed)
-    procs.start("survivor", *worker_args, "--id", survivor)
+    victim = procs.start(
+        "doomed", "worker", "--connect", endpoint, "--zenoh-config", str(secrets / f"worker-{doomed}.json5")
+    )
+    procs.start(
+        "survivor", "worker", "--connect", endpoint, "--zenoh-config", str(secrets / f"worker-{survivor}.json5")
+    )
     procs.wait_for_text("doomed", "started (", 90)
     time.sleep(1.0)  # mid-episode
     victim.kill()
@@ -260,7 +275,7 @@ def test_worker_without_credentials_is_refused(procs: Processes, secrets: Path, 
         ),
     )
     procs.wait_for_text("tuner", "trials 0/1", 60)
-    config = (secrets / "worker-auth.json5").read_text()
+    config = (secrets / f"worker-{HONEST_1}.json5").read_text()
     (tmp_path / "no-credentials.json5").write_text(
         "".join(line for line in config.splitlines(keepends=True) if "usrpwd" not in line)
     )  # TLS CA only
@@ -285,7 +300,118 @@ def test_worker_without_credentials_is_refused(procs: Processes, secrets: Path, 
     for name, process in started.items():
         assert procs.finish(name, process, 60) == 2, procs.output(name)
         assert "cannot join the farm router" in procs.output(name)
-    # the generated worker config, through the same client path a worker uses, is accepted
-    session = open_session("client", connect=[endpoint], config_file=secrets / "worker-auth.json5")
-    assert session.info.routers_zid()
-    session.close()
+    impostor = procs.start(
+        "impostor",
+        "worker",
+        "--connect",
+        endpoint,
+        "--zenoh-config",
+        str(secrets / f"worker-{HONEST_1}.json5"),
+        "--id",
+        HONEST_2,
+    )
+    assert procs.finish("impostor", impostor, 60) == 2
+    assert f"logs in as worker-{HONEST_1}" in procs.output("impostor")
+
+    # the router's access control: a login serves only its own id's keys, whatever it declares
+    worker = open_session("client", connect=[endpoint], config_file=secrets / f"worker-{HONEST_1}.json5")
+    tuner = open_session("client", connect=[endpoint], config_file=secrets / "tuner-auth.json5")
+    try:
+        tokens = [worker.liveliness().declare_token(f"farm/workers/{w}/0") for w in (HONEST_1, HONEST_2)]
+        served = [
+            worker.declare_queryable(f"farm/jobs/{w}/0", lambda q, w=w: q.reply(f"farm/jobs/{w}/0", w.encode()))
+            for w in (HONEST_1, HONEST_2)
+        ]
+        deadline = time.monotonic() + 30
+        while True:  # the declarations need a moment to reach the router
+            seen = {str(r.ok.key_expr) for r in tuner.liveliness().get("farm/workers/**", timeout=2) if r.ok}
+            if f"farm/workers/{HONEST_1}/0" in seen or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
+        assert seen == {f"farm/workers/{HONEST_1}/0"}, seen
+        replies = {
+            w: [r.ok.payload.to_bytes() for r in tuner.get(f"farm/jobs/{w}/0", timeout=2) if r.ok]
+            for w in (HONEST_1, HONEST_2)
+        }
+        assert replies == {HONEST_1: [HONEST_1.encode()], HONEST_2: []}
+        del tokens, served  # declared until here
+    finally:
+        worker.close()
+        tuner.close()
+
+
+def _pg_cluster() -> tuple[str, str]:
+    """(version, name) of the local PostgreSQL cluster the test may restart; skip when it cannot."""
+    try:
+        open_storage(PG_URL)
+    except FarmError as error:
+        pytest.skip(f"PostgreSQL not reachable ({error}); deploy/postgres/ensure.sh starts it (CI runs it)")
+    if shutil.which("pg_ctlcluster") is None or os.geteuid() != 0:
+        pytest.skip("restarting PostgreSQL needs pg_ctlcluster and root")
+    listed = subprocess.run(["pg_lsclusters", "-h"], capture_output=True, text=True, check=True).stdout.split()
+    if len(listed) < 3 or listed[2] != "5432":
+        pytest.skip(f"no local cluster on port 5432: {listed}")
+    return listed[0], listed[1]
+
+
+def test_postgresql_restart_mid_study_and_the_study_completes_by_itself(procs: Processes) -> None:
+    version, cluster = _pg_cluster()
+    study_name = f"farm-outage-{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    tuner = procs.start(
+        "tuner", *_tune(PG_URL, study_name, 2, "--workers", "1", "--listen", endpoint, "--storage-retry", "120")
+    )
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while True:  # stop the server once a running trial has one job stored: its other one is running
+            assert time.monotonic() < deadline, procs.output("tuner")[-3000:]
+            try:
+                running = optuna.load_study(study_name=study_name, storage=open_storage(PG_URL)).get_trials(
+                    states=(TrialState.RUNNING,)
+                )
+            except KeyError:
+                running = []
+            if any(sum(k.startswith(JOB_ATTR_PREFIX) for k in t.user_attrs) == 1 for t in running):
+                break
+            time.sleep(0.2)
+        subprocess.run(["pg_ctlcluster", version, cluster, "stop"], check=True)
+        try:
+            procs.wait_for_text("tuner", "storage unreachable, retrying", RUN_TIMEOUT_S)
+            time.sleep(2.0)  # an outage of a few seconds more: a retry fails too
+        finally:
+            subprocess.run(["pg_ctlcluster", version, cluster, "start"], check=True)
+        assert procs.finish("tuner", tuner) == 0, procs.output("tuner")[-3000:]
+        output = procs.output("tuner")
+        assert "storage reachable again" in output and "trials 2/2" in output
+        _check_complete_study(PG_URL, study_name, 2)
+    finally:
+        optuna.delete_study(study_name=study_name, storage=open_storage(PG_URL))
+
+
+def test_a_lying_worker_is_caught_and_its_results_discarded(procs: Processes, secrets: Path, tmp_path: Path) -> None:
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    procs.start(
+        "router", "--listen", endpoint, "--zenoh-config", str(secrets / "router-auth.json5"), module="deploy.router"
+    )
+    for worker in (HONEST_1, HONEST_2, LIAR):
+        lies = ("--fault-lie",) if worker == LIAR else ()
+        config = str(secrets / f"worker-{worker}.json5")
+        procs.start(worker, "worker", "--connect", endpoint, "--zenoh-config", config, "--connect-timeout", "60", *lies)
+    for worker in (HONEST_1, HONEST_2, LIAR):  # all slots up before the first job: each may get one
+        procs.wait_for_text(worker, "ready after", RUN_TIMEOUT_S)
+    farm = ("--connect", endpoint, "--zenoh-config", str(secrets / "tuner-auth.json5"), "--workers", "0")
+    tuner = procs.start("tuner", *_tune(storage, "liar", 2, *farm, "--verify-fraction", "1"))
+    assert procs.finish("tuner", tuner) == 0, procs.output("tuner")[-3000:]
+    output = procs.output("tuner")
+    assert f"worker {LIAR} FLAGGED" in output and f"flagged: {LIAR}" in output
+    assert "FAULT INJECTION, reporting a false result" in procs.output(LIAR)  # it did lie
+
+    study = _check_complete_study(storage, "liar", 2)
+    assert set(study.user_attrs[FLAGGED_ATTR]) == {LIAR}
+    assert TAINTED_ATTR not in study.user_attrs  # every job was checked before its trial was told
+    for trial in study.get_trials(states=(TrialState.COMPLETE,)):
+        for scenario in SCENARIOS:
+            record = trial.user_attrs[JOB_ATTR_PREFIX + scenario]
+            ran, checked = record["worker"].split("/")[0], record["verified_by"].split("/")[0]
+            assert {ran, checked} <= {HONEST_1, HONEST_2} and ran != checked

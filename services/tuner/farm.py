@@ -13,7 +13,10 @@ rules can be tested directly:
 * a slot whose token disappears (its worker was killed) gives its job back to the front of the
   queue, and a late answer of that attempt is ignored (the attempt is stale);
 * a failed attempt (error reply, stack failure, timeout) requeues the job until it has had
-  ``max_attempts`` attempts; then the job, and so its trial, has failed.
+  ``max_attempts`` attempts; then the job, and so its trial, has failed;
+* a job may name workers that must not run it (``Job.exclude``: a re-run that checks a result
+  goes to a different worker), and a *banned* worker (caught lying) gets no job at all: its
+  slots are dropped, their jobs requeued, and its tokens ignored from then on.
 """
 
 from __future__ import annotations
@@ -95,11 +98,12 @@ class JobKey:
         return f"{self.world}/{self.task}"
 
 
-@dataclass
+@dataclass(eq=False)  # a job is itself: two re-runs of one scenario are two jobs
 class Job:
     key: JobKey
     attempts: int = 0  # hand-overs so far
     errors: list[str] = field(default_factory=list)
+    exclude: frozenset[str] = frozenset()  # worker ids that must not run it (a check runs elsewhere)
 
 
 @dataclass(frozen=True)
@@ -130,11 +134,13 @@ class Dispatcher:
         self._slots: dict[SlotId, str | None] = {}  # slot -> attempt running there, None when idle
         self._flight: dict[str, Assignment] = {}
         self._counter = 0
+        self.banned: set[str] = set()  # worker ids that get no job again
 
     # --- slots -------------------------------------------------------------------------------------
 
     def add_slot(self, slot: SlotId) -> None:
-        self._slots.setdefault(slot, None)
+        if slot[0] not in self.banned:
+            self._slots.setdefault(slot, None)
 
     def remove_slot(self, slot: SlotId) -> list[str]:
         """Forget a slot; its attempt (if any) is abandoned and its job goes to the queue's front."""
@@ -146,18 +152,31 @@ class Dispatcher:
         self._queue.appendleft(assignment.job)
         return [attempt]
 
+    def ban(self, worker: str) -> list[str]:
+        """No more jobs for ``worker``: its slots go, their attempts are abandoned (jobs requeued)."""
+        self.banned.add(worker)
+        abandoned = []
+        for slot in [s for s in self._slots if s[0] == worker]:
+            abandoned += self.remove_slot(slot)
+        return abandoned
+
     # --- jobs --------------------------------------------------------------------------------------
 
     def submit(self, job: Job) -> None:
         self._queue.append(job)
 
+    def _runnable(self, slot: SlotId) -> Job | None:
+        """The oldest queued job that ``slot``'s worker may run."""
+        return next((job for job in self._queue if slot[0] not in job.exclude), None)
+
     def assign(self) -> list[Assignment]:
         """Pair idle slots with queued jobs, oldest job first; slots in sorted order (deterministic)."""
         out = []
         for slot in sorted(s for s, attempt in self._slots.items() if attempt is None):
-            if not self._queue:
-                break
-            job = self._queue.popleft()
+            job = self._runnable(slot)
+            if job is None:
+                continue
+            self._queue.remove(job)
             job.attempts += 1
             self._counter += 1
             assignment = Assignment(f"{job.key.trial}:{job.key.scenario}#{self._counter}", slot, job)
@@ -171,6 +190,11 @@ class Dispatcher:
         if assignment is not None and self._slots.get(assignment.slot) == attempt:
             self._slots[assignment.slot] = None
         return assignment
+
+    def slot_of(self, attempt: str) -> SlotId | None:
+        """The slot an attempt in flight was sent to (who runs it, as its token said)."""
+        assignment = self._flight.get(attempt)
+        return assignment.slot if assignment is not None else None
 
     def complete(self, attempt: str) -> Job | None:
         """The attempt answered; its job is done. None for a stale attempt (already given up on)."""
@@ -214,3 +238,18 @@ class Dispatcher:
     @property
     def queued(self) -> int:
         return len(self._queue)
+
+    @property
+    def runnable_now(self) -> int:
+        """Queued jobs that an idle slot could take (0 right after :meth:`assign`)."""
+        idle = [s for s, attempt in self._slots.items() if attempt is None]
+        return sum(any(s[0] not in job.exclude for s in idle) for job in self._queue)
+
+    def withdraw(self, job: Job) -> None:
+        """Take a queued job out of the queue (it will not run)."""
+        self._queue.remove(job)
+
+    def homeless(self) -> list[Job]:
+        """Queued jobs that no slot present may run (they wait for another worker to join)."""
+        workers = {s[0] for s in self._slots}
+        return [job for job in self._queue if not workers - job.exclude]

@@ -84,6 +84,7 @@ class FarmClient:
         self.progress = progress
         self.poll = poll
         self.workers: set[str] = set()
+        self.hosts: dict[str, str] = {}  # worker slot -> the host it says it runs on (last answer)
         self.stop = threading.Event()
         self.events: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self._flight: dict[str, zenoh.CancellationToken] = {}
@@ -95,7 +96,8 @@ class FarmClient:
         raise NotImplementedError
 
     def on_result(self, job: Job, result: EpisodeResult, worker: str) -> None:
-        """A job's episode ran on ``worker`` (with no stack failure)."""
+        """A job's episode ran on ``worker`` (``<id>/<slot>`` of the slot the job was sent to; the
+        router lets only the login ``worker-<id>`` serve it) with no stack failure."""
         raise NotImplementedError
 
     def on_given_up(self, job: Job, reason: str, worker: str) -> None:
@@ -187,20 +189,24 @@ class FarmClient:
             self._answer(attempt, payload)
 
     def _answer(self, attempt: str, payload: bytes) -> None:
+        slot = self.dispatcher.slot_of(attempt)
+        worker = f"{slot[0]}/{slot[1]}" if slot is not None else ""  # who was asked, not who says so
         try:
             answer = decode(payload, JobResult, "job result")
         except MessageError as bad:
-            self._failed(attempt, str(bad), "")
+            self._failed(attempt, str(bad), worker)
             return
         result = answer.result
+        if answer.host and worker:
+            self.hosts[worker] = answer.host
         if answer.error or result is None:
-            self._failed(attempt, answer.error or "no result", answer.worker)
+            self._failed(attempt, answer.error or "no result", worker)
         elif result.stack_failure:
-            self._failed(attempt, f"stack failure: {result.stack_failure}", answer.worker)
+            self._failed(attempt, f"stack failure: {result.stack_failure}", worker)
         else:
             job = self.dispatcher.complete(attempt)
             if job is not None:
-                self.on_result(job, result, answer.worker)
+                self.on_result(job, result, worker)
 
     def _failed(self, attempt: str, reason: str, worker: str) -> None:
         failure = self.dispatcher.fail(attempt, reason)

@@ -18,11 +18,20 @@ never sends a job to a slot that is starting or restarting a service. A job beco
 ``EpisodeRequest`` with the base params plus the job's theta, the job's plant profile and
 trajectory flag; the worker does not score, it replies the ``EpisodeResult`` (or the error) as
 a ``JobResult``.
+
+Identity: with credentials (``--zenoh-config`` holding ``usrpwd`` user ``worker-<id>``, written
+by ``deploy/farm/make-secrets.sh``) the worker's id is ``<id>``: the farm router's access control
+lets that login declare only ``farm/workers/<id>`` and ``farm/jobs/<id>/**``, so a worker cannot
+claim another's id; ``--id`` must then match the login or be left out.
+
+``--fault-lie`` is a deliberate fault injection for the farm's own tests: the worker reports
+every episode better than it ran (:func:`lie`), which the tuner's re-run checks must catch.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -55,7 +64,10 @@ from shared.schemas.messages import TuningJob
 
 log = logging.getLogger("navstack.worker")
 READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted
+WORKER_LOGIN_PREFIX = "worker-"  # a worker's farm login is worker-<id>
+LIE_FACTOR = 0.8  # --fault-lie reports times and path lengths at this share of the truth
 CONNECT_RETRY_S = 1.0  # [s] between attempts to reach the farm router
+WITHDRAW_WAIT_S = 5.0  # [s] a failing slot's reply waits this long at most for its token to go
 
 
 def free_loopback_port() -> int:
@@ -68,6 +80,43 @@ def free_loopback_port() -> int:
 def default_worker_id() -> str:
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname()) or "host"
     return f"{host}-{os.getpid()}"
+
+
+def login_of(config_file: Path | None) -> str | None:
+    """The usrpwd user of a Zenoh config file, None without one."""
+    if config_file is None:
+        return None
+    try:
+        user = json.loads(zenoh.Config.from_file(str(config_file)).get_json("transport/auth/usrpwd/user"))
+    except Exception as error:  # zenoh's ZError for a bad file
+        raise FarmError(f"{config_file}: cannot load Zenoh config: {error}") from None
+    return str(user) if user else None
+
+
+def resolve_worker_id(requested: str | None, login: str | None) -> str:
+    """The id a worker claims: its login's (``worker-<id>``), or ``requested``, or host-pid."""
+    if login is None:
+        return requested or default_worker_id()
+    if not login.startswith(WORKER_LOGIN_PREFIX) or len(login) == len(WORKER_LOGIN_PREFIX):
+        raise FarmError(
+            f"login {login!r} is not a worker login ({WORKER_LOGIN_PREFIX}<id>); "
+            "deploy/farm/make-secrets.sh writes one config per worker"
+        )
+    own = login[len(WORKER_LOGIN_PREFIX) :]
+    if requested is not None and requested != own:
+        raise FarmError(f"--id {requested} but this worker logs in as {login}: the farm router lets it be {own} only")
+    return check_worker_id(own)
+
+
+def lie(result: EpisodeResult) -> EpisodeResult:
+    """``--fault-lie``: the episode as a cheating worker would report it: faster and shorter."""
+    return result.model_copy(
+        update={
+            "elapsed_s": result.elapsed_s * LIE_FACTOR,
+            "path_length_m": result.path_length_m * LIE_FACTOR,
+            "time_to_goal_s": None if result.time_to_goal_s is None else result.time_to_goal_s * LIE_FACTOR,
+        }
+    )
 
 
 def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float) -> zenoh.Session:
@@ -173,11 +222,21 @@ class Slot:
         for query in self.queryable:
             try:
                 reply = self._run(query.payload.to_bytes() if query.payload else b"")
+                if self.restart.is_set():
+                    self._await_withdrawn()
                 query.reply(slot_jobs_key(self.worker.worker_id, self.index), encode(reply))
             except Exception as error:  # a session closing under a running job: the tuner reruns it
                 log.warning("slot %s: job abandoned: %s", self.name, error)
             finally:
                 query.drop()  # finalise now: the tuner sees the query end with this reply, not later
+
+    def _await_withdrawn(self) -> None:
+        """Before a failure caused by the slot itself is replied, let the main thread withdraw the
+        slot's token: the tuner then hears the slot is gone and sends no more jobs to it (an
+        unanswering sim would otherwise fail every attempt of a job within milliseconds)."""
+        deadline = time.monotonic() + WITHDRAW_WAIT_S
+        while self.token is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
 
     def _run(self, payload: bytes) -> JobResult:
         try:
@@ -196,7 +255,10 @@ class Slot:
             log.warning("slot %s: job %s failed: %s", self.name, job.job_id, result)
             return JobResult(job_id=job.job_id, worker=self.name, error=result)
         log.info("slot %s: job %s done in %.1f s", self.name, job.job_id, time.monotonic() - started)
-        return JobResult(job_id=job.job_id, worker=self.name, result=result)
+        if self.worker.fault_lie:
+            result = lie(result)
+            log.warning("slot %s: job %s: FAULT INJECTION, reporting a false result", self.name, job.job_id)
+        return JobResult(job_id=job.job_id, worker=self.name, result=result, host=socket.gethostname())
 
     def _episode(self, request: EpisodeRequest, timeout_s: float) -> EpisodeResult | str:
         """Run the episode on this slot's sim; the result, or why there is none."""
@@ -226,10 +288,12 @@ class Worker:
         log_dir: Path,
         profile: str = "sim",
         connect_timeout_s: float = 30.0,
+        fault_lie: bool = False,
     ) -> None:
         if slots < 1:
             raise FarmError(f"--slots must be >= 1, got {slots}")
         self.worker_id = check_worker_id(worker_id)
+        self.fault_lie = fault_lie
         self.log_dir = log_dir
         try:
             self.launch = load_launch(profile)
@@ -282,7 +346,9 @@ class Worker:
 def worker_command(args: argparse.Namespace) -> int:
     """``navstack worker``: join the farm at ``--connect`` and serve jobs until SIGTERM/SIGINT."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker: %(message)s", stream=sys.stderr)
-    worker_id = args.id or default_worker_id()
+    worker_id = resolve_worker_id(args.id, login_of(args.zenoh_config))
+    if args.fault_lie:
+        log.warning("worker %s: FAULT INJECTION (--fault-lie): every result it reports is false", worker_id)
     worker = Worker(
         args.connect,
         args.slots,
@@ -291,6 +357,7 @@ def worker_command(args: argparse.Namespace) -> int:
         args.log_dir / worker_id,
         args.profile,
         args.connect_timeout,
+        args.fault_lie,
     )
     signal.signal(signal.SIGTERM, worker.stop)
     signal.signal(signal.SIGINT, worker.stop)

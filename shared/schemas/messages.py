@@ -337,3 +337,4 @@ class JobResult(Message):
     worker: str
     result: EpisodeResult | None = None
     error: str = ""
+    host: str = Field("", description="host name of the worker (re-runs on one host must agree exactly)")

@@ -1,0 +1,185 @@
+"""Re-run verdicts and the storage outbox, without processes.
+
+The outbox runs against a real SQLite study whose file another connection holds locked (a real
+``OperationalError`` through Optuna, as a restarting server gives), with a hand-driven clock.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from services.tuner.farm import FarmError
+from services.tuner.outbox import FIRST_BACKOFF_S, Outbox, is_storage_error
+from services.tuner.score import scenario_score
+from services.tuner.verify import chosen_for_check, disagreement, fingerprint, judge, series_digest
+from services.tuner.worker import lie, resolve_worker_id
+from shared.schemas.messages import EpisodeResult
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def _result(**update: Any) -> EpisodeResult:
+    base = EpisodeResult(
+        episode=3,
+        world="E1",
+        task="t",
+        seed=0,
+        success=True,
+        collision=False,
+        timed_out=False,
+        goals_reached=1,
+        goal_count=1,
+        time_to_goal_s=7.5,
+        path_length_m=4.0,
+        elapsed_s=7.6,
+        d0=3.5,
+        d_remaining=0.2,
+        commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 0.0)],
+        scan_min_distances=[1.0, 0.5, float("inf")],
+        mpc_solve_ms=[4.0, 5.0],
+        wall_s=1.0,
+    )
+    return base.model_copy(update=update)
+
+
+def _record(result: EpisodeResult, host: str = "h1", worker: str = "w/0") -> dict[str, Any]:
+    from services.tuner.score import episode_metrics
+
+    return {
+        "score": scenario_score(episode_metrics(result)).score,
+        "worker": worker,
+        "host": host,
+        "fingerprint": fingerprint(result),
+    }
+
+
+def test_a_rerun_on_the_same_host_must_repeat_exactly_but_not_its_wall_clock() -> None:
+    honest = _record(_result())
+    again = _record(_result(episode=9, wall_s=3.0, mpc_solve_ms=[9.0]))  # another slot, slower
+    assert disagreement(honest, again, 0.02) is None
+    nudged = _record(_result(path_length_m=4.0 + 1e-12))
+    assert "path_length_m" in str(disagreement(honest, nudged, 0.02))
+    other_command = _record(_result(commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 1e-9)]))
+    assert "series_sha256" in str(disagreement(honest, other_command, 0.02))
+    assert series_digest(_result()) != series_digest(_result(scan_min_distances=[1.0, 0.5, 2.0]))
+
+
+def test_across_hosts_the_outcome_must_match_and_the_score_within_tolerance() -> None:
+    honest = _record(_result(), host="h1")
+    rounded = _record(_result(path_length_m=4.01, elapsed_s=7.65, time_to_goal_s=7.55), host="h2")
+    assert disagreement(honest, rounded, 0.02) is None
+    assert "score" in str(disagreement(honest, rounded, 1e-9))
+    crashed = _record(_result(collision=True), host="h2")
+    assert "collision" in str(disagreement(honest, crashed, 1.0))
+
+
+def test_the_fault_injected_liar_differs_from_the_truth() -> None:
+    truth = _record(_result())
+    told = _record(lie(_result()))
+    assert told["score"] > truth["score"]  # it pretends to be better
+    assert disagreement(truth, told, 0.02) is not None
+
+
+def test_judge_finds_the_worker_the_other_two_contradict() -> None:
+    truth, lie_record = _record(_result()), _record(lie(_result()))
+    assert judge([truth, truth], 0.02).agreed
+    undecided = judge([truth, lie_record], 0.02)
+    assert not undecided.agreed and undecided.liar is None and not undecided.conflict and undecided.reason
+    assert judge([truth, lie_record, truth], 0.02).liar == 1
+    assert judge([lie_record, truth, truth], 0.02).liar == 0
+    third = _record(_result(path_length_m=5.0))
+    assert "three workers disagree" in judge([truth, lie_record, third], 0.02).conflict
+    with pytest.raises(ValueError):
+        judge([truth], 0.02)
+
+
+def test_checked_jobs_are_a_fixed_draw_of_the_asked_share() -> None:
+    draws = [chosen_for_check(0, trial, "E1/t", 0.25) for trial in range(2000)]
+    assert 0.2 < sum(draws) / len(draws) < 0.3
+    assert draws == [chosen_for_check(0, trial, "E1/t", 0.25) for trial in range(2000)]
+    assert not any(chosen_for_check(0, trial, "E1/t", 0.0) for trial in range(100))
+    assert all(chosen_for_check(0, trial, "E1/t", 1.0) for trial in range(100))
+
+
+def test_worker_id_is_its_login() -> None:
+    from services.tuner.farm import FarmError as Error
+
+    assert resolve_worker_id(None, "worker-w2") == "w2"
+    assert resolve_worker_id("w2", "worker-w2") == "w2"
+    with pytest.raises(Error, match="logs in as worker-w2"):
+        resolve_worker_id("w3", "worker-w2")
+    with pytest.raises(Error, match="not a worker login"):
+        resolve_worker_id(None, "tuner")
+    assert resolve_worker_id("mine", None) == "mine"
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def locked_study(tmp_path: Path) -> tuple[optuna.Study, sqlite3.Connection]:
+    path = tmp_path / "study.db"
+    storage = optuna.storages.RDBStorage(f"sqlite:///{path}", engine_kwargs={"connect_args": {"timeout": 0.05}})
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
+    locker = sqlite3.connect(path, isolation_level=None, timeout=0.05)
+    return study, locker
+
+
+def test_outbox_keeps_writes_through_an_outage_and_flushes_them_in_order(
+    locked_study: tuple[optuna.Study, sqlite3.Connection],
+) -> None:
+    study, locker = locked_study
+    trial = study.ask()
+    clock, said = Clock(), []
+    outbox = Outbox(retry_s=60.0, say=said.append, clock=clock)
+    locker.execute("BEGIN EXCLUSIVE")  # the storage is unreachable from here on
+    outbox.put("record", lambda: trial.set_user_attr("job:E1/t", {"score": 0.5}))
+    outbox.put("tell", lambda: study.tell(trial, 0.5, skip_if_finished=True))
+    outbox.flush()
+    assert len(outbox) == 2 and not outbox.reachable
+    assert said[-1].startswith("storage unreachable, retrying (record: StorageInternalError")
+    assert "storage unreachable, retrying" in outbox.status()
+    clock.now += FIRST_BACKOFF_S / 2
+    outbox.flush()  # the backoff has not run out: nothing tried
+    assert outbox.outage is not None and outbox.outage.backoff_s == FIRST_BACKOFF_S
+    clock.now += FIRST_BACKOFF_S
+    outbox.flush()  # tried and failed again: the backoff doubles
+    assert outbox.outage is not None and outbox.outage.backoff_s == 2 * FIRST_BACKOFF_S
+    locker.execute("ROLLBACK")  # the server is back
+    clock.now += 2 * FIRST_BACKOFF_S
+    outbox.flush()
+    assert len(outbox) == 0 and outbox.reachable and outbox.status() == ""
+    assert said[-1].startswith("storage reachable again after 4 s")
+    (told,) = study.get_trials()
+    assert told.state == TrialState.COMPLETE and told.value == 0.5 and told.user_attrs["job:E1/t"] == {"score": 0.5}
+
+
+def test_outbox_gives_up_after_its_retry_time_and_raises_other_errors(
+    locked_study: tuple[optuna.Study, sqlite3.Connection],
+) -> None:
+    study, locker = locked_study
+    clock = Clock()
+    outbox = Outbox(retry_s=10.0, clock=clock)
+    locker.execute("BEGIN EXCLUSIVE")
+    outbox.put("attr", lambda: study.set_user_attr("k", 1))
+    outbox.flush()
+    clock.now += 11.0
+    with pytest.raises(FarmError, match="storage unreachable for 11 s"):
+        outbox.flush()
+    locker.execute("ROLLBACK")
+    assert not is_storage_error(ValueError("a bug"))
+    bad = Outbox(clock=clock)
+    bad.put("bug", lambda: study.tell(12345, 1.0))  # no such trial: a bug, not an outage
+    with pytest.raises(ValueError):
+        bad.flush()
