@@ -103,14 +103,9 @@ def _slot_count(text: str) -> int:
     return value
 
 
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {value}")
-    return value
+def _share(text: str) -> float:
+    """A share of all in [0, 1]: a fraction, or 1 (all of them)."""
+    return 1.0 if text.strip() in {"1", "1.0"} else _fraction(text)
 
 
 def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
@@ -282,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--log-dir", type=Path, default=Path("logs/farm"), help="local workers' logs")
     tune.add_argument(
         "--verify-fraction",
-        type=_fraction,
+        type=_share,
         default=0.1,
         help="share of jobs re-run on another worker to catch a lying one (default 0.1; the best trial's always)",
     )

@@ -17,8 +17,9 @@ from optuna.trial import TrialState
 from services.tuner.farm import FarmError
 from services.tuner.outbox import FIRST_BACKOFF_S, Outbox, is_storage_error
 from services.tuner.score import scenario_score
-from services.tuner.verify import chosen_for_check, disagreement, fingerprint, judge, series_digest
+from services.tuner.verify import chosen_for_check, disagreement, fingerprint, judge
 from services.tuner.worker import lie, resolve_worker_id
+from shared.digest import series_digest
 from shared.schemas.messages import EpisodeResult
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -44,6 +45,8 @@ def _result(**update: Any) -> EpisodeResult:
         scan_min_distances=[1.0, 0.5, float("inf")],
         mpc_solve_ms=[4.0, 5.0],
         wall_s=1.0,
+        trajectory_digest=series_digest([(0.0, 0.0, 0.0, 0.0), (0.1, 0.5, 0.0, 0.0)]),
+        command_digest=series_digest([(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 0.0)]),
     )
     return base.model_copy(update=update)
 
@@ -65,9 +68,13 @@ def test_a_rerun_on_the_same_host_must_repeat_exactly_but_not_its_wall_clock() -
     assert disagreement(honest, again, 0.02) is None
     nudged = _record(_result(path_length_m=4.0 + 1e-12))
     assert "path_length_m" in str(disagreement(honest, nudged, 0.02))
-    other_command = _record(_result(commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 1e-9)]))
-    assert "series_sha256" in str(disagreement(honest, other_command, 0.02))
-    assert series_digest(_result()) != series_digest(_result(scan_min_distances=[1.0, 0.5, 2.0]))
+    other_command = _record(_result(commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 1e-6)]))
+    assert "command_digest" in str(disagreement(honest, other_command, 0.02))
+    other_scans = _record(_result(scan_min_distances=[1.0, 0.5, 2.0]))
+    assert "scan_digest" in str(disagreement(honest, other_scans, 0.02))
+    other_path = _record(_result(trajectory_digest=series_digest([(0.0, 0.0, 0.0, 0.0)])))
+    assert "trajectory_digest" in str(disagreement(honest, other_path, 0.02))
+    assert fingerprint(_result())["command_digest"] == _result().command_digest  # the sim's definition
 
 
 def test_across_hosts_the_outcome_must_match_and_the_score_within_tolerance() -> None:

@@ -6,9 +6,9 @@ rounding of its CPU (issue #13). The tuner re-runs some jobs on a different work
 the two *fingerprints*; a third worker breaks a disagreement, and the worker that the other two
 contradict is the liar.
 
-A fingerprint holds the episode's outcome, the scored quantities and a sha256 of the command
-series and the per-scan clearances (the tuner's own, over the reported arrays), plus the sim's
-episode digests (``trajectory_digest``, ``command_digest``) when the result carries them:
+A fingerprint holds the episode's outcome, the scored quantities, the sim's
+``trajectory_digest``, and the digests (:func:`shared.digest.series_digest`) of the command series
+and the per-scan clearances that the tuner computes over the arrays it scores:
 
 * same host: every field must be equal;
 * different hosts: the outcome (success, collision, goals reached) must be equal and the
@@ -17,35 +17,23 @@ episode digests (``trajectory_digest``, ``command_digest``) when the result carr
 
 from __future__ import annotations
 
-import hashlib
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
+from shared.digest import series_digest
 from shared.schemas.messages import EpisodeResult
 
 DEFAULT_VERIFY_FRACTION = 0.1  # share of jobs re-run on another worker (the best trial's always are)
 DEFAULT_SCORE_TOLERANCE = 0.02  # |J_a - J_b| allowed between workers on different hosts
 OUTCOME_FIELDS = ("success", "collision", "goals_reached")
-DIGEST_FIELDS = ("trajectory_digest", "command_digest")  # EpisodeResult's, once the sim sets them
-
-
-def series_digest(result: EpisodeResult) -> str:
-    """sha256 over the float64 bytes of the commands and the per-scan clearances, as reported."""
-    digest = hashlib.sha256()
-    digest.update(np.asarray(result.commands, dtype=np.float64).tobytes())
-    digest.update(b"|")
-    digest.update(np.asarray(result.scan_min_distances, dtype=np.float64).tobytes())
-    return digest.hexdigest()
 
 
 def fingerprint(result: EpisodeResult) -> dict[str, Any]:
     """What must repeat when the episode runs again (wall-clock figures and the sim's episode
     counter excluded); JSON-ready, stored with the job's record."""
-    out: dict[str, Any] = {
+    return {
         "success": result.success,
         "collision": result.collision,
         "goals_reached": result.goals_reached,
@@ -53,13 +41,10 @@ def fingerprint(result: EpisodeResult) -> dict[str, Any]:
         "path_length_m": result.path_length_m,
         "elapsed_s": result.elapsed_s,
         "d_remaining": result.d_remaining,
-        "series_sha256": series_digest(result),
+        "trajectory_digest": result.trajectory_digest,
+        "command_digest": series_digest(result.commands),  # the sim's definition, over what is scored
+        "scan_digest": series_digest(result.scan_min_distances),
     }
-    for name in DIGEST_FIELDS:
-        value = getattr(result, name, "")
-        if value:
-            out[name] = value
-    return out
 
 
 def disagreement(a: dict[str, Any], b: dict[str, Any], tolerance: float) -> str | None:
