@@ -1,4 +1,4 @@
-"""``navstack bench sim|mpc|grid``: benchmarks that print figures (and write JSON when asked)."""
+"""``navstack bench sim|mpc|grid|foxglove``: benchmarks that print figures (and write JSON when asked)."""
 
 from __future__ import annotations
 
@@ -24,6 +24,10 @@ def bench(args: argparse.Namespace) -> int:
             figures = bench_grid(world=args.world)
         except WorldError as error:
             raise UsageError(str(error)) from None
+    elif args.bench == "foxglove":
+        from navstack.foxglove_bench import bench_foxglove
+
+        figures = bench_foxglove(args.world, args.task, args.rounds)
     else:
         from services.mpc.bench import bench_mpc
 

@@ -362,6 +362,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench_grid = bench_sub.add_parser("grid", help="occupancy grid per scan: scan only, bridging, memory")
     bench_grid.add_argument("--world", default="E2", help="world whose scans are mapped")
     bench_grid.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    bench_fox = bench_sub.add_parser(
+        "foxglove", help="a lock-step episode without, with a client-less server, recording"
+    )
+    bench_fox.add_argument("--world", default="E2", help="world of the episode")
+    bench_fox.add_argument("--task", help="task of the episode (default: the world's smoke task)")
+    bench_fox.add_argument("--rounds", type=_slot_count, default=3, help="episodes per mode, interleaved")
+    bench_fox.add_argument("--json", type=Path, help="also write the figures as JSON here")
 
     world = sub.add_parser("world", help="inspect world files")
     world_sub = world.add_subparsers(dest="world_command", required=True, parser_class=_Parser)

@@ -1,6 +1,6 @@
 """A stack instance as Foxglove sees it: recordings (MCAP) and a live WebSocket server.
 
-The bridge subscribes to ``<ns>/**`` and logs, through the foxglove-sdk, to every sink of its own
+The bridge subscribes to the stack's keys and logs, through the foxglove-sdk, to every sink of its own
 context (an MCAP file, a WebSocket server, or both):
 
 - Foxglove's well-known schemas, for the 3D panel: ``/<ns>/cloud`` (``foxglove.PointCloud``),
@@ -16,8 +16,9 @@ Log time is the message's stamp: sim time in lock-step (each episode of a run co
 second after the previous one ended, so a multi-task recording plays in order at real speed),
 wall time in real time; a message without a stamp takes the newest one seen.
 
-Nothing is decoded for a channel no sink subscribes to (``has_sinks``): a WebSocket server without
-a client costs a dictionary lookup per sample, and the lock-step never waits for the bridge.
+The bridge subscribes to a key only while some sink wants a channel made from it (``has_sinks``,
+checked every 0.25 s): a WebSocket server without a client receives nothing but the services'
+health (1 Hz each), and the lock-step never waits for the bridge.
 With ``ClientPublish``, a Foxglove client may publish a pose (``geometry_msgs/PoseStamped`` JSON,
 as the 3D panel's goal tool sends it) on a topic ending in ``goal_pose`` or ``goal``: it becomes a
 ``Goal`` on ``<ns>/goal``.
@@ -68,7 +69,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from navstack.topics import model_of
+from navstack.topics import model_of, topic_models
 from shared.footprint import Footprint
 from shared.schemas import (
     Goal,
@@ -332,13 +333,15 @@ class FoxgloveBridge:
             keys.graph: [self.scene],
             keys.goal: [self.scene],
         }
-        self._raw: dict[str, foxglove.Channel] = {}
-        self._wanted: set[str] = set()
-        self._wanted_at = 0.0
+        # The fixed keys' raw channels exist from the start, so clients see them advertised; a
+        # service's health and ready keys get theirs when first heard.
+        self._raw = {key: self._new_raw(key, model) for key, model in topic_models(keys).items()}
+        self._lock = threading.Lock()
+        self._subscribers: dict[str, Any] = {}  # fixed key -> Zenoh subscriber, while a sink wants it
         self._queue: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._drain, name="foxglove", daemon=True)
         self._thread.start()
-        self._subscriber = session.declare_subscriber(f"{keys.namespace}/**", self._on_sample)
+        self._always = [session.declare_subscriber(k, self._on_sample) for k in (keys.health_all, keys.ready_all)]
 
     # --- sinks ----------------------------------------------------------------------------------
 
@@ -346,6 +349,7 @@ class FoxgloveBridge:
         """Write everything to an MCAP file (overwritten) until close()."""
         path.parent.mkdir(parents=True, exist_ok=True)
         self._sinks.append(foxglove.open_mcap(path, allow_overwrite=True, context=self.context))
+        self._refresh()  # subscribe at once: the recording starts with the first message
 
     def serve(self, host: str, port: int) -> int:
         """Serve live on ws://host:port (0: any free port); returns the port."""
@@ -365,16 +369,11 @@ class FoxgloveBridge:
 
     # --- data path -----------------------------------------------------------------------------
 
-    def _raw_channel(self, key: str, model: type[Message]) -> foxglove.Channel:
-        channel = self._raw.get(key)
-        if channel is None:
-            schema = foxglove.Schema(
-                name=model.__name__, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode()
-            )
-            channel = self._raw[key] = foxglove.Channel(
-                key, schema=schema, message_encoding="json", context=self.context
-            )
-        return channel
+    def _new_raw(self, key: str, model: type[Message]) -> foxglove.Channel:
+        schema = foxglove.Schema(
+            name=model.__name__, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode()
+        )
+        return foxglove.Channel(key, schema=schema, message_encoding="json", context=self.context)
 
     def _consumers(self, key: str) -> list[Any]:
         """The Foxglove channels logged from ``key`` besides its raw channel."""
@@ -386,14 +385,24 @@ class FoxgloveBridge:
         raw = self._raw.get(key)
         return (raw is not None and raw.has_sinks()) or any(c.has_sinks() for c in self._consumers(key))
 
+    def _refresh(self) -> None:
+        """Subscribe to each fixed key while some sink wants it, and only then: without a client
+        the server receives nothing but the services' health."""
+        with self._lock:
+            for key in list(self._raw):
+                if key.startswith((self._keys.health(""), self._keys.ready(""))):
+                    continue
+                wanted = self._has_sinks(key)
+                if wanted and key not in self._subscribers:
+                    self._subscribers[key] = self._session.declare_subscriber(key, self._on_sample)
+                elif not wanted and key in self._subscribers:
+                    self._subscribers.pop(key).undeclare()
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        # A key never seen gets its raw channel (so clients see it advertised); after that, only
-        # what some sink subscribes to is copied out of Zenoh.
-        if key in self._wanted or key not in self._raw:
-            self._queue.put((key, sample.payload.to_bytes()))
+        self._queue.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def _drain(self) -> None:
+        refreshed = time.monotonic()
         while True:
             try:
                 item = self._queue.get(timeout=SINK_CHECK_S)
@@ -401,14 +410,16 @@ class FoxgloveBridge:
                 item = ("", b"")
             if item is None:
                 return
-            if time.monotonic() - self._wanted_at >= SINK_CHECK_S:
-                self._wanted_at = time.monotonic()
-                self._wanted = {key for key in self._raw if self._has_sinks(key)}
+            if time.monotonic() - refreshed >= SINK_CHECK_S:
+                refreshed = time.monotonic()
+                self._refresh()
             key, payload = item
             model = model_of(self._keys, key) if key else None
             if model is None:
                 continue
-            raw = self._raw_channel(key, model)
+            raw = self._raw.get(key)
+            if raw is None:
+                raw = self._raw[key] = self._new_raw(key, model)
             if not self._has_sinks(key):
                 continue
             try:
@@ -446,7 +457,10 @@ class FoxgloveBridge:
 
     def close(self) -> None:
         """Stop listening, log what is queued, finish the MCAP file and stop the server."""
-        self._subscriber.undeclare()
+        with self._lock:
+            for subscriber in [*self._subscribers.values(), *self._always]:
+                subscriber.undeclare()
+            self._subscribers.clear()
         self._queue.put(None)
         self._thread.join(timeout=30)
         for sink in self._sinks:
