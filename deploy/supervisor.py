@@ -8,6 +8,11 @@ given. Crashed processes are restarted with exponential backoff (0.5 s doubling 
 after 30 s of good running).
 Children get PR_SET_PDEATHSIG, so even a SIGKILLed supervisor takes its services with it; a
 normal stop sends SIGTERM, waits, then SIGKILLs what is left.
+
+A frozen process keeps its pid and, for a while, its Zenoh liveliness; its heartbeat (the
+``Health.heartbeat`` counter, fed to a :class:`HeartbeatWatch` by whoever holds a Zenoh session:
+``navstack.stack.HealthWatch``) stands still instead. Such a service is killed (:meth:`Supervisor.kill`)
+and restarted like a crashed one.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
 STOP_GRACE_S = 3.0
+HUNG_AFTER_S = 10.0  # a live process whose heartbeat stands still this long is hung [s]
 # One BLAS/OpenMP thread per service: several services share the cores anyway, and threaded BLAS
 # reductions are not bitwise reproducible, which a lock-step episode must be.
 CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -102,6 +108,34 @@ def expand_args(args: list[str], variables: Mapping[str, str]) -> list[str]:
         except KeyError as error:
             raise LaunchError(f"launch argument {arg!r} uses unknown variable {error}") from None
     return expanded
+
+
+class HeartbeatWatch:
+    """Which services are hung: alive by pid, heartbeat unchanged for ``hung_after_s``.
+
+    Pure bookkeeping (times are passed in). Only a heartbeat seen from the child's current pid
+    counts, so a service that is still starting is never flagged, and a restart starts afresh.
+    """
+
+    def __init__(self, hung_after_s: float = HUNG_AFTER_S) -> None:
+        self.hung_after_s = hung_after_s
+        self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (pid, heartbeat, since when)
+
+    def beat(self, name: str, pid: int, heartbeat: int, now: float) -> None:
+        seen = self._seen.get(name)
+        if seen is None or seen[:2] != (pid, heartbeat):
+            self._seen[name] = (pid, heartbeat, now)
+
+    def hung(self, pids: Mapping[str, int | None], now: float) -> list[str]:
+        """Services whose live process (``pids``: the supervisor's view) has not beaten lately."""
+        return sorted(
+            name
+            for name, (pid, _, since) in self._seen.items()
+            if pids.get(name) == pid and now - since > self.hung_after_s
+        )
+
+    def forget(self, name: str) -> None:
+        self._seen.pop(name, None)
 
 
 def _die_with_parent() -> None:
@@ -206,6 +240,16 @@ class Supervisor:
         for event in events:
             self._say(event)
         return events
+
+    def kill(self, name: str, why: str) -> str:
+        """SIGKILL one child (a hung one: SIGKILL works on a stopped process); poll restarts it."""
+        for child in self.children:
+            if child.spec.name == name and child.process is not None and child.process.poll() is None:
+                child.process.kill()
+                event = f"{name} (pid {child.process.pid}) {why}: killed"
+                self._say(event)
+                return event
+        return f"{name}: not running"
 
     def status(self) -> dict[str, dict[str, object]]:
         return {c.spec.name: {"pid": c.pid, "restarts": c.restarts, "log": str(c.log_path)} for c in self.children}

@@ -4,6 +4,10 @@ Starts the router, the sim and the stack services through the supervisor, asks t
 episode per task over Zenoh (``<ns>/sim/run``), shows a progress line per task, prints a results
 table and writes JSON, pictures and an MCAP recording (Foxglove schemas, sim time) when asked;
 ``--foxglove`` serves the same channels live.
+
+The supervisor watches for the whole mission: a service that dies or hangs is restarted (in real
+time the mission goes on; a lock-step episode cannot, its stack stalls). A death that loses a task
+(or the sim itself) makes ``run`` exit 1 naming the service and its log.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,9 +27,16 @@ import numpy as np
 import tomli_w
 import zenoh
 
-from deploy.supervisor import LaunchError
+from deploy.supervisor import LaunchError, Supervisor
 from navstack.errors import UsageError
-from navstack.stack import AliveWatcher, connect_endpoint, launch_variables, make_supervisor, monitor_session
+from navstack.stack import (
+    AliveWatcher,
+    HealthWatch,
+    connect_endpoint,
+    launch_variables,
+    make_supervisor,
+    monitor_session,
+)
 from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.score import episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
@@ -68,8 +80,12 @@ def request_episode(
     timeout_s: float,
     progress: Progress | None = None,
     label: str = "",
+    on_wait: Callable[[], None] | None = None,
 ) -> EpisodeResult:
-    """Run one episode on the sim of ``keys`` and wait for its result."""
+    """Run one episode on the sim of ``keys`` and wait for its result.
+
+    ``on_wait`` runs every 0.25 s while waiting (supervision); an exception from it ends the wait.
+    """
     replies = session.get(keys.episode_run, payload=encode(request), timeout=timeout_s)
     done = threading.Event()
     outcome: list[EpisodeResult | str] = []
@@ -88,10 +104,14 @@ def request_episode(
     threading.Thread(target=collect, daemon=True).start()
     started = time.monotonic()
     while not done.wait(0.25):
+        if on_wait is not None:
+            on_wait()
         if progress is not None:
             progress.show(f"{label}  sim {progress.sim_time:6.1f} s  wall {time.monotonic() - started:6.1f} s")
     if not outcome:
-        raise RuntimeError(f"no answer from {keys.episode_run} within {timeout_s:.0f} s")
+        waited = time.monotonic() - started
+        why = "timed out" if waited >= timeout_s - 0.5 else "no sim serves it"
+        raise RuntimeError(f"no answer from {keys.episode_run} after {waited:.1f} s ({why}; limit {timeout_s:.0f} s)")
     first = outcome[0]
     if isinstance(first, str):
         raise RuntimeError(f"sim refused the episode: {first}")
@@ -171,6 +191,7 @@ def result_figures(result: EpisodeResult) -> dict[str, Any]:
         "elapsed_s": result.elapsed_s,
         "mpc_solve_ms_mean": float(solve.mean()) if solve.size else None,
         "mpc_solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
+        "monitor_interventions": result.monitor_interventions,
         "wall_s": result.wall_s,
         "trajectory_digest": result.trajectory_digest,
         "command_digest": result.command_digest,
@@ -215,6 +236,23 @@ def print_table(runs: list[TaskRun]) -> None:
     )
 
 
+class StackDied(RuntimeError):
+    """A supervised service died in a way that loses the mission."""
+
+
+def deaths_since(supervisor: Supervisor, marks: dict[str, int]) -> list[str]:
+    """``name (exit code), log PATH`` for each child that exited since ``marks`` (exit counts)."""
+    return [
+        f"{c.spec.name} (exit {', '.join(map(str, c.exit_codes[marks.get(c.spec.name, 0) :]))}), log {c.log_path}"
+        for c in supervisor.children
+        if len(c.exit_codes) > marks.get(c.spec.name, 0)
+    ]
+
+
+def exit_marks(supervisor: Supervisor) -> dict[str, int]:
+    return {c.spec.name: len(c.exit_codes) for c in supervisor.children}
+
+
 def params_toml(params: StackParams) -> str:
     return tomli_w.dumps(params.model_dump())
 
@@ -233,6 +271,7 @@ def run(args: argparse.Namespace) -> int:
     supervisor.start()
     session = monitor_session(args.zenoh_listen)
     runs: list[TaskRun] = []
+    lost: list[str] = []
     try:
         watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
@@ -253,6 +292,15 @@ def run(args: argparse.Namespace) -> int:
 
             snapshots = Snapshots(session, keys)
         progress = Progress(session, keys, sys.stderr.isatty())
+        guard = HealthWatch(session, keys, supervisor)
+        sim = next(c for c in supervisor.children if c.spec.name == "sim")
+
+        def supervise() -> None:
+            for event in guard.check():
+                progress.show(f"navstack run: {event}", final=True)
+            if sim.process is None:
+                raise StackDied(f"sim died during {label}: {', '.join(deaths_since(supervisor, marks))}")
+
         for index, (ref, loaded, chosen) in enumerate(planned, 1):
             try:
                 world = loaded or load_world(ref)
@@ -270,7 +318,14 @@ def run(args: argparse.Namespace) -> int:
             )
             if snapshots is not None:
                 snapshots.clear()
-            result = request_episode(session, keys, request, episode_timeout_s(task, args.realtime), progress, label)
+            marks = exit_marks(supervisor)
+            timeout_s = episode_timeout_s(task, args.realtime)
+            result = request_episode(session, keys, request, timeout_s, progress, label, supervise)
+            died = deaths_since(supervisor, marks)
+            if died and not result.success:
+                lost.append(f"{label} lost: {'; '.join(died)}")
+            elif died:
+                progress.show(f"{label}: restarted during the task: {'; '.join(died)}", final=True)
             score = scenario_score(episode_metrics(result)).score
             runs.append(TaskRun(world, task, result, score))
             verdict = (
@@ -292,15 +347,19 @@ def run(args: argparse.Namespace) -> int:
 
                 args.png.mkdir(parents=True, exist_ok=True)
                 draw_task(world, task, result, snapshots, args.png / f"{world.name}_{task.name}.png")
+    except StackDied as error:
+        lost.append(str(error))
     finally:
         if recorder is not None:
             recorder.close()
         session.close()
         supervisor.stop()
+    for line in lost:
+        print(f"navstack run: {line}", file=sys.stderr)
     print_table(runs)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
             json.dumps({"tasks": [task_record(r) for r in runs], "summary": summarize(runs)}, indent=2)
         )
-    return 1 if any(r.result.stack_failure for r in runs) else 0
+    return 1 if lost or any(r.result.stack_failure for r in runs) else 0

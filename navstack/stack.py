@@ -6,18 +6,23 @@ variables the same way and waits for the same liveliness tokens.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 
 import zenoh
 
-from deploy.supervisor import LaunchError, Supervisor, load_launch
+from deploy.supervisor import HeartbeatWatch, LaunchError, Supervisor, load_launch
 from navstack.errors import NoStackError, UsageError
 from shared.runtime.zenoh_config import ConfigError, check_endpoint, open_session
-from shared.schemas import ProcessStatus, StackKeys, SupervisorStatus, encode
+from shared.schemas import Health, MessageError, ProcessStatus, StackKeys, SupervisorStatus, decode, encode
 from shared.schemas.keys import check_namespace
+
+SUPERVISOR = "supervisor"  # the name the supervisor reports its own Health under
+REPORT_PERIOD_S = 1.0
 
 
 def connect_endpoint(listen: str) -> str:
@@ -118,16 +123,96 @@ class SupervisorAnnouncer:
     """Answers ``<ns>/supervisor`` with what the supervisor runs, so ``navstack status`` can list
     a service that died (its liveliness token and health are gone with it) and its restarts."""
 
-    def __init__(self, session: zenoh.Session, keys: StackKeys, profile: str, supervisor: Supervisor) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: StackKeys,
+        profile: str,
+        supervisor: Supervisor,
+        guard: HealthWatch | None = None,
+    ) -> None:
         self._profile = profile
         self._supervisor = supervisor
+        self._guard = guard
         self._key = keys.supervisor
         self._queryable = session.declare_queryable(keys.supervisor, self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
         processes = [
-            ProcessStatus(name=c.spec.name, pid=c.pid, restarts=c.restarts)
+            ProcessStatus(
+                name=c.spec.name,
+                pid=c.pid,
+                restarts=c.restarts,
+                hung=self._guard is not None and c.spec.name in self._guard.flagged,
+            )
             for c in self._supervisor.children
             if not c.spec.router
         ]
         query.reply(self._key, encode(SupervisorStatus(profile=self._profile, processes=processes)))
+
+
+class HealthWatch:
+    """The supervisor's eyes on the bus: restarts crashed services and kills hung ones.
+
+    Feeds each service's ``Health.heartbeat`` to a :class:`HeartbeatWatch`; ``check`` (call it
+    often, from the thread that owns the supervisor) polls the supervisor, kills what is hung, and
+    publishes the supervisor's own Health on ``<ns>/health/supervisor``: ``hung`` lists services
+    flagged and not yet back, ``counts`` their hung kills and restarts.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: StackKeys, supervisor: Supervisor) -> None:
+        self.supervisor = supervisor
+        self.watch = HeartbeatWatch()
+        self.flagged: set[str] = set()
+        self.hung_kills: Counter[str] = Counter()
+        self._beats: dict[str, tuple[int, int]] = {}
+        self._lock = threading.Lock()
+        self._started = time.monotonic()
+        self._turns = 0
+        self._next_report = 0.0
+        self._publisher = session.declare_publisher(keys.health(SUPERVISOR))
+        self._subscriber = session.declare_subscriber(keys.health_all, self._on_health)
+
+    def _on_health(self, sample: zenoh.Sample) -> None:
+        try:
+            health = decode(sample.payload.to_bytes(), Health)
+        except MessageError:
+            return
+        if health.service != SUPERVISOR:
+            with self._lock:
+                self._beats[health.service] = (health.pid, health.heartbeat)
+
+    def check(self) -> list[str]:
+        """Restart the dead, kill the hung; one event line per change."""
+        events = self.supervisor.poll()
+        now = time.monotonic()
+        self._turns += 1
+        with self._lock:
+            beats = dict(self._beats)
+        pids = {child.spec.name: child.pid for child in self.supervisor.children}
+        for name, (pid, heartbeat) in beats.items():
+            self.watch.beat(name, pid, heartbeat, now)
+            if name in self.flagged and pid == pids.get(name):
+                self.flagged.discard(name)  # its new process beats
+        for name in self.watch.hung(pids, now):
+            events.append(self.supervisor.kill(name, f"hung: no heartbeat for {self.watch.hung_after_s:.0f} s"))
+            self.watch.forget(name)
+            self.flagged.add(name)
+            self.hung_kills[name] += 1
+        if now >= self._next_report:
+            self._next_report = now + REPORT_PERIOD_S
+            self._publisher.put(encode(self.report(now)))
+        return events
+
+    def report(self, now: float) -> Health:
+        counts = {f"hung_{name}": n for name, n in self.hung_kills.items()}
+        counts.update({f"restarts_{c.spec.name}": c.restarts for c in self.supervisor.children if c.restarts})
+        return Health(
+            service=SUPERVISOR,
+            pid=os.getpid(),
+            stamp=time.time(),
+            uptime_s=now - self._started,
+            counts=counts,
+            heartbeat=self._turns,
+            hung=sorted(self.flagged),
+        )

@@ -17,7 +17,7 @@ from typing import Any
 import zenoh
 
 from navstack.errors import NoStackError, UsageError
-from navstack.stack import AliveWatcher, client_session
+from navstack.stack import SUPERVISOR, AliveWatcher, client_session
 from shared.schemas import Health, MessageError, StackKeys, SupervisorStatus, decode
 
 SUPERVISOR_TIMEOUT_S = 1.0
@@ -44,6 +44,8 @@ class StackView:
             health = decode(sample.payload.to_bytes(), Health, str(sample.key_expr))
         except MessageError:
             return
+        if health.service == SUPERVISOR:
+            return  # the supervisor's own report: its verdicts come with its answer (hung)
         with self._lock:
             self._health[health.service] = (health, time.monotonic())
 
@@ -80,6 +82,8 @@ class StackView:
                 "alive": name in alive,
                 "pid": process.pid if process else (report.pid if report else None),
                 "restarts": process.restarts if process else None,
+                "hung": bool(process and process.hung),
+                "heartbeat": report.heartbeat if report else None,
                 "loop_hz": {k: round(v, 2) for k, v in report.loop_hz.items()} if report else {},
                 "bad_messages": report.bad_messages if report else None,
                 "last_error": report.last_error if report else "",
@@ -108,10 +112,8 @@ def print_report(report: dict[str, Any], window_s: float) -> None:
         restarts = "-" if s["restarts"] is None else str(s["restarts"])
         bad = "-" if s["bad_messages"] is None else str(s["bad_messages"])
         pid = "-" if s["pid"] is None else str(s["pid"])
-        print(
-            f"{name:<14} {'yes' if s['alive'] else 'NO':<6} {pid:>8} {restarts:>8} {bad:>5}  {loops:<28} "
-            f"{s['last_error'] or '-'}"
-        )
+        alive = "HUNG" if s["hung"] else "yes" if s["alive"] else "NO"
+        print(f"{name:<14} {alive:<6} {pid:>8} {restarts:>8} {bad:>5}  {loops:<28} {s['last_error'] or '-'}")
     ages = ", ".join(f"{name} {_age(age)}" for name, age in report["age_s"].items())
     print(f"newest (heard within {window_s:.1f} s): {ages}", flush=True)
 

@@ -1,4 +1,8 @@
-"""``navstack up``: run a launch profile in the foreground until Ctrl-C (or ``--duration``)."""
+"""``navstack up``: run a launch profile in the foreground until Ctrl-C (or ``--duration``).
+
+The supervisor restarts services that die and, through their heartbeats, kills and restarts
+services that hang (:class:`navstack.stack.HealthWatch`).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ from deploy.supervisor import LaunchError, load_launch
 from navstack.errors import UsageError
 from navstack.stack import (
     AliveWatcher,
+    HealthWatch,
     SupervisorAnnouncer,
     connect_endpoint,
     launch_variables,
@@ -56,7 +61,8 @@ def up(args: argparse.Namespace) -> int:
             bridge = open_bridge(
                 args, keys, load_params(args.params).robot.footprint(), connect_endpoint(args.zenoh_listen)
             )
-        announcer = SupervisorAnnouncer(session, keys, args.profile, supervisor)  # noqa: F841 - serves until closed
+        guard = HealthWatch(session, keys, supervisor)
+        announcer = SupervisorAnnouncer(session, keys, args.profile, supervisor, guard)  # noqa: F841 - serves until closed
         watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(expected, 20.0, supervisor)
         if missing:
@@ -72,12 +78,14 @@ def up(args: argparse.Namespace) -> int:
         deadline = time.monotonic() + args.duration if args.duration else float("inf")
         next_status = time.monotonic() + STATUS_PERIOD_S
         while not stop.is_set() and time.monotonic() < deadline:
-            supervisor.poll()
+            guard.check()
             if time.monotonic() >= next_status:
                 next_status += STATUS_PERIOD_S
                 alive = watcher.alive
                 restarts = sum(c.restarts for c in supervisor.children)
-                line = " ".join(f"{n}:{'up' if n in alive else 'DOWN'}" for n in expected)
+                line = " ".join(
+                    f"{n}:{'HUNG' if n in guard.flagged else 'up' if n in alive else 'DOWN'}" for n in expected
+                )
                 print(f"navstack up: {line} restarts={restarts}", file=sys.stderr, flush=True)
             stop.wait(0.1)
     finally:

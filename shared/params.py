@@ -143,6 +143,9 @@ class TrackerParams(_Section):
     kp_xy: float = Field(1.0, ge=0.0, description="position correction gain [1/s]")
     kp_yaw: float = Field(1.0, ge=0.0, description="yaw correction gain [1/s]")
     stale_after_s: float = Field(0.5, gt=0.0, description="plan, pose or scan older than this: command zero [s]")
+    path_margin_s: float = Field(
+        0.5, gt=0.0, description="a path older than planner.period_s plus this is stale: no plan, zero command [s]"
+    )
 
 
 class RobotLimits(_Section):
@@ -165,6 +168,24 @@ class RobotParams(_Section):
         return Footprint(length_m=self.length_m, width_m=self.width_m, margin_m=self.margin_m)
 
 
+class MonitorParams(_Section):
+    """Collision monitor between the tracker and the robot: sweeps the footprint on the raw scan.
+
+    The stop distance is the footprint's ``robot.margin_m``. The horizon must cover the longest
+    stop, ``v / (2 decel) + latency`` at the fastest body point, or contacts beyond it go unseen.
+    """
+
+    horizon_s: float = Field(1.5, gt=0.0, le=10.0, description="T: how far ahead the command is swept [s]")
+    decel_mps2: float = Field(1.0, gt=0.0, le=20.0, description="braking the robot can count on [m/s^2]")
+    latency_s: float = Field(
+        0.15, ge=0.0, le=2.0, description="command to braking delay: one tick plus the plant lag [s]"
+    )
+    min_points: int = Field(3, ge=1, le=1000, description="returns needed in the stop distance for a contact")
+    blind_fraction: float = Field(
+        0.25, gt=0.0, lt=1.0, description="a scan with fewer returns than this times the usual count is no scan"
+    )
+
+
 class StackParams(_Section):
     """Everything a stack instance reads from its params file."""
 
@@ -175,6 +196,7 @@ class StackParams(_Section):
     tracker: TrackerParams = TrackerParams()
     limits: RobotLimits = RobotLimits()
     robot: RobotParams = RobotParams()
+    monitor: MonitorParams = MonitorParams()
 
     def with_theta(self, theta: dict[str, float]) -> StackParams:
         """A copy with the tunable MPC values replaced (validated against the bounds)."""

@@ -32,6 +32,7 @@ from services.ros2_adapter.cdr import (
 )
 from services.ros2_adapter.frames import GO2_L1_EXTRINSIC
 from services.ros2_adapter.service import GO2_BASE_HEIGHT_M
+from shared.runtime.watchdog import COMMAND_TIMEOUT_S
 from shared.runtime.zenoh_config import open_session
 from shared.schemas import Goal, Header, Health, PointCloud, StackKeys, VelocityCommand, decode, encode
 from tests.conftest import REPO, peer
@@ -222,3 +223,20 @@ def test_ros_keys_map_as_the_bridge_maps_ros_names() -> None:
     assert ros_key("/fleet/go2/", "api/sport/request") == "fleet/go2/api/sport/request"
     with pytest.raises(ValueError, match="bad ROS key"):
         ros_key("/bot*", "cmd_vel")
+
+
+def test_silence_after_a_command_gives_one_zero_twist_and_stop_move_within_the_watchdog(rig: AdapterRig) -> None:
+    twists = listen(rig.session, f"{ROS_NS}/cmd_vel")
+    sport = listen(rig.session, f"{ROS_NS}/api/sport/request")
+    time.sleep(0.3)
+    sent_at = time.monotonic()
+    rig.session.put(KEYS.cmd_vel, _command(0.5, 0.1, 0.2))
+    twists.wait(lambda p: len(p) >= 2, 3.0)
+    time.sleep(1.0)  # long enough for a flood, if there were one
+    with twists.lock:
+        arrivals = [(at - sent_at, decode_twist(p)) for at, p in twists.samples]
+    assert [(t.vx, t.vy, t.omega) for _, t in arrivals] == pytest.approx([(0.5, 0.1, 0.2), (0.0, 0.0, 0.0)])
+    assert arrivals[1][0] < COMMAND_TIMEOUT_S + 0.1  # the zero came within the watchdog (+ one check period)
+    requests = [decode_sport_request(p) for p in sport.payloads()]
+    assert [r.api_id for r in requests] == [SPORT_API_MOVE, SPORT_API_STOP_MOVE]
+    assert decode(rig.health.wait(lambda p: bool(p), 2.0)[-1], Health).counts.get("watchdog_stops", 0) >= 1

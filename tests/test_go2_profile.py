@@ -28,7 +28,7 @@ from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
 pytestmark = pytest.mark.integration
 
 KEYS = StackKeys("go2p")
-STACK = ["ros2_adapter", "odom_bridge", "mapper", "planner", "mpc", "tracker"]
+STACK = ["ros2_adapter", "odom_bridge", "mapper", "planner", "mpc", "tracker", "monitor"]
 LIMITS = load_params(REPO / "params" / "go2.toml").limits
 
 

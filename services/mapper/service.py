@@ -41,7 +41,7 @@ class MapperNode:
         self.next_graph_wall = 0.0
         shell.input("cloud", shell.keys.cloud, PointCloud)
         shell.input("pose", shell.keys.pose, Pose2D)
-        shell.input("goal", shell.keys.goal, Goal)
+        shell.input("goal", shell.keys.goal, Goal, latched=True)
         shell.on_episode(self.on_episode)
         self.cloud_ticks = ticks(0.1)
         shell.add_loop(Loop("grid", self.cloud_ticks, 0.1, {"cloud": self.cloud_ticks, "pose": 1}, self.step))

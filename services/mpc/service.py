@@ -4,6 +4,13 @@ Wraps ``MpcController`` (the NLP, built once) and ``MpcPolicy`` (hold a shifted 
 ``failure_hold_s`` after a failed solve, then publish a failed plan so the tracker stops). The
 controller is rebuilt only when an episode's params change the problem's shape; new weights
 alone are parameter values.
+
+A path older than ``planner.period_s + tracker.path_margin_s`` (the planner or mapper has died
+or frozen) is no path, and a pose or scan older than ``tracker.stale_after_s`` is none: the plan
+is a stop. The plan carries the path's and the scan's age, so the tracker can judge them again as
+the plan itself ages. Every stop drops the warm start and the reference progress, so planning
+resumes from the measured pose and velocity: a plan solved from where the robot was before a gap
+(an odom_bridge restart) would have the tracker drag it back there.
 """
 
 from __future__ import annotations
@@ -80,25 +87,31 @@ class MpcNode:
         if pose is None:
             return
         now = tick_time(tick) if tick >= 0 else time.time()
-        if cloud is None:
-            scan_age = math.inf
-        elif tick >= 0:
-            scan_age = now - cloud.header.stamp
-        else:
-            scan_age = self.shell.age_s("cloud")
+        scan_age = self._age(tick, now, "cloud", cloud)
+        path_age = self._age(tick, now, "path", path)
         header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
         x0 = np.array([pose.x, pose.y, pose.psi])
-        if path is None or not path.points or cloud is None or scan_age > self.params.tracker.stale_after_s:
-            reason = "no path" if path is None or not path.points else "no fresh scan"
+        reason = ""
+        if self._age(tick, now, "pose", pose) > self.params.tracker.stale_after_s:
+            reason = "stale pose"
+        elif path is None or not path.points:
+            reason = "no path"
+        elif path_age > self.params.planner.period_s + self.params.tracker.path_margin_s:
+            reason = f"stale path ({path_age:.1f} s old)"
+            self.shell.count("stale_paths")
+        elif cloud is None or scan_age > self.params.tracker.stale_after_s:
+            reason = "no fresh scan"
+        if reason or path is None or cloud is None:
             self.policy.reset()
-            self._publish_stop(header, reason, scan_age)
+            self.controller.reset()
+            self._publish_stop(header, reason, scan_age, path_age)
             return
         points = filter_cloud(cloud.points, (pose.x, pose.y), self.params.grid)
         solution = self.controller.solve(x0, np.array(path.points), points, self._u_prev(pose, now))
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)
         if plan is None:
-            self._publish_stop(header, f"solver failed: {solution.status}", scan_age, solution.solve_ms)
+            self._publish_stop(header, f"solver failed: {solution.status}", scan_age, path_age, solution.solve_ms)
             return
         message = MpcPlan(
             header=header,
@@ -113,11 +126,20 @@ class MpcNode:
             success=True,
             held=not solution.success,
             scan_age_s=min(scan_age, 1e6),
+            path_age_s=min(path_age, 1e6),
         )
         self.last_plan = message
         self.shell.publish(self.shell.keys.plan, message)
 
-    def _publish_stop(self, header: Header, reason: str, scan_age: float, solve_ms: float = 0.0) -> None:
+    def _age(self, tick: int, now: float, name: str, message: Pose2D | PathMsg | PointCloud | None) -> float:
+        """Age of an input [s]: by its stamp in lock-step, by its arrival in real time."""
+        if message is None:
+            return math.inf
+        return now - message.header.stamp if tick >= 0 else self.shell.age_s(name)
+
+    def _publish_stop(
+        self, header: Header, reason: str, scan_age: float, path_age: float, solve_ms: float = 0.0
+    ) -> None:
         """A plan with success False: the tracker commands zero on it, and downstream sees why."""
         self.last_plan = None
         self.shell.publish(
@@ -133,6 +155,7 @@ class MpcNode:
                 cost=0.0,
                 success=False,
                 scan_age_s=min(scan_age, 1e6),
+                path_age_s=min(path_age, 1e6),
             ),
         )
 

@@ -1,10 +1,14 @@
-"""tracker service: MPC plan + pose in, body-frame ``<ns>/control/cmd_vel`` out at 20 Hz.
+"""tracker service: MPC plan + pose in, body-frame ``<ns>/control/cmd_raw`` out at 20 Hz.
+
+The collision monitor (``services.monitor``) checks each command and passes it on to
+``<ns>/control/cmd_vel``; nothing here reaches the robot directly.
 
 Its own process so that an MPC solve never delays a command in real time. Zero is commanded
-whenever the plan, the pose or the scan behind the plan is older than ``stale_after_s`` (in
-lock-step measured in sim time, in real time by arrival on this host's clock) or the MPC
-published a stop. After inputs stop, one zero command is sent and then the tracker stays silent
-(real time) until they return, so a robot bridge sees an explicit stop, not a flood.
+whenever the plan, the pose or the scan behind the plan is older than ``stale_after_s``, or the
+path behind the plan older than ``planner.period_s + path_margin_s`` (in lock-step measured in
+sim time, in real time by arrival on this host's clock), or the MPC published a stop. After
+inputs stop, one zero command is sent and then the tracker stays silent (real time) until they
+return, so a robot bridge sees an explicit stop, not a flood.
 """
 
 from __future__ import annotations
@@ -56,7 +60,7 @@ class TrackerNode:
 
     def _publish(self, stamp: float, tick: int, command: tuple[float, float, float], reason: str) -> None:
         self.shell.publish(
-            self.shell.keys.cmd_vel,
+            self.shell.keys.cmd_raw,
             VelocityCommand(
                 header=Header(stamp=stamp, tick=tick, episode=self.shell.episode, frame_id="base_link"),
                 vx=command[0],
@@ -71,7 +75,10 @@ class TrackerNode:
         plan: MpcPlan | None = inputs.get("plan")
         params = self.shell.params
         plan_age, pose_age, scan_age = self._ages(tick, pose, plan)
-        usable = plan is not None and plan.success and pose is not None
+        path_stale = (
+            plan is not None and plan.path_age_s + plan_age > params.planner.period_s + params.tracker.path_margin_s
+        )
+        usable = plan is not None and plan.success and pose is not None and not path_stale
         command = command_or_stop(
             plan.states if usable and plan else None,
             plan.controls if usable and plan else None,
@@ -89,6 +96,8 @@ class TrackerNode:
                 reason = "no plan or pose"
             elif not plan.success:
                 reason = f"mpc: {plan.status}"
+            elif path_stale:
+                reason = "stale path"
             else:
                 reason = "stale input"
         if tick < 0 and reason and self.stopped:

@@ -3,7 +3,9 @@
 Checks every grid (10 Hz) and replans with ``plan_step`` once per ``planner.period_s`` (1 Hz),
 or at once when the goal changes, there is no path, or the current path runs into a cell the new
 grid shows blocked. Between replans it republishes the current path, so every loop downstream
-always has a path of its tick.
+always has a path of its tick. A republished path says "still valid on this grid", so a grid or
+pose older than ``tracker.stale_after_s`` (a dead or frozen mapper, in real time) gives an empty
+path instead: the MPC must not drive on a map nobody is updating.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 from services.mapper.grid import OccupancyGrid
 from services.planner.astar import path_blocked
 from services.planner.rolling import plan_step
-from shared.runtime.clock import ticks
+from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PathMsg, Pose2D
 
@@ -39,7 +41,7 @@ class PlannerNode:
         shell.input("pose", shell.keys.pose, Pose2D)
         shell.input("grid", shell.keys.grid, OccupancyGridMsg)
         shell.input("graph", shell.keys.graph, NavGraphMsg)
-        shell.input("goal", shell.keys.goal, Goal)
+        shell.input("goal", shell.keys.goal, Goal, latched=True)
         shell.on_episode(self.on_episode)
         grid_ticks = ticks(0.1)
         shell.add_loop(
@@ -76,6 +78,16 @@ class PlannerNode:
         header = Header(stamp=now, tick=tick, episode=self.shell.episode, frame_id="map")
         if goal is None or goal.cancel:
             reason = "goal cancelled" if goal is not None else "no goal"
+            self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason=reason))
+            return
+        if tick < 0:
+            ages = {"grid": self.shell.age_s("grid"), "pose": self.shell.age_s("pose")}
+        else:
+            ages = {"grid": tick_time(tick) - now, "pose": tick_time(tick) - pose.header.stamp}
+        old = [name for name, age in ages.items() if age > params.tracker.stale_after_s]
+        if old:
+            self.shell.count("stale_inputs")
+            reason = f"stale {' and '.join(old)}"
             self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason=reason))
             return
         grid = grid_from_message(grid_msg, params.grid.p_thresh)

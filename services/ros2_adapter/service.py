@@ -16,7 +16,9 @@ process turns them into the stack's messages and back:
   limits, the last line of defence, and sent as geometry_msgs/Twist on ``cmd_vel`` on a
   real-time, express publisher that drops rather than queues under congestion; with
   ``--sport-api`` also as a Go2 sport Move request (StopMove for a zero command) on
-  ``api/sport/request``.
+  ``api/sport/request``. A watchdog sends one zero Twist (and StopMove) when no fresh command
+  has come for ``COMMAND_TIMEOUT_S`` (0.25 s), then stays silent until commands return: the
+  robot stops by itself whichever process upstream dies or freezes.
 
 Cloud z is the height above the ground: the extrinsic is taken to the body's ground projection
 by adding ``--base-height``, so the mapper's ground and height filters apply as in the sim.
@@ -45,7 +47,9 @@ from services.ros2_adapter.cdr import (
 )
 from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, PoseHistory, SensorExtrinsic, cloud_to_odom
 from shared.params import RobotLimits
-from shared.runtime.service import ServiceShell, main_for
+from shared.runtime.clock import TICK_S
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.watchdog import CommandWatchdog
 from shared.schemas import Goal, Header, PointCloud, VelocityCommand
 from shared.schemas.keys import check_namespace
 
@@ -149,7 +153,9 @@ class Ros2Adapter:
         shell.subscribe_raw(ros_key(ros_ns, extra.get("odom_key") or ODOM_KEY), self.on_odometry)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("cloud_key") or CLOUD_KEY), self.on_cloud)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
+        self.watchdog = CommandWatchdog()
         shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
+        shell.add_loop(Loop("watchdog", 1, TICK_S, {}, self.watch, wall_only=True))
         shell.on_close(self.stop_robot)
 
     def _realtime_publisher(self, key: str) -> zenoh.Publisher:
@@ -239,14 +245,22 @@ class Ros2Adapter:
 
     def stop_robot(self) -> None:
         """On shutdown: a zero Twist (and StopMove) so the robot never coasts on the last command."""
-        self.on_command(
-            VelocityCommand(header=Header(stamp=time.time()), vx=0.0, vy=0.0, omega=0.0, reason="adapter shutting down")
-        )
+        self._send(0.0, 0.0, 0.0)
+
+    def watch(self, _tick: int, _inputs: dict[str, object]) -> None:
+        """No fresh command for COMMAND_TIMEOUT_S: one zero Twist (and StopMove), then silence."""
+        if self.watchdog.expired(time.monotonic()):
+            self.shell.count("watchdog_stops")
+            self._send(0.0, 0.0, 0.0)
 
     def on_command(self, command: VelocityCommand) -> None:
+        self.watchdog.feed(time.monotonic())
         vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.shell.params.limits)
         if (vx, vy, omega) != (command.vx, command.vy, command.omega):
             self.shell.count("clipped")
+        self._send(vx, vy, omega)
+
+    def _send(self, vx: float, vy: float, omega: float) -> None:
         self.twist_pub.put(encode_twist(vx, vy, omega))
         self.shell.count("twists")
         if self.sport_pub is None:

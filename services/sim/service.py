@@ -12,7 +12,10 @@ errors, LiDAR and extra traffic; an unknown name is refused with an error reply.
 3. lock-step: wait for ``cmd_vel`` stamped k, then step the body; a stack that does not answer
    within ``--stall-timeout`` seconds of wall clock ends the episode as a stack failure.
    Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
-   than 0.5 s).
+   than ``COMMAND_TIMEOUT_S``, 0.25 s).
+
+``cmd_vel`` comes from the collision monitor; the commands it slowed or stopped are counted per
+episode (``EpisodeResult.monitor_interventions``).
 
 With ``--mode live`` (``navstack up --profile sim``) there are no episodes: the robot stands at
 ``--start`` (default: the world's first spawn or task start) and the world runs in real time until
@@ -57,6 +60,7 @@ from shared.geometry import parse_pose
 from shared.params import ParamsError, StackParams, parse_params
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.watchdog import CommandWatchdog
 from shared.schemas import (
     Clock,
     EpisodeRequest,
@@ -77,7 +81,6 @@ from shared.schemas import (
 from shared.schemas.keys import STACK_SERVICES
 
 READY_TIMEOUT_S = 20.0
-REALTIME_CMD_TIMEOUT_S = 0.5
 MPC_PERIOD_TICKS = ticks(0.1)  # the MPC plans every this many ticks (10 Hz, paper section III.D)
 LIVE_WORLD = "E2"  # the live world when none is named
 LAST_PLAN_TIMEOUT_S = 0.5  # lock-step: wall clock to wait for the plan of the episode's last MPC tick
@@ -111,6 +114,8 @@ class SimNode:
         self.shell = shell
         self.stall_timeout_s: float = shell.options.extra.get("stall_timeout") or 5.0
         self.episode = 0
+        self.interventions = 0  # of the running episode
+        self._watchdog = CommandWatchdog()
         self._worlds: dict[str, World] = {}
         self._sim: Simulator | None = None
         self._sim_key: tuple[str, str, Footprint] | None = None
@@ -220,6 +225,7 @@ class SimNode:
         waiting = set(STACK_SERVICES)
         deadline = time.monotonic() + READY_TIMEOUT_S
         while waiting:
+            self.shell.beat()
             try:
                 ready = decode(self._ready.get(timeout=max(0.0, deadline - time.monotonic())), Ready)
             except queue.Empty:
@@ -238,6 +244,7 @@ class SimNode:
     def _await_command(self, tick: int, episode: int) -> VelocityCommand:
         deadline = time.monotonic() + self.stall_timeout_s
         while not self.shell.stopping:
+            self.shell.beat()
             try:
                 payload = self._commands.get(timeout=min(0.2, max(0.0, deadline - time.monotonic())))
             except queue.Empty:
@@ -265,7 +272,8 @@ class SimNode:
                     current = self._bridge.command(payload)
                 else:
                     current = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
-                self._command_arrival = time.monotonic()
+                    self.interventions += bool(current.intervention)
+                self._watchdog.feed(time.monotonic())
             except MessageError as error:
                 self.shell.bad_messages += 1
                 self.shell.report_error(str(error))
@@ -316,6 +324,7 @@ class SimNode:
             task = world.task(request.task)
         task = self._plant_task(world, task, plant, adhoc=bool(request.goals))
         self.episode += 1
+        self.interventions = 0
         episode = self.episode
         lockstep = self.shell.lockstep
         wall_start = time.monotonic()
@@ -381,6 +390,7 @@ class SimNode:
             mpc_solve_ms=solve_ms,
             mpc_cost=costs,
             wall_s=time.monotonic() - wall_start,
+            monitor_interventions=self.interventions,
             trajectory=[tuple(p) for p in np.asarray(outcome.trajectory).tolist()] if request.record_trace else [],
             trajectory_digest=series_digest(outcome.trajectory),
             command_digest=series_digest(outcome.commands),
@@ -403,7 +413,7 @@ class SimNode:
         self._live_tick = 0
         self._live_command: VelocityCommand | None = None
         self._live_contact = False
-        self._command_arrival = -math.inf
+        self._watchdog = CommandWatchdog()
         self.shell.add_loop(Loop("live", 1, TICK_S, {}, self._live_step))
 
     def _live_step(self, _tick: int, _inputs: dict[str, object]) -> None:
@@ -421,7 +431,7 @@ class SimNode:
             )
         self.shell.publish(keys.clock, Clock(tick=tick, t=tick_time(tick), episode=0))
         self._live_command = self._newest_command(self._live_command)
-        if time.monotonic() - self._command_arrival > REALTIME_CMD_TIMEOUT_S:
+        if not self._watchdog.fresh(time.monotonic()):
             self._live_command = None
         command = self._live_command
         contact = sim.step((command.vx, command.vy, command.omega) if command else (0.0, 0.0, 0.0), TICK_S)
@@ -441,7 +451,7 @@ class SimNode:
         cloud_every = ticks(0.1)
         goal_sent = -1
         command: VelocityCommand | None = None
-        self._command_arrival = -math.inf
+        self._watchdog = CommandWatchdog()
         wall0 = time.monotonic()
         bridge = self._bridge
         if bridge is not None:
@@ -492,15 +502,17 @@ class SimNode:
                     )
             if bridge is None:
                 self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
+            self.shell.beat()
             if lockstep:
                 command = self._await_command(tick, episode)
+                self.interventions += bool(command.intervention)
             else:
                 if bridge is not None:
                     bridge.wait(odom, t, t + TICK_S)  # 50 Hz odometry meanwhile
                 else:
                     time.sleep(max(0.0, wall0 + t + TICK_S - time.monotonic()))
                 command = self._newest_command(command)
-                if time.monotonic() - self._command_arrival > REALTIME_CMD_TIMEOUT_S:
+                if not self._watchdog.fresh(time.monotonic()):
                     command = None
             cmd = (command.vx, command.vy, command.omega) if command is not None else (0.0, 0.0, 0.0)
             collided = sim.step(cmd, TICK_S)

@@ -12,6 +12,10 @@ everything that is not the algorithm:
   inputs of that tick, never on timing.
 - ``EpisodeStart`` from the sim resets loops and inputs, applies the episode's params, and is
   answered with ``Ready`` so the sim starts tick 0 only when every service has dropped its state.
+- A ``latched`` input (the goal) survives restarts: each holder answers a query for its newest
+  message, and a (re)started service asks for it once, so it need not wait for the next change.
+- Liveliness is declared last, in ``run``, when every subscriber and queryable is: a token means
+  the service is reachable.
 - SIGINT/SIGTERM stop the loop; the session closes within the 2 s budget.
 """
 
@@ -100,6 +104,8 @@ class Loop:
     ``needs`` maps input names to their producer's period in ticks; in lock-step the loop runs for
     tick k only when each of them has arrived for tick ``k - k % period``. ``step`` gets the tick
     (-1 on the wall clock) and the inputs (in real time: whatever has arrived so far).
+    A ``wall_only`` loop (a watchdog) runs on the wall clock in both modes and is never part of
+    the tick schedule; in lock-step it must not change what the service computes.
     """
 
     name: str
@@ -107,6 +113,7 @@ class Loop:
     period_s: float
     needs: dict[str, int]
     step: Callable[[int, dict[str, Any]], None]
+    wall_only: bool = False
     next_tick: int = 0
     next_wall: float = 0.0
 
@@ -145,6 +152,8 @@ class ServiceShell:
         self.counts: Counter[str] = Counter()
         self.bad_messages = 0
         self.last_error = ""
+        self.heartbeat = 0
+        self._loop_counts: Counter[str] = Counter()
         self._started = time.monotonic()
         self._rates: dict[str, RateMeter] = {}
         self._inbox: queue.SimpleQueue[tuple[str, bytes, Callable[[bytes, str], None]]] = queue.SimpleQueue()
@@ -155,10 +164,11 @@ class ServiceShell:
         self._by_tick: dict[str, dict[int, Any]] = {}
         self._episode_handlers: list[Callable[[EpisodeStart], None]] = []
         self._close_handlers: list[Callable[[], None]] = []
+        self._latched: dict[str, Callable[[bytes, str], None]] = {}
         self._subscribers: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.session = session or open_session("peer", options.connect, config_file=options.zenoh_config)
-        self._token = self.session.liveliness().declare_token(self.keys.alive(name))
+        self._token: Any = None  # declared in run(), once every endpoint of the service is
         self._health_pub = self.session.declare_publisher(self.keys.health(name))
         self.subscribe(self.keys.episode_start, EpisodeStart, self._on_episode_start)
 
@@ -191,8 +201,19 @@ class ServiceShell:
 
         self._subscribers.append(self.session.declare_queryable(key, callback))
 
-    def input(self, name: str, key: str, model: type[M], on_message: Callable[[M], None] | None = None) -> None:
-        """Declare a named loop input fed from ``key`` (kept by tick in lock-step)."""
+    def input(
+        self,
+        name: str,
+        key: str,
+        model: type[M],
+        on_message: Callable[[M], None] | None = None,
+        latched: bool = False,
+    ) -> None:
+        """Declare a named loop input fed from ``key`` (kept by tick in lock-step).
+
+        ``latched``: serve the newest message on ``keys.latched(name, service)`` and, on start, take
+        the newest that any other holder serves (unless a live one has arrived first).
+        """
 
         def store(message: M) -> None:
             header = getattr(message, "header", None)
@@ -213,6 +234,22 @@ class ServiceShell:
                 self._run_ready_loops()
 
         self.subscribe(key, model, store)
+        if latched:
+            own = self.keys.latched(name, self.name)
+
+            def answer(query: zenoh.Query) -> None:
+                if name in self._latest:
+                    query.reply(own, encode(self._latest[name]))
+
+            def restore(payload: bytes, key_expr: str) -> None:
+                message = decode(payload, model, key_expr)
+                held = self._latest.get(name)
+                if held is None or _stamp(held) < _stamp(message):
+                    self.count(f"latched_{name}")
+                    store(message)
+
+            self.queryable(own, answer)
+            self._latched[name] = restore
 
     def publish(self, key: str, message: Message) -> None:
         publisher = self._publishers.get(key)
@@ -246,6 +283,11 @@ class ServiceShell:
 
     def mark(self, loop_name: str) -> None:
         self._rates.setdefault(loop_name, RateMeter()).mark()
+        self._loop_counts[loop_name] += 1
+
+    def beat(self) -> None:
+        """One more turn of work: a handler that runs long (the sim's episode) calls it per step."""
+        self.heartbeat += 1
 
     def report_error(self, what: str) -> None:
         self.last_error = what
@@ -261,6 +303,8 @@ class ServiceShell:
             counts=dict(self.counts),
             bad_messages=self.bad_messages,
             last_error=self.last_error,
+            heartbeat=self.heartbeat,
+            loop_counts=dict(self._loop_counts),
         )
 
     # --- episodes and lock-step ---------------------------------------------------------------------
@@ -300,6 +344,8 @@ class ServiceShell:
         while progressed:
             progressed = False
             for loop in self._loops:
+                if loop.wall_only:
+                    continue
                 inputs = self._inputs_for(loop, loop.next_tick)
                 if inputs is None:
                     continue
@@ -322,6 +368,8 @@ class ServiceShell:
         now = time.monotonic()
         wait = 0.1
         for loop in self._loops:
+            if self.lockstep and not loop.wall_only:
+                continue
             if now >= loop.next_wall:
                 loop.next_wall = max(loop.next_wall + loop.period_s, now)
                 self._step(loop, -1, dict(self._latest))
@@ -339,6 +387,7 @@ class ServiceShell:
 
     def process_one(self, timeout_s: float) -> bool:
         """Handle one inbox item (if any arrives within ``timeout_s``); False on timeout."""
+        self.beat()
         try:
             key, payload, dispatch = self._inbox.get(timeout=timeout_s)
         except queue.Empty:
@@ -351,6 +400,13 @@ class ServiceShell:
             self.report_error(str(error))
         return True
 
+    def _queue_replies(self, handler: Callable[[bytes, str], None]) -> Callable[[zenoh.Reply], None]:
+        def callback(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self._inbox.put((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), handler))
+
+        return callback
+
     def request_stop(self, *_: object) -> None:
         self._stop.set()
 
@@ -362,14 +418,18 @@ class ServiceShell:
         """Serve until SIGINT/SIGTERM."""
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
+        for name, restore in self._latched.items():
+            self.session.get(self.keys.latched_all(name), self._queue_replies(restore), timeout=2.0)
+        # Liveliness last: whoever takes the token for "ready" finds every subscriber and
+        # queryable of this service declared (in order, on the same session).
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
         threading.Thread(target=self._health_thread, name="health", daemon=True).start()
         self.log.info(
             "%s up under %s/ (%s)", self.name, self.keys.namespace, "lock-step" if self.lockstep else "real time"
         )
         try:
             while not self._stop.is_set():
-                wait = 0.1 if self.lockstep else self._run_due_wall_loops()
-                self.process_one(wait)
+                self.process_one(self._run_due_wall_loops())
         finally:
             self.close()
 
@@ -382,10 +442,16 @@ class ServiceShell:
                 self.log.warning("close handler failed: %s", error)
         self._close_handlers.clear()
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
             self.session.close()
         except Exception as error:  # closing twice or after a router loss is harmless
             self.log.debug("close: %s", error)
+
+
+def _stamp(message: Any) -> float:
+    header = getattr(message, "header", None)
+    return float(header.stamp) if header is not None else -float("inf")
 
 
 def main_for(

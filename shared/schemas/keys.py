@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass
 
 DEFAULT_NAMESPACE = "nav"
-SERVICES = ("sim", "odom_bridge", "mapper", "planner", "mpc", "tracker")
+SERVICES = ("sim", "odom_bridge", "mapper", "planner", "mpc", "tracker", "monitor")
 STACK_SERVICES = SERVICES[1:]  # the services a lock-step sim waits for
 _SEGMENT = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 
@@ -72,6 +72,11 @@ class StackKeys:
         return self._key("control/plan")
 
     @property
+    def cmd_raw(self) -> str:
+        """The tracker's command, before the collision monitor has checked it."""
+        return self._key("control/cmd_raw")
+
+    @property
     def cmd_vel(self) -> str:
         return self._key("control/cmd_vel")
 
@@ -98,6 +103,13 @@ class StackKeys:
     @property
     def episode_result(self) -> str:
         return self._key("sim/result")
+
+    def latched(self, name: str, service: str) -> str:
+        """Queryable of ``service`` answering with the newest message of its input ``name``."""
+        return self._key(f"latched/{name}/{service}")
+
+    def latched_all(self, name: str) -> str:
+        return self._key(f"latched/{name}/*")
 
     def alive(self, service: str) -> str:
         return self._key(f"alive/{service}")

@@ -176,6 +176,7 @@ class MpcPlan(Message):
     success: bool
     held: bool = Field(False, description="a shifted previous plan standing in after a failed solve")
     scan_age_s: float = Field(0.0, ge=0.0, description="age of the cloud the plan avoided, at solve time [s]")
+    path_age_s: float = Field(0.0, ge=0.0, description="age of the path the plan followed, at solve time [s]")
 
 
 class VelocityCommand(Message):
@@ -186,10 +187,18 @@ class VelocityCommand(Message):
     vy: FiniteFloat
     omega: FiniteFloat
     reason: str = Field("", description="why the command is zero, when it is a stop")
+    intervention: Literal["", "slow", "stop"] = Field(
+        "", description="what the collision monitor did to the tracker's command: '' passed unchanged"
+    )
 
 
 class Health(Message):
-    """Periodic report of one service: loop rates, message counts, the last error."""
+    """Periodic report of one service: loop rates, message counts, the last error.
+
+    ``heartbeat`` counts turns of the service's main loop (and ticks of a running episode): a
+    supervisor that sees it stand still while the process lives flags the service as hung. The
+    supervisor's own report (service ``supervisor``) lists those in ``hung``.
+    """
 
     service: str
     pid: int
@@ -199,6 +208,9 @@ class Health(Message):
     counts: dict[str, int] = {}
     bad_messages: int = 0
     last_error: str = ""
+    heartbeat: int = Field(0, ge=0, description="main-loop turns since start")
+    loop_counts: dict[str, int] = Field(default_factory=dict, description="runs of each loop since start")
+    hung: list[str] = Field(default_factory=list, description="supervisor only: services flagged as hung")
 
 
 class ProcessStatus(BaseModel):
@@ -206,6 +218,7 @@ class ProcessStatus(BaseModel):
     name: str
     pid: int | None = Field(description="None while the process is down")
     restarts: int = Field(ge=0)
+    hung: bool = Field(False, description="its heartbeat stood still: killed, not yet beating again")
 
 
 class SupervisorStatus(Message):
@@ -285,6 +298,7 @@ class EpisodeResult(Message):
         default=[], description="(t [s], objective) of each accepted MPC plan, in order"
     )
     wall_s: float
+    monitor_interventions: int = Field(0, ge=0, description="commands the collision monitor slowed or stopped")
     trajectory: list[tuple[float, float, float, float]] = Field(default=[], description="t, x, y, yaw")
     trajectory_digest: str = Field(
         pattern=SHA256_HEX, description="series_digest of the (t, x, y, yaw) of every tick, recorded or not"

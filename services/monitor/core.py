@@ -1,0 +1,151 @@
+"""Collision monitor core: slow or stop a velocity command so that the footprint stays clear.
+
+In the spirit of Nav2's collision_monitor (its "approach" behaviour), and independent of the MPC:
+the robot's footprint is swept along the command, held constant for ``horizon_s`` (the exact arc
+of ``shared.footprint.sweep_poses``), through the newest raw scan. A swept pose is a contact when
+at least ``min_points`` returns lie within the stop distance (the footprint's margin) of the body,
+or nearer than the body's clearance now when it is already inside the margin: a single stray
+return is no obstacle, and a command that keeps its distance or moves away from something
+already close (sliding along it, backing off) is never held.
+
+The command is then scaled down, never up or round: the same arc at a fraction k of the speed,
+chosen so that the fastest point of the body (speed |v| + |omega| R, R the circumscribed radius)
+can stop, after ``latency_s`` and at ``decel_mps2``, within the path it has left before the
+contact. A contact on the very next swept pose stops the robot. k is in [0, 1], so no component
+grows and none changes sign.
+
+Blindness: a scan with no finite returns in range, or with far fewer than the sensor usually
+gives (``BlindCheck``), is no scan at all; the service then commands zero.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from shared.footprint import Footprint, sweep_poses
+from shared.params import MonitorParams
+
+FloatArray = NDArray[np.float64]
+Command = tuple[float, float, float]
+Action = Literal["", "slow", "stop"]
+SWEEP_DT_S = 0.05  # step of the swept poses [s]: a body point at 1.5 m/s moves 7.5 cm, well under the body
+APPROACH_EPS_M = 1e-3  # a return counts only when the sweep brings the body nearer than this [m]
+BLIND_HISTORY = 20  # scans that make up the sensor's usual count
+BLIND_MIN_HISTORY = 5  # before this many good scans, only an empty scan is blind
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the monitor makes of one command."""
+
+    command: Command
+    action: Action  # "" passed unchanged, "slow" scaled down, "stop" zeroed
+    time_to_contact_s: float  # along the command as given; inf when none within the horizon
+    scale: float  # the factor applied, in [0, 1]
+
+
+def obstacle_points(
+    points: ArrayLike, pose: ArrayLike, reach_m: float, ground_z_m: float, max_z_m: float
+) -> FloatArray:
+    """The (M, 2) world-frame returns that can touch the body: finite, between the ground and
+    overhead heights, within ``reach_m`` [m] of the robot horizontally."""
+    cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
+    finite = np.all(np.isfinite(cloud), axis=1)
+    cloud = cloud[finite]
+    keep = (
+        (cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m) & (np.hypot(cloud[:, 0] - x, cloud[:, 1] - y) <= reach_m)
+    )
+    return cloud[keep, :2]
+
+
+def reach_m(command: Command, footprint: Footprint, params: MonitorParams) -> float:
+    """How far from the robot's centre the swept body can get within the horizon [m]."""
+    return footprint.circumscribed_radius_m + footprint.margin_m + math.hypot(command[0], command[1]) * params.horizon_s
+
+
+def stoppable_speed(path_m: float, decel_mps2: float, latency_s: float) -> float:
+    """Highest speed [m/s] that stops within ``path_m``: v * latency + v^2 / (2 decel) <= path."""
+    if path_m <= 0.0:
+        return 0.0
+    at = decel_mps2 * latency_s
+    return -at + math.sqrt(at * at + 2.0 * decel_mps2 * path_m)
+
+
+def check_command(
+    command: Command, pose: ArrayLike, points_xy: ArrayLike, footprint: Footprint, params: MonitorParams
+) -> Decision:
+    """The command the robot may have at ``pose`` (world x, y, yaw) among world returns (n, 2)."""
+    vx, vy, omega = (float(c) for c in command)
+    if not all(math.isfinite(c) for c in (vx, vy, omega)):
+        return Decision((0.0, 0.0, 0.0), "stop", 0.0, 0.0)
+    if vx == 0.0 and vy == 0.0 and omega == 0.0:
+        return Decision((0.0, 0.0, 0.0), "", math.inf, 1.0)
+    points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    poses = sweep_poses(pose, (vx, vy, omega), params.horizon_s, SWEEP_DT_S)
+    distances = footprint.clearance_matrix(poses, points)  # (m, n) [m]
+    distances = distances[:, distances[0] >= 0.0]  # returns inside the body now are its own
+    # A contact is min_points returns nearer than the stop distance, or than the body is now when
+    # it is already nearer: moving along or away from something close is never held.
+    limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
+    contacts = np.nonzero((distances[1:] < limit).sum(axis=1) >= params.min_points)[0]
+    if contacts.size == 0:
+        return Decision((vx, vy, omega), "", math.inf, 1.0)
+    time_to_contact = float(contacts[0]) * SWEEP_DT_S  # the last swept pose still clear
+    fastest = math.hypot(vx, vy) + abs(omega) * footprint.circumscribed_radius_m  # [m/s]
+    allowed = stoppable_speed(fastest * time_to_contact, params.decel_mps2, params.latency_s)
+    scale = min(1.0, allowed / fastest)
+    if scale >= 1.0:
+        return Decision((vx, vy, omega), "", time_to_contact, 1.0)
+    if scale <= 0.0:
+        return Decision((0.0, 0.0, 0.0), "stop", time_to_contact, 0.0)
+    return Decision((vx * scale, vy * scale, omega * scale), "slow", time_to_contact, scale)
+
+
+def clearance_of(distances: FloatArray, min_points: int) -> float:
+    """The body's clearance as the monitor counts it: the ``min_points``-th nearest return [m]."""
+    if len(distances) < min_points:
+        return math.inf
+    return float(np.partition(distances, min_points - 1)[min_points - 1])
+
+
+def usable_returns(points: ArrayLike, pose: ArrayLike, max_range_m: float) -> int:
+    """Finite returns within ``max_range_m`` [m] of the robot horizontally (the ground included)."""
+    cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
+    finite = cloud[np.all(np.isfinite(cloud), axis=1)]
+    return int(np.count_nonzero(np.hypot(finite[:, 0] - x, finite[:, 1] - y) <= max_range_m))
+
+
+class BlindCheck:
+    """Whether a scan is too sparse to trust: none in range, or under ``fraction`` of the usual count.
+
+    The usual count is the median of the last good scans of the episode, so it follows the sensor
+    and the place (a scan in the open has fewer returns than one among shelves).
+    """
+
+    def __init__(self, fraction: float) -> None:
+        self.fraction = fraction
+        self._counts: deque[int] = deque(maxlen=BLIND_HISTORY)
+
+    def reset(self) -> None:
+        self._counts.clear()
+
+    @property
+    def usual(self) -> float:
+        return float(np.median(self._counts)) if self._counts else math.nan
+
+    def blind(self, count: int) -> bool:
+        """Judge one scan's usable return count; good scans update the usual count."""
+        if count <= 0:
+            return True
+        if len(self._counts) >= BLIND_MIN_HISTORY and count < self.fraction * self.usual:
+            return True
+        self._counts.append(count)
+        return False

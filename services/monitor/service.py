@@ -1,0 +1,166 @@
+"""monitor service: ``<ns>/control/cmd_raw`` + raw cloud + pose in, ``<ns>/control/cmd_vel`` out.
+
+The collision monitor is the only publisher of ``cmd_vel``: the tracker's command reaches the
+robot only through it, so when this process is not running the robot gets no command at all (the
+sim and the robot adapter then zero it within ``COMMAND_TIMEOUT_S``), never an unchecked one.
+Each command is checked against the newest raw scan (``services.monitor.core``), not the grid or
+the MPC's model, and marked with what was done to it (``VelocityCommand.intervention``), which
+the sim counts per episode.
+
+Zero is commanded when the scan is blind (no usable returns, or far fewer than usual: logged once
+per stretch of blindness, at most every ``BLIND_LOG_EVERY_S``) or when the pose or scan is older
+than ``tracker.stale_after_s``. In lock-step the monitor runs on every tick (it needs the
+command, pose and cloud of that tick); in real time it checks each command as it arrives, and a
+watchdog sends one zero when commands stop for ``COMMAND_TIMEOUT_S``, then stays silent.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+from services.monitor.core import BlindCheck, Decision, check_command, obstacle_points, reach_m, usable_returns
+from shared.runtime.clock import TICK_S, tick_time, ticks
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.watchdog import COMMAND_TIMEOUT_S, CommandWatchdog
+from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
+
+BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
+
+
+class MonitorNode:
+    def __init__(self, shell: ServiceShell) -> None:
+        self.shell = shell
+        self.blind_check = BlindCheck(shell.params.monitor.blind_fraction)
+        self.judged_cloud: PointCloud | None = None
+        self.cloud_blind = False
+        self.blind_logged_at = -math.inf
+        self.watchdog = CommandWatchdog(COMMAND_TIMEOUT_S)
+        shell.input("pose", shell.keys.pose, Pose2D)
+        shell.input("cloud", shell.keys.cloud, PointCloud)
+        shell.input("cmd_raw", shell.keys.cmd_raw, VelocityCommand, on_message=self.on_command)
+        shell.on_episode(self.on_episode)
+        shell.on_close(self.stop_robot)
+        shell.add_loop(Loop("monitor", 1, TICK_S, {"cmd_raw": 1, "pose": 1, "cloud": ticks(0.1)}, self.step))
+        shell.add_loop(Loop("watchdog", 1, TICK_S, {}, self.watch, wall_only=True))
+
+    def on_episode(self, _: EpisodeStart) -> None:
+        self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)
+        self.judged_cloud = None
+        self.cloud_blind = False
+
+    # --- checking ---------------------------------------------------------------------------
+
+    def _blind(self, cloud: PointCloud, pose: Pose2D) -> bool:
+        """Judge each cloud once (in order of use), so lock-step stays a function of the inputs."""
+        if cloud is not self.judged_cloud:
+            self.judged_cloud = cloud
+            count = usable_returns(cloud.points, (pose.x, pose.y, pose.psi), self.shell.params.grid.max_range_m)
+            blind = self.blind_check.blind(count)
+            if blind:
+                self.shell.count("blind_scans")
+                if not self.cloud_blind:
+                    self.shell.count("blind_episodes")
+                    if time.monotonic() - self.blind_logged_at >= BLIND_LOG_EVERY_S:
+                        self.blind_logged_at = time.monotonic()
+                        self.shell.report_error(
+                            f"blind: scan of {cloud.count} points has {count} usable returns "
+                            f"(usual {self.blind_check.usual:.0f}): commanding zero"
+                        )
+            elif self.cloud_blind:
+                self.shell.log.info("scan usable again (%d returns): commands pass the monitor", count)
+            self.cloud_blind = blind
+        return self.cloud_blind
+
+    def decide(
+        self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None
+    ) -> tuple[Decision, str]:
+        """The decision on one command and, for a stop, why."""
+        command = (raw.vx, raw.vy, raw.omega)
+        moving = command != (0.0, 0.0, 0.0)
+        stop = Decision((0.0, 0.0, 0.0), "stop" if moving else "", 0.0, 0.0)
+        params = self.shell.params
+        if pose is None or cloud is None:
+            return stop, "monitor: no pose or scan"
+        if tick >= 0:
+            now = tick_time(tick)
+            pose_age, cloud_age = now - pose.header.stamp, now - cloud.header.stamp
+        else:
+            pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
+        if self._blind(cloud, pose):
+            return stop, "monitor: blind scan"
+        if max(pose_age, cloud_age) > params.tracker.stale_after_s:
+            self.shell.count("stale_stops")
+            return stop, "monitor: stale pose or scan"
+        if not moving:
+            return stop, raw.reason
+        footprint = params.robot.footprint()
+        xy = obstacle_points(
+            cloud.points,
+            (pose.x, pose.y, pose.psi),
+            reach_m(command, footprint, params.monitor),
+            params.grid.ground_z_m,
+            params.grid.max_z_m,
+        )
+        decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor)
+        return decision, "monitor: contact ahead" if decision.action == "stop" else raw.reason
+
+    def forward(self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None) -> None:
+        decision, reason = self.decide(tick, raw, pose, cloud)
+        if decision.action:
+            self.shell.count("interventions")
+            self.shell.count("slowed" if decision.action == "slow" else "stopped")
+        else:
+            self.shell.count("passed")
+        vx, vy, omega = decision.command
+        self.shell.publish(
+            self.shell.keys.cmd_vel,
+            VelocityCommand(
+                header=raw.header,
+                vx=vx,
+                vy=vy,
+                omega=omega,
+                reason=reason,
+                intervention=decision.action,
+            ),
+        )
+
+    # --- scheduling -------------------------------------------------------------------------
+
+    def step(self, tick: int, inputs: dict[str, Any]) -> None:
+        """Lock-step: the command of this tick, checked on the pose and cloud of this tick."""
+        if tick >= 0:
+            self.forward(tick, inputs["cmd_raw"], inputs["pose"], inputs["cloud"])
+
+    def on_command(self, raw: VelocityCommand) -> None:
+        """Real time: each command is checked as it arrives, on the newest pose and cloud."""
+        if self.shell.lockstep:
+            return
+        self.watchdog.feed(time.monotonic())
+        self.forward(-1, raw, self.shell.latest("pose"), self.shell.latest("cloud"))
+
+    def watch(self, _tick: int, _inputs: dict[str, Any]) -> None:
+        """Real time: one zero when the tracker falls silent, then silence until it returns."""
+        if not self.shell.lockstep and self.watchdog.expired(time.monotonic()):
+            self.shell.count("watchdog_stops")
+            self._zero("monitor: no command from the tracker")
+
+    def stop_robot(self) -> None:
+        if not self.shell.lockstep:
+            self._zero("monitor shutting down")
+
+    def _zero(self, reason: str) -> None:
+        header = Header(stamp=time.time(), episode=self.shell.episode, frame_id="base_link")
+        self.shell.publish(
+            self.shell.keys.cmd_vel, VelocityCommand(header=header, vx=0.0, vy=0.0, omega=0.0, reason=reason)
+        )
+
+
+def main() -> int:
+    return main_for("monitor", __doc__ or "", MonitorNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

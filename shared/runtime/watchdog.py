@@ -1,0 +1,36 @@
+"""The command watchdog every hop to the robot keeps: zero after ``COMMAND_TIMEOUT_S`` of silence.
+
+The monitor, the sim (real time) and the robot adapter each hold one, so that the robot stops by
+itself whichever process upstream dies or freezes. After the one zero the hop stays silent until
+commands return: a robot bridge sees an explicit stop, not a flood of them.
+"""
+
+from __future__ import annotations
+
+import math
+
+COMMAND_TIMEOUT_S = 0.25  # a command older than this is no command [s]
+
+
+class CommandWatchdog:
+    """Wall-clock freshness of one command stream; times come from ``time.monotonic()``."""
+
+    def __init__(self, timeout_s: float = COMMAND_TIMEOUT_S) -> None:
+        self.timeout_s = timeout_s
+        self._last = -math.inf
+        self._tripped = True  # nothing to stop before the first command
+
+    def feed(self, now: float) -> None:
+        """A fresh command arrived."""
+        self._last = now
+        self._tripped = False
+
+    def fresh(self, now: float) -> bool:
+        return now - self._last <= self.timeout_s
+
+    def expired(self, now: float) -> bool:
+        """True once when the last command has grown too old (time to send the one zero)."""
+        if self._tripped or self.fresh(now):
+            return False
+        self._tripped = True
+        return True

@@ -1,0 +1,301 @@
+"""The fail-safe command path through real processes: kills, freezes and blind scans.
+
+A real-time mission runs under the supervisor and its health watch (what ``navstack run`` and
+``navstack up`` use); the test signals services from outside, as an attacker or a crash would, and
+reads what the sim applied tick by tick (``EpisodeResult.commands``) against the sim clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from deploy.supervisor import HUNG_AFTER_S, Supervisor
+from navstack.mission import params_toml, request_episode
+from navstack.stack import SUPERVISOR, AliveWatcher, HealthWatch, launch_variables, make_supervisor
+from shared.params import StackParams
+from shared.runtime.clock import TICK_S
+from shared.runtime.watchdog import COMMAND_TIMEOUT_S
+from shared.schemas import (
+    Clock,
+    EpisodeRequest,
+    EpisodeResult,
+    Header,
+    Health,
+    PointCloud,
+    Pose2D,
+    StackKeys,
+    VelocityCommand,
+    decode,
+    encode,
+)
+from shared.schemas.keys import SERVICES
+from tests.conftest import REPO, peer
+
+pytestmark = pytest.mark.integration
+
+
+@dataclass
+class Bus:
+    """What the test sees on the bus, with arrival times (monotonic)."""
+
+    health: dict[str, Health] = field(default_factory=dict)
+    cmd_vel: list[tuple[float, VelocityCommand]] = field(default_factory=list)
+    cmd_raw: list[tuple[float, VelocityCommand]] = field(default_factory=list)
+    tick: int = -1
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    keep: list[object] = field(default_factory=list)
+
+    def listen(self, session: zenoh.Session, keys: StackKeys) -> None:
+        def commands(target: list[tuple[float, VelocityCommand]]):
+            def callback(sample: zenoh.Sample) -> None:
+                with self.lock:
+                    target.append((time.monotonic(), decode(sample.payload.to_bytes(), VelocityCommand)))
+
+            return callback
+
+        def on_health(sample: zenoh.Sample) -> None:
+            health = decode(sample.payload.to_bytes(), Health)
+            self.health[health.service] = health
+
+        def on_clock(sample: zenoh.Sample) -> None:
+            self.tick = decode(sample.payload.to_bytes(), Clock).tick
+
+        self.keep += [
+            session.declare_subscriber(keys.cmd_vel, commands(self.cmd_vel)),
+            session.declare_subscriber(keys.cmd_raw, commands(self.cmd_raw)),
+            session.declare_subscriber(keys.health_all, on_health),
+            session.declare_subscriber(keys.clock, on_clock),
+        ]
+
+    def arrivals(self, which: list[tuple[float, VelocityCommand]], since: float, until: float = np.inf) -> list:
+        with self.lock:
+            return [c for at, c in which if since <= at < until]
+
+
+@dataclass
+class Stack:
+    session: zenoh.Session
+    keys: StackKeys
+    supervisor: Supervisor
+    guard: HealthWatch
+    bus: Bus
+
+    def supervise_for(self, seconds: float, until: object = None) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and not (callable(until) and until()):
+            self.guard.check()
+            time.sleep(0.05)
+
+    def moving(self, since: float) -> bool:
+        return any(abs(c.vx) + abs(c.vy) > 0.05 for c in self.bus.arrivals(self.bus.cmd_vel, since))
+
+
+@pytest.fixture
+def stack(endpoint: str, tmp_path: Path) -> Iterator[Stack]:
+    keys = StackKeys("cptest")
+    supervisor = make_supervisor("sim", launch_variables(keys.namespace, endpoint, None, True), tmp_path)
+    supervisor.start()
+    session = peer(endpoint)
+    bus = Bus()
+    bus.listen(session, keys)
+    try:
+        assert AliveWatcher(session, keys).wait_for(SERVICES, 60.0, supervisor) == set()
+        yield Stack(session, keys, supervisor, HealthWatch(session, keys, supervisor), bus)
+    finally:
+        session.close()
+        supervisor.stop()
+
+
+def start_mission(stack: Stack, request: EpisodeRequest) -> queue.SimpleQueue[EpisodeResult | BaseException]:
+    out: queue.SimpleQueue[EpisodeResult | BaseException] = queue.SimpleQueue()
+
+    def run() -> None:
+        try:
+            out.put(request_episode(stack.session, stack.keys, request, 240.0))
+        except BaseException as error:  # handed to the test thread
+            out.put(error)
+
+    threading.Thread(target=run, daemon=True).start()
+    return out
+
+
+LONG_RUN = EpisodeRequest(
+    world="E1", task="", start=(-8.0, -8.0, 0.0), goals=[(8.0, -8.0)], params_toml=params_toml(StackParams())
+)
+# How soon after the kill the sim must apply zero [s]: command silence trips the watchdogs; other
+# deaths make an input stale (pose, scan, plan: 0.5 s; path: replan period + margin, 1.5 s).
+STOP_WITHIN_S = {
+    "tracker": COMMAND_TIMEOUT_S,
+    "monitor": COMMAND_TIMEOUT_S,
+    "mpc": 0.5,
+    "odom_bridge": 0.5,
+    "mapper": 1.5,
+    "planner": 1.5,
+}
+
+
+def test_each_service_killed_mid_mission_stops_the_robot_restarts_and_the_mission_completes(stack: Stack) -> None:
+    mission = start_mission(stack, LONG_RUN)
+    stack.supervise_for(60.0, until=lambda: stack.moving(time.monotonic() - 1.0))
+    kills: list[tuple[str, int, float, int]] = []  # (service, killed tick, wall, old pid)
+    for name in STOP_WITHIN_S:
+        old_pid = stack.bus.health[name].pid
+        killed_at, tick = time.monotonic(), stack.bus.tick
+        os.kill(old_pid, signal.SIGKILL)
+        kills.append((name, tick, killed_at, old_pid))
+        # Restarted (a new pid reports) and driving again before the next kill.
+        stack.supervise_for(
+            45.0,
+            until=lambda n=name, p=old_pid, t=killed_at: (
+                stack.bus.health[n].pid != p and stack.moving(time.monotonic() - 0.5) and time.monotonic() > t + 2.0
+            ),
+        )
+        assert stack.bus.health[name].pid != old_pid, f"{name} was not restarted"
+    stack.supervise_for(200.0, until=lambda: not mission.empty())
+    result = mission.get(timeout=1.0)
+    assert isinstance(result, EpisodeResult), result
+    assert result.success and not result.collision, result.stack_failure
+    applied = np.asarray(result.commands)
+    for name, tick, _, _ in kills:
+        zero = next(k for k in range(tick, len(applied)) if not applied[k].any())
+        # One tick of slack for the clock sample the test read, one for the tick the zero lands in.
+        assert (zero - tick) * TICK_S <= STOP_WITHIN_S[name] + 2 * TICK_S, (name, zero - tick)
+    # While the monitor was down, nothing reached cmd_vel although the tracker kept commanding.
+    _, _, monitor_killed, _ = next(k for k in kills if k[0] == "monitor")
+    back = min(at for at, c in stack.bus.cmd_vel if at > monitor_killed + 0.05)
+    assert back - monitor_killed > 0.5  # a restart takes a while
+    assert stack.bus.arrivals(stack.bus.cmd_vel, monitor_killed + 0.05, back) == []
+    assert len(stack.bus.arrivals(stack.bus.cmd_raw, monitor_killed + 0.05, back)) > 5
+
+
+def _wait(predicate: object, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if callable(predicate) and predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_a_frozen_service_is_flagged_hung_killed_and_restarted_by_navstack_up(endpoint: str, tmp_path: Path) -> None:
+    keys = StackKeys("hungtest")
+    argv = [sys.executable, "-m", "navstack.cli", "up", "--profile", "sim", "--namespace", keys.namespace]
+    up = subprocess.Popen(
+        [*argv, "--zenoh-listen", endpoint, "--log-dir", str(tmp_path)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    stopped: int | None = None
+    try:
+        time.sleep(1.0)
+        session = peer(endpoint)
+        bus = Bus()
+        bus.listen(session, keys)
+        assert _wait(lambda: {"planner", SUPERVISOR} <= set(bus.health), 60.0), sorted(bus.health)
+        stopped = bus.health["planner"].pid
+        beats = bus.health["planner"].heartbeat
+        assert _wait(lambda: bus.health["planner"].heartbeat > beats, 5.0)  # it beats while idle
+        os.kill(stopped, signal.SIGSTOP)
+        assert _wait(lambda: "planner" in bus.health[SUPERVISOR].hung, HUNG_AFTER_S + 15.0)
+        assert _wait(lambda: bus.health["planner"].pid != stopped, 30.0)
+        assert _wait(lambda: "planner" not in bus.health[SUPERVISOR].hung, 10.0)
+        assert bus.health[SUPERVISOR].counts.get("hung_planner") == 1
+        session.close()
+    finally:
+        if stopped is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(stopped, signal.SIGCONT)
+        up.send_signal(signal.SIGINT)
+        output = up.communicate(timeout=30)[0].decode()
+    assert up.returncode == 0, output
+    assert "planner" in output and "hung" in output
+
+
+@pytest.fixture
+def monitor(
+    endpoint: str, router: zenoh.Session, tmp_path: Path
+) -> Iterator[tuple[zenoh.Session, StackKeys, Bus, Path]]:
+    """The monitor process alone, fed by the test as the tracker, odometry and LiDAR."""
+    keys = StackKeys("blindtest")
+    argv = [sys.executable, "-m", "services.monitor", "--namespace", keys.namespace, "--connect", endpoint]
+    log = open(tmp_path / "monitor.log", "wb")  # noqa: SIM115 - closed below
+    process = subprocess.Popen([*argv, "--realtime"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    session = peer(endpoint)
+    bus = Bus()
+    bus.listen(session, keys)
+    try:
+        assert AliveWatcher(session, keys).wait_for(["monitor"], 30.0) == set()
+        yield session, keys, bus, tmp_path / "monitor.log"
+    finally:
+        process.terminate()
+        process.wait(10)
+        log.close()
+        session.close()
+
+
+def _scan(rng: np.random.Generator) -> np.ndarray:
+    """A plausible scan around (0, 0): ground returns and a distant wall, nothing near."""
+    ground = np.column_stack([rng.uniform(-3, 3, (800, 2)), np.zeros(800)])
+    wall = np.column_stack([np.full(200, 8.0), rng.uniform(-4, 4, 200), rng.uniform(0.1, 1.0, 200)])
+    return np.vstack([ground, wall])
+
+
+def test_blind_scans_all_nan_or_empty_command_zero_and_log_once(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path],
+) -> None:
+    session, keys, bus, log = monitor
+    rng = np.random.default_rng(0)
+    nan_cloud = PointCloud.model_construct(
+        header=Header(stamp=0.0), count=500, data=np.full((500, 3), np.nan, dtype="<f4").tobytes()
+    )
+
+    def feed(seconds: float, cloud: str) -> float:
+        """20 Hz pose and commands, 10 Hz clouds of the given kind; returns when it started."""
+        started = time.monotonic()
+        k = 0
+        while time.monotonic() < started + seconds:
+            header = Header(stamp=time.time(), frame_id="map")
+            session.put(keys.pose, encode(Pose2D(header=header, x=0.0, y=0.0, psi=0.0)))
+            if k % 2 == 0:
+                if cloud == "nan":
+                    session.put(keys.cloud, encode(nan_cloud))  # refused by the codec: no fresh scan
+                else:
+                    points = _scan(rng) if cloud == "good" else np.empty((0, 3))
+                    session.put(keys.cloud, encode(PointCloud.from_points(header, points)))
+            session.put(keys.cmd_raw, encode(VelocityCommand(header=header, vx=0.5, vy=0.0, omega=0.1)))
+            k += 1
+            time.sleep(0.05)
+        return started
+
+    def out(since: float, until: float) -> list[tuple[float, float, float]]:
+        return [(c.vx, c.vy, c.omega) for c in bus.arrivals(bus.cmd_vel, since, until)]
+
+    good = feed(1.5, "good")
+    assert set(out(good + 0.5, good + 1.5)) == {(0.5, 0.0, 0.1)}  # a clear scan: passed unchanged
+    for kind in ("empty", "nan", "empty"):
+        blind = feed(2.0, kind)
+        assert set(out(blind + 0.6, blind + 2.0)) == {(0.0, 0.0, 0.0)}, kind
+        again = feed(1.5, "good")
+        assert set(out(again + 0.5, again + 1.5)) == {(0.5, 0.0, 0.1)}, f"after {kind}"
+    assert _wait(lambda: bus.health.get("monitor") is not None, 3.0)
+    time.sleep(1.2)
+    counts = bus.health["monitor"].counts
+    assert counts["blind_episodes"] == 2 and counts["blind_scans"] >= 10  # two empty stretches
+    assert counts["stale_stops"] >= 5  # the NaN stretch: no valid scan arrives
+    assert bus.health["monitor"].bad_messages >= 10
+    assert log.read_text().count("blind: scan") == 1  # logged once, not once per scan or stretch

@@ -1,0 +1,170 @@
+"""Collision monitor core: stops at posts from any heading, slows beside them, never adds speed.
+
+Closed-loop checks drive a plant of their own (one tick of delay and a first-order velocity lag,
+as the sim's nominal plant) with the monitor's output and measure the footprint's clearance with
+the rectangle distance evaluated independently here (shapely-free, from the body-frame box).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.monitor.core import (
+    SWEEP_DT_S,
+    BlindCheck,
+    check_command,
+    obstacle_points,
+    stoppable_speed,
+    usable_returns,
+)
+from shared.footprint import Footprint, sweep_poses
+from shared.params import MonitorParams
+
+FOOTPRINT = Footprint()
+PARAMS = MonitorParams()
+TICK = 0.05
+TAU = 0.12  # the sim's nominal velocity lag [s]
+
+
+def post(x: float, y: float, radius: float = 0.03, count: int = 12) -> np.ndarray:
+    angles = np.linspace(0.0, 2.0 * math.pi, count, endpoint=False)
+    return np.column_stack([x + radius * np.cos(angles), y + radius * np.sin(angles)])
+
+
+def box_distance(pose: np.ndarray, points: np.ndarray) -> float:
+    """Least distance from the bare rectangle at ``pose`` to the points (0 when one is inside)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    rel = points - pose[:2]
+    bx = np.abs(c * rel[:, 0] + s * rel[:, 1]) - FOOTPRINT.half_length_m
+    by = np.abs(-s * rel[:, 0] + c * rel[:, 1]) - FOOTPRINT.half_width_m
+    return float(np.min(np.hypot(np.maximum(bx, 0.0), np.maximum(by, 0.0))))
+
+
+def drive(pose: np.ndarray, command: tuple[float, float, float], points: np.ndarray, seconds: float):
+    """Run the monitor in the loop; return (least clearance, final velocity, actions taken)."""
+    velocity = np.zeros(3)
+    delayed = np.zeros(3)
+    least = box_distance(pose, points)
+    actions = []
+    for _ in range(round(seconds / TICK)):
+        decision = check_command(command, pose, points, FOOTPRINT, PARAMS)
+        actions.append(decision.action)
+        # One tick of delay, then a first-order lag; substeps keep the integration honest.
+        target, delayed = delayed, np.array(decision.command)
+        for _ in range(5):
+            velocity = velocity + (target - velocity) * (TICK / 5) / TAU
+            pose = sweep_poses(pose, velocity, TICK / 5, TICK / 5)[-1]
+            least = min(least, box_distance(pose, points))
+    return least, velocity, actions
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    yaw=st.floats(-math.pi, math.pi),
+    heading=st.floats(-math.pi, math.pi),
+    speed=st.floats(0.2, 1.0),
+    distance=st.floats(0.8, 3.0),
+)
+def test_a_command_aimed_at_a_post_is_stopped_before_contact_from_any_heading(
+    yaw: float, heading: float, speed: float, distance: float
+) -> None:
+    # Body-frame direction of travel within the Go2's box (vy up to 0.5 m/s, reverse up to 0.5 m/s).
+    vx, vy = speed * math.cos(heading), 0.5 * speed * math.sin(heading)
+    vx = max(vx, -0.5)
+    pose = np.array([0.0, 0.0, yaw])
+    world = np.array([math.cos(yaw) * vx - math.sin(yaw) * vy, math.sin(yaw) * vx + math.cos(yaw) * vy])
+    along = world / np.linalg.norm(world)
+    reach = FOOTPRINT.half_length_m if abs(vx) >= abs(vy) else FOOTPRINT.half_width_m
+    points = post(*(along * (distance + reach)))
+    least, velocity, actions = drive(pose, (vx, vy, 0.0), points, distance / math.hypot(vx, vy) + 4.0)
+    assert least > 0.0  # never touches the post
+    assert "stop" in actions and actions[-1] == "stop"
+    assert np.abs(velocity).max() < 0.02  # and has come to rest
+
+
+def test_a_turning_command_into_a_post_is_stopped_before_a_corner_touches() -> None:
+    # Turning in place: the front-left corner swings into a post beside it.
+    corner = np.array([FOOTPRINT.half_length_m, FOOTPRINT.half_width_m])
+    points = post(*(corner + [0.0, 0.12]))
+    least, velocity, actions = drive(np.zeros(3), (0.0, 0.0, 1.2), points, 5.0)
+    assert least > 0.0 and actions[-1] == "stop" and abs(velocity[2]) < 0.02
+
+
+def test_a_command_passing_close_beside_a_post_is_slowed_not_turned() -> None:
+    # The side passes 3 cm from the post, inside the 5 cm margin: slowed, same direction.
+    y = FOOTPRINT.half_width_m + 0.03 + 0.03
+    decision = check_command((0.8, 0.0, 0.0), (0.0, 0.0, 0.0), post(0.6, y), FOOTPRINT, PARAMS)
+    assert decision.action == "slow" and 0.0 < decision.scale < 1.0
+    assert decision.command[1:] == (0.0, 0.0) and 0.0 < decision.command[0] < 0.8
+    # With 10 cm to spare it passes untouched.
+    y = FOOTPRINT.half_width_m + 0.10 + 0.03
+    least, _, actions = drive(np.zeros(3), (0.8, 0.0, 0.0), post(1.5, y), 4.0)
+    assert set(actions) == {""} and least > 0.09
+
+
+def test_time_to_contact_of_a_straight_approach_matches_the_geometry() -> None:
+    for gap in (0.2, 0.42, 0.6):
+        points = post(FOOTPRINT.half_length_m + FOOTPRINT.margin_m + gap + 0.03, 0.0)
+        decision = check_command((0.5, 0.0, 0.0), (0.0, 0.0, 0.0), points, FOOTPRINT, PARAMS)
+        expected = gap / 0.5  # the margin reaches the post's face
+        assert expected - SWEEP_DT_S - 1e-9 <= decision.time_to_contact_s <= expected + 1e-9
+        allowed = stoppable_speed(0.5 * decision.time_to_contact_s, PARAMS.decel_mps2, PARAMS.latency_s)
+        assert math.isclose(decision.command[0], min(0.5, allowed))
+
+
+def test_an_isolated_return_is_no_obstacle_but_a_few_are() -> None:
+    ahead = np.array([[0.6, 0.0]])
+    assert check_command((0.5, 0.0, 0.0), (0.0, 0.0, 0.0), ahead, FOOTPRINT, PARAMS).action == ""
+    cluster = np.repeat(ahead, PARAMS.min_points, axis=0)
+    assert check_command((0.5, 0.0, 0.0), (0.0, 0.0, 0.0), cluster, FOOTPRINT, PARAMS).action != ""
+
+
+def test_moving_away_from_or_along_something_already_close_is_never_held() -> None:
+    wall = np.column_stack([np.linspace(-2.0, 2.0, 200), np.full(200, FOOTPRINT.half_width_m + 0.02)])
+    for command in ((0.8, 0.0, 0.0), (-0.4, 0.0, 0.0), (0.0, -0.3, 0.0)):
+        assert check_command(command, (0.0, 0.0, 0.0), wall, FOOTPRINT, PARAMS).action == ""
+    assert check_command((0.0, 0.3, 0.0), (0.0, 0.0, 0.0), wall, FOOTPRINT, PARAMS).action == "stop"
+
+
+command_axis = st.floats(-2.0, 2.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    command=st.tuples(command_axis, command_axis, st.floats(-3.0, 3.0)),
+    pose=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-math.pi, math.pi)),
+    points=st.lists(st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)), max_size=40),
+    repeat=st.integers(1, 4),
+)
+def test_the_monitor_never_raises_a_speed_or_flips_a_sign(command, pose, points, repeat) -> None:
+    xy = np.repeat(np.array(points, dtype=float).reshape(-1, 2), repeat, axis=0)
+    decision = check_command(command, pose, xy, FOOTPRINT, PARAMS)
+    for before, after in zip(command, decision.command, strict=True):
+        assert abs(after) <= abs(before)
+        assert after * before >= 0.0
+    assert 0.0 <= decision.scale <= 1.0
+
+
+def test_obstacle_points_drop_ground_overhead_far_and_non_finite_returns() -> None:
+    cloud = np.array(
+        [[1.0, 0.0, 0.5], [1.0, 0.0, 0.01], [1.0, 0.0, 2.0], [9.0, 0.0, 0.5], [np.nan, 0.0, 0.5], [0.0, 1.0, 1.0]]
+    )
+    kept = obstacle_points(cloud, (0.0, 0.0, 0.0), 3.0, 0.05, 1.5)
+    assert kept.tolist() == [[1.0, 0.0], [0.0, 1.0]]
+
+
+def test_blindness_is_an_empty_scan_or_far_fewer_returns_than_usual() -> None:
+    check = BlindCheck(0.25)
+    assert check.blind(0)
+    for count in (1000, 1100, 900, 1000, 1050):
+        assert not check.blind(count)
+    assert check.blind(200)  # under a quarter of the usual 1000
+    assert not check.blind(700)
+    all_nan = np.full((500, 3), np.nan)
+    assert usable_returns(all_nan, (0.0, 0.0, 0.0), 15.0) == 0
+    far = np.array([[20.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    assert usable_returns(far, (0.0, 0.0, 0.0), 15.0) == 1
