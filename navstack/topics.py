@@ -42,6 +42,7 @@ def topic_models(keys: StackKeys) -> dict[str, type[Message]]:
         keys.goal: Goal,
         keys.path: PathMsg,
         keys.plan: MpcPlan,
+        keys.cmd_raw: VelocityCommand,
         keys.cmd_vel: VelocityCommand,
         keys.clock: Clock,
         keys.episode_start: EpisodeStart,
