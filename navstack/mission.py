@@ -347,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
 
                 args.png.mkdir(parents=True, exist_ok=True)
                 draw_task(world, task, result, snapshots, args.png / f"{world.name}_{task.name}.png")
-    except StackDied as error:
+    except RuntimeError as error:  # no answer, a refused episode, the sim's death: one line, exit 1
         lost.append(str(error))
     finally:
         if recorder is not None:

@@ -299,3 +299,34 @@ def test_blind_scans_all_nan_or_empty_command_zero_and_log_once(
     assert counts["stale_stops"] >= 5  # the NaN stretch: no valid scan arrives
     assert bus.health["monitor"].bad_messages >= 10
     assert log.read_text().count("blind: scan") == 1  # logged once, not once per scan or stretch
+
+
+def test_a_death_that_loses_a_lockstep_task_makes_run_exit_1_naming_the_service_and_its_log(
+    endpoint: str, tmp_path: Path
+) -> None:
+    argv = [sys.executable, "-m", "navstack.cli", "run", "--world", "E1", "--start=-8,-8,0", "--goal=8,-8"]
+    run = subprocess.Popen(
+        [*argv, "--zenoh-listen", endpoint, "--log-dir", str(tmp_path), "--namespace", "losttest"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    keys = StackKeys("losttest")
+    try:
+        time.sleep(1.0)
+        session = peer(endpoint)
+        bus = Bus()
+        bus.listen(session, keys)
+        assert _wait(lambda: bus.tick >= 40 and "mpc" in bus.health, 120.0), "the episode did not start"
+        os.kill(bus.health["mpc"].pid, signal.SIGKILL)  # in lock-step the episode cannot go on
+        stdout, stderr = run.communicate(timeout=120)
+        session.close()
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 1, stdout + stderr
+    line = next(line for line in stderr.splitlines() if "lost" in line)
+    assert "mpc (exit -9)" in line and str(tmp_path / "losttest" / "mpc.log") in line
+    assert "no cmd_vel for tick" in stderr
