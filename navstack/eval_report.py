@@ -8,8 +8,8 @@ Figures (matplotlib ``Figure`` with the Agg canvas, no pyplot state):
 
 * ``mpc_cost_<world>.png``: the MPC objective of every accepted plan over the episode's time, on
   a log scale, one panel per task of the trajectory world (E3 when evaluated), one line per set;
-* ``trajectories_<world>.png``: per task, the A* reference route on the known map
-  (:mod:`services.sim.route`), each set's executed path and the LiDAR returns of the static
+* ``trajectories_<world>.png``: per task, the ground-truth route of the footprint on the known
+  map (:mod:`services.sim.route`), each set's executed path and the LiDAR returns of the static
   world re-cast along the last set's path;
 * ``trajectories_<world>_perturbed.png``: the same under the perturbed plant, with the
   pedestrian's walk;
@@ -309,7 +309,7 @@ def plot_trajectories(
     plant: str,
     path: Path,
 ) -> str:
-    """Per task: A* reference on the known map, each set's path, LiDAR returns along the last set's."""
+    """Per task: the ground-truth route on the known map, each set's path, LiDAR returns along the last set's."""
     from services.sim.plant import crossing_pedestrian, plant_profile
     from services.sim.route import RouteError, reference_route
 
@@ -320,7 +320,7 @@ def plot_trajectories(
         draw_world(ax, world, task)
         try:
             route = reference_route(world, task)
-            ax.plot(route.points[:, 0], route.points[:, 1], ":", color="0.15", lw=1.3, label="A* reference")
+            ax.plot(route.points[:, 0], route.points[:, 1], ":", color="0.15", lw=1.3, label="ground-truth route")
         except RouteError:
             route = None
         if profile.pedestrian:

@@ -1,4 +1,4 @@
-"""The perturbed plant of ``navstack eval`` (E4*): profiles, the crossing pedestrian, the reference
+"""The perturbed plant of ``navstack eval`` (E4*): profiles, the crossing pedestrian, the ground-truth
 route it is placed on, the odometry-frame cloud, and the sim refusing an unknown plant."""
 
 from __future__ import annotations
@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 import time
+from functools import cache
 
 import numpy as np
 import pytest
@@ -27,7 +28,7 @@ from services.sim.plant import (
     plant_profile,
     plant_task,
 )
-from services.sim.route import reference_route
+from services.sim.route import Route, reference_route
 from services.sim.service import seen_from_odometry
 from services.sim.tools import ROBOT_RADIUS_M, blocking_footprints, polygon_distance
 from services.sim.world import SHIPPED_WORLDS, load_world
@@ -35,6 +36,13 @@ from shared.schemas import EpisodeRequest, StackKeys, encode
 from tests.conftest import REPO
 
 TASKS = [(w, t.name) for w in SHIPPED_WORLDS for t in load_world(w).tasks]
+
+
+@cache
+def _route(world_name: str, task_name: str) -> Route:
+    """The task's ground-truth route, found once for both tests that check it."""
+    world = load_world(world_name)
+    return reference_route(world, world.task(task_name))
 
 
 def _clearance(world_name: str, points: np.ndarray) -> np.ndarray:
@@ -56,11 +64,10 @@ def test_profiles_are_the_brief_s_and_unknown_names_are_refused() -> None:
 
 @pytest.mark.parametrize(("world_name", "task_name"), TASKS)
 def test_reference_route_keeps_off_every_solid(world_name: str, task_name: str) -> None:
-    world = load_world(world_name)
-    task = world.task(task_name)
-    route = reference_route(world, task)
+    task = load_world(world_name).task(task_name)
+    route = _route(world_name, task_name)
     assert np.allclose(route.points[0], task.start[:2]) and np.allclose(route.points[-1], task.goals[-1])
-    assert route.length >= task.d0 - 0.5  # smoothing may cut corners a little, never much
+    assert route.length >= task.d0 - 0.15  # only the half-cell snaps at the goals may cut the polyline
     inner = route.points[5:-5]  # the ends may start next to a wall
     if len(inner):
         assert _clearance(world_name, inner).min() >= ROBOT_RADIUS_M - 0.15
@@ -70,7 +77,7 @@ def test_reference_route_keeps_off_every_solid(world_name: str, task_name: str) 
 def test_pedestrian_crosses_the_route_when_the_robot_is_due(world_name: str, task_name: str) -> None:
     world = load_world(world_name)
     task = world.task(task_name)
-    route = reference_route(world, task)
+    route = _route(world_name, task_name)
     walker = crossing_pedestrian(world, task, route)
     if walker is None:
         # only routes through aisles too narrow to pass a person in go without one

@@ -17,7 +17,7 @@ Solids come in groups of one shape standing at marked cell centres (:class:`Soli
 its distance to the rectangle at a lattice offset: exact for the clutter generator's posts and
 boxes, a lower bound for any solid material somewhere in a cell (:func:`cell_solids`, the
 raster of an arbitrary world, off by at most res / sqrt 2). Per heading, the offsets closer than
-``clearance + slack`` form a kernel, stamped around each solid to mark the blocked cells. The
+``clearance + slack`` form a kernel, correlated with the group's raster to mark the blocked cells. The
 proof is sound: a route found keeps at least ``clearance`` [m] all along; it may miss routes
 that keep less than ``clearance + slack`` (plus the raster's bound).
 """
@@ -27,16 +27,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
+from scipy.signal import fftconvolve
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from shared.footprint import Footprint
 
 # The four "forward" neighbour offsets (di, dj); with their opposites they are the 8-neighbourhood.
 _FORWARD = ((0, 1), (1, -1), (1, 0), (1, 1))
+STAMP_MAX = 400  # solids of a group up to which stamping the kernel beats an FFT correlation
 TURN_COST_M = 1e-3  # [m] cost of one heading step: breaks ties towards fewer turns, not a length
 
 
@@ -156,11 +159,15 @@ class Cspace:
         edge = np.r_[kernel[0], kernel[-1], kernel[:, 0], kernel[:, -1]]
         if edge.any():
             raise CspaceError("solid distance kernel reaches past the footprint's circumscribed reach")
-        # p is blocked when a solid stands at p + v for a kernel offset v: stamp the flipped kernel on each solid
+        # p is blocked when a solid stands at p + v for a kernel offset v: a correlation of the raster with
+        # the kernel, stamped around each of a few solids, by FFT for many
         stamp = kernel[::-1, ::-1]
+        cells = np.nonzero(group.at)
+        if cells[0].size > STAMP_MAX:
+            return np.asarray(fftconvolve(group.at.astype(float), stamp.astype(float), mode="same") < 0.5)
         h, w = self.lattice.shape
         blocked = np.zeros((h + 2 * reach, w + 2 * reach), dtype=bool)  # padded by the kernel's reach
-        for i, j in zip(*np.nonzero(group.at), strict=True):
+        for i, j in zip(*cells, strict=True):
             blocked[i : i + 2 * reach + 1, j : j + 2 * reach + 1] |= stamp
         return ~blocked[reach : reach + h, reach : reach + w]
 
@@ -211,7 +218,8 @@ class Cspace:
 
     # --- graph search -------------------------------------------------------------------------------
 
-    def _graph(self) -> coo_matrix:
+    @cached_property
+    def _graph(self) -> csr_matrix:
         """Undirected edges between free nodes: translations (length) and turns (TURN_COST_M)."""
         free = self.free
         kk, hh, ww = free.shape
@@ -234,7 +242,7 @@ class Cspace:
             weights.append(np.full(rows[-1].size, TURN_COST_M))
         n = kk * hh * ww
         r, c, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-        return coo_matrix((w, (r, c)), shape=(n, n))
+        return coo_matrix((w, (r, c)), shape=(n, n)).tocsr()
 
     def _endpoints(
         self, start: tuple[float, float, float], goal: tuple[float, float], snap_m: float
@@ -287,7 +295,7 @@ class Cspace:
         if ends is None:
             return None
         source, target_cell = ends
-        dist, pred = dijkstra(self._graph(), directed=False, indices=self._node(*source), return_predecessors=True)
+        dist, pred = dijkstra(self._graph, directed=False, indices=self._node(*source), return_predecessors=True)
         targets = [self._node(k, *target_cell) for k in range(self.headings)]
         best = min(targets, key=lambda t: dist[t])
         if not math.isfinite(dist[best]):

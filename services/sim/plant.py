@@ -129,8 +129,8 @@ def _segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 def crossing_pedestrian(world: World, task: Task, route: Route | None = None) -> DynamicObstacle | None:
     """A pedestrian who walks once across the robot's route, timed to meet the robot, then stands.
 
-    The route is the task's A* reference route on the known map (:mod:`services.sim.route`), so
-    the pedestrian stands where the robot will really pass. It walks the normal of the route at
+    The route is the task's ground-truth footprint route on the known map (:mod:`services.sim.route`),
+    so the pedestrian stands where the robot will really pass. It walks the normal of the route at
     a crossing point, as far as the walls and the world's bounds allow (at most CROSSING_MAX_M
     either side). The crossing point is the middle of the route, or the fraction of it nearest
     the middle (in steps of 5%) that is at least GOAL_CLEAR_M from every goal, whose walk stays

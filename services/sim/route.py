@@ -1,35 +1,38 @@
-"""Reference route of a task on the known world: A* over the ground-truth clearance map.
+"""Ground-truth route of a task on the known world: the shortest collision-free route of the footprint.
 
-The stack is map-free and plans only on what its LiDAR has seen; the reference route is what the
-same A* (``services.planner.astar``, eqs. 8-10) finds with the whole world known. It is the
-"A* reference" of the trajectory figure of ``navstack eval`` and tells the perturbed plant where
-the robot will really pass (:mod:`services.sim.plant` puts its pedestrian across it).
+The stack is map-free and plans only on what its LiDAR has seen; the reference route is what a
+robot that knew the whole world could drive. It is the sim's yardstick (the route of
+``navstack eval``'s trajectory figures; where the perturbed plant's pedestrian crosses, in
+:mod:`services.sim.plant`), so it shares no code with the planner it judges: a plain grid
+search over the configuration space of the true rectangle footprint (x, y and yaw,
+:mod:`services.sim.cspace`, scipy's Dijkstra) on a raster of the true solids.
 
-Grid: the clearance map of :func:`services.sim.tools.clearance_map` (exact distance from each
-cell centre to the nearest blocking footprint). A cell closer than ``ROBOT_RADIUS_M`` to a
-footprint is a hard obstacle; farther cells carry a soft occupancy that decays with clearance,
-so the route keeps to the middle of passages as the stack's own soft A* cost does. Each leg
-(start to goal 1, goal 1 to goal 2, ...) is searched separately; start or goal cells that are
-blocked move to the nearest free cell; the polyline is resampled and smoothed like the planner's.
+Raster: cells of RESOLUTION_M over the world bounds; a cell is solid when a blocking footprint
+(:func:`services.sim.tools.blocking_footprints`, the solids below the robot's height) comes
+within half a cell diagonal of its centre, so every solid point lies in a solid cell. The route
+is collision-free all along its motion (the proof of :mod:`services.sim.cspace` with zero
+clearance). Each leg (start to goal 1, goal 1 to goal 2, ...) is searched separately, from the
+pose the previous one ended at (the goal's cell centre); a start or goal whose pose is blocked
+moves to the nearest free pose within SNAP_M. The polyline runs from the exact start to the
+exact last goal, straight runs merged, with points every RESOLUTION_M.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-from services.mapper.grid import OccupancyGrid
-from services.planner.astar import astar, nearest_free, resample_and_smooth
-from services.sim.tools import ROBOT_RADIUS_M, ClearanceMap, clearance_map
+from services.sim.cspace import Cspace, Lattice, cell_solids
+from services.sim.tools import ClearanceMap, blocking_footprints, clearance_map, polygon_distance
 from services.sim.world import Task, World
+from shared.footprint import Footprint
 
-RESOLUTION_M = 0.1  # [m] grid cell of the reference search
-P_THRESH = 0.5  # hard obstacle at P >= this (only the cells closer than ROBOT_RADIUS_M)
-P_SOFT = 0.4  # soft occupancy right at ROBOT_RADIUS_M, decaying outwards
-DECAY_M = 0.4  # [m] e-folding distance of the soft occupancy
-W_OBS = 3.0  # soft obstacle weight of the step cost (eq. 8)
+RESOLUTION_M = 0.1  # [m] raster and lattice of the search
+HEADINGS = 9  # yaws over a half turn (20 degrees apart)
+SNAP_M = 0.5  # [m] a blocked start or goal moves at most this far
 
 
 class RouteError(ValueError):
@@ -38,9 +41,11 @@ class RouteError(ValueError):
 
 @dataclass(frozen=True)
 class Route:
-    """A reference route (K, 2) [m] and the clearance map it was found on."""
+    """A reference route (K, 2) [m], the lattice poses it drives (P, 3) [m, m, rad] and the world's
+    clearance map (distance from a point to the solids)."""
 
     points: np.ndarray
+    poses: np.ndarray
     clearance: ClearanceMap
 
     @cached_property
@@ -76,30 +81,69 @@ class Route:
         return out
 
 
-def occupancy(cmap: ClearanceMap) -> OccupancyGrid:
-    """Hard obstacles within ROBOT_RADIUS_M of a footprint, a decaying soft occupancy beyond."""
-    c = cmap.distance
-    prob = np.where(c < ROBOT_RADIUS_M, 1.0, P_SOFT * np.exp(-(c - ROBOT_RADIUS_M) / DECAY_M))
-    return OccupancyGrid(cmap.origin, cmap.resolution, prob.astype(np.float32), P_THRESH)
+def solid_raster(world: World, lattice: Lattice) -> np.ndarray:
+    """Cells of ``lattice`` within half a cell diagonal of a blocking footprint (all solid material)."""
+    xs, ys = lattice.centres()
+    reach = lattice.res / math.sqrt(2.0)
+    solid = np.zeros(lattice.shape, dtype=bool)
+    for polygon in blocking_footprints(world):
+        lo, hi = polygon.min(axis=0) - reach, polygon.max(axis=0) + reach
+        cols = np.flatnonzero((xs >= lo[0]) & (xs <= hi[0]))
+        rows = np.flatnonzero((ys >= lo[1]) & (ys <= hi[1]))
+        if cols.size and rows.size:
+            gx, gy = np.meshgrid(xs[cols], ys[rows])
+            near = polygon_distance(np.c_[gx.ravel(), gy.ravel()], polygon).reshape(gx.shape) <= reach
+            solid[np.ix_(rows, cols)] |= near
+    return solid
 
 
-def reference_route(world: World, task: Task) -> Route:
-    """The A* route through the task's goals on the known world (static solids only)."""
-    cmap = clearance_map(world, resolution=RESOLUTION_M)
-    grid = occupancy(cmap)
-    stops = [task.start[:2], *task.goals]
-    points: list[tuple[float, float]] = [(float(task.start[0]), float(task.start[1]))]
-    for a, b in zip(stops[:-1], stops[1:], strict=True):
-        cells = []
-        for xy in (a, b):
-            cell = grid.world_to_cell(xy)
-            free = nearest_free(grid, cell, P_THRESH) if grid.in_bounds(cell) else None
-            if free is None:
-                raise RouteError(f"task {task.name}: ({xy[0]:.2f}, {xy[1]:.2f}) is off the known map")
-            cells.append(free)
-        path = astar(grid, cells[0], cells[1], W_OBS, P_THRESH)
-        if path is None:
-            raise RouteError(f"task {task.name}: no route from ({a[0]:.2f}, {a[1]:.2f}) to ({b[0]:.2f}, {b[1]:.2f})")
-        points += [grid.cell_to_world(cell) for cell in path[1:-1]]
-        points.append((float(b[0]), float(b[1])))
-    return Route(resample_and_smooth(np.asarray(points), 0.2, 5), cmap)
+def reference_route(world: World, task: Task, footprint: Footprint | None = None) -> Route:
+    """The shortest footprint route through the task's goals on the known world (static solids only)."""
+    assert world.bounds is not None
+    lattice = Lattice.over(world.bounds, RESOLUTION_M)
+    space = Cspace(
+        lattice, [cell_solids(solid_raster(world, lattice), RESOLUTION_M)], footprint or Footprint(), 0.0, HEADINGS
+    )
+    x0, y0, yaw = (float(v) for v in task.start)
+    points: list[tuple[float, float]] = [(x0, y0)]
+    poses = []
+    here = (x0, y0, yaw)
+    for goal in task.goals:
+        leg = space.route(here, (float(goal[0]), float(goal[1])), snap_m=SNAP_M)
+        if leg is None:
+            raise RouteError(
+                f"task {task.name}: no route for the footprint from ({here[0]:.2f}, {here[1]:.2f}) "
+                f"to ({goal[0]:.2f}, {goal[1]:.2f})"
+            )
+        points += [(float(x), float(y)) for x, y in leg.poses[:, :2]]
+        poses.append(leg.poses)
+        here = (float(leg.poses[-1, 0]), float(leg.poses[-1, 1]), float(leg.poses[-1, 2]))
+    points.append((float(task.goals[-1][0]), float(task.goals[-1][1])))
+    line = _resampled(_simplified(np.asarray(points)), RESOLUTION_M)
+    return Route(line, np.vstack(poses), clearance_map(world, resolution=RESOLUTION_M))
+
+
+def _resampled(points: np.ndarray, step: float) -> np.ndarray:
+    """The polyline with points at most ``step`` apart, its corners kept."""
+    out = [points[:1]]
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
+        out.append(a + np.linspace(0.0, 1.0, n + 1)[1:, None] * (b - a))
+    return np.vstack(out)
+
+
+def _simplified(points: np.ndarray) -> np.ndarray:
+    """The same polyline without repeated points and without the inner points of straight runs."""
+    keep = [points[0]]
+    for p in points[1:]:
+        if np.linalg.norm(p - keep[-1]) > 1e-9:
+            keep.append(p)
+    out = [keep[0]]
+    for k in range(1, len(keep) - 1):
+        a, b, c = out[-1], keep[k], keep[k + 1]
+        straight = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])) <= 1e-9
+        if not (straight and float(np.dot(b - a, c - b)) > 0.0):  # keep turns and reversals
+            out.append(b)
+    if len(keep) > 1:
+        out.append(keep[-1])
+    return np.asarray(out)

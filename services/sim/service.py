@@ -186,7 +186,7 @@ class SimNode:
             count += event.header.episode == episode
 
     def _plant_task(self, world: World, task: Task, plant: PlantProfile, adhoc: bool) -> Task:
-        """The task with the plant's extra traffic; cached, since placing a pedestrian runs an A*."""
+        """The task with the plant's extra traffic; cached, since placing a pedestrian searches a route."""
         if adhoc:
             return plant_task(world, task, plant)
         key = (world.source or world.name, task.name, plant.name)
