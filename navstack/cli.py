@@ -215,7 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh(run)
 
     goal = sub.add_parser("goal", help="send a goal to a running stack (and follow it with --wait)")
-    goal.add_argument("pose", type=_pose, metavar="X,Y[,YAW]", help="goal in the map frame [m, m, rad]")
+    goal.add_argument(
+        "pose",
+        type=_pose,
+        metavar="X,Y[,YAW]",
+        help="goal in the map frame [m, m, rad]; the stack stops at X,Y at any heading",
+    )
     goal.add_argument("--tolerance", type=_positive_float, default=0.5, help="reached within this distance [m]")
     goal.add_argument("--wait", action="store_true", help="show progress; exit 0 when reached, 1 on failure")
     goal.add_argument(

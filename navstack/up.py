@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from deploy.supervisor import LaunchError, load_launch
 from navstack.errors import UsageError
@@ -23,7 +24,7 @@ from navstack.stack import (
     make_supervisor,
     monitor_session,
 )
-from shared.params import load_params
+from shared.params import ParamsError, load_params
 from shared.schemas import StackKeys
 
 STATUS_PERIOD_S = 5.0
@@ -43,8 +44,10 @@ def up(args: argparse.Namespace) -> int:
                 load_world(args.world)
             except WorldError as error:
                 raise UsageError(str(error)) from None
+        params = launch.with_default_params(variables).get("params")  # what the services read
+        footprint = load_params(Path(params) if params else None).robot.footprint()
         supervisor = make_supervisor(args.profile, variables, args.log_dir / args.namespace, echo=True)
-    except LaunchError as error:
+    except (LaunchError, ParamsError) as error:
         raise UsageError(str(error)) from None
     expected = [p.name for p in launch.process if not p.router]
     stop = threading.Event()
@@ -58,9 +61,7 @@ def up(args: argparse.Namespace) -> int:
         if args.foxglove is not None:
             from navstack.foxglove_bridge import open_bridge
 
-            bridge = open_bridge(
-                args, keys, load_params(args.params).robot.footprint(), connect_endpoint(args.zenoh_listen)
-            )
+            bridge = open_bridge(args, keys, footprint, connect_endpoint(args.zenoh_listen))
         guard = HealthWatch(session, keys, supervisor)
         announcer = SupervisorAnnouncer(session, keys, args.profile, supervisor, guard)  # noqa: F841 - serves until closed
         watcher = AliveWatcher(session, keys)
