@@ -6,8 +6,9 @@ of the form ``--flag={variable}`` is dropped when the variable is empty. A profi
 ``default_params`` (a params file under the repository root) fills ``{params}`` when none is
 given. Crashed processes are restarted with exponential backoff (0.5 s doubling to 10 s, reset
 after 30 s of good running).
-Children get PR_SET_PDEATHSIG, so even a SIGKILLed supervisor takes its services with it; a
-normal stop sends SIGTERM, waits, then SIGKILLs what is left.
+Children run with ``CHILD_ENV`` laid over the supervisor's environment (one BLAS thread, pinned
+CPU kernels: see there). Children get PR_SET_PDEATHSIG, so even a SIGKILLed supervisor takes
+its services with it; a normal stop sends SIGTERM, waits, then SIGKILLs what is left.
 
 A frozen process keeps its pid and, for a while, its Zenoh liveliness; its heartbeat (the
 ``Health.heartbeat`` counter, fed to a :class:`HeartbeatWatch` by whoever holds a Zenoh session:
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -38,9 +40,33 @@ BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
 STOP_GRACE_S = 3.0
 HUNG_AFTER_S = 10.0  # a live process whose heartbeat stands still this long is hung [s]
-# One BLAS/OpenMP thread per service: several services share the cores anyway, and threaded BLAS
-# reductions are not bitwise reproducible, which a lock-step episode must be.
-CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# What every child gets on top of the supervisor's own environment, whatever that says: a
+# lock-step episode must compute the same bits on any machine and under any caller.
+# - One BLAS/OpenMP thread per service: several services share the cores anyway, and a threaded
+#   BLAS splits its reductions by thread count (numpy's OpenBLAS and CasADi's bundled one alike).
+# - Hash seed 0: set iteration order is the same in every process.
+# - On x86-64, the kernels of an x86-64-v3 (AVX2 + FMA) CPU, whatever the CPU has beyond: numpy's
+#   OpenBLAS picks its kernel by CPU (Haswell, SkylakeX, Zen, ...; dot and matmul round
+#   differently), and numpy's own AVX-512 loops of exp, log, arctan2 and power differ from its
+#   AVX2 ones in the last bit, which moved e2_smoke by 2 mm and 0.05 s. numpy warns at import
+#   on a CPU without AVX-512 that it has nothing to disable.
+CHILD_ENV = {
+    "PYTHONUNBUFFERED": "1",
+    "PYTHONHASHSEED": "0",
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+} | (
+    {"OPENBLAS_CORETYPE": "Haswell", "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR"}
+    if platform.machine().lower() in {"x86_64", "amd64"}
+    else {}
+)
+CHILD_ENV_DROPPED = ("NPY_ENABLE_CPU_FEATURES",)  # numpy refuses to start with it beside NPY_DISABLE_...
+
+
+def child_environment() -> dict[str, str]:
+    """The supervisor's environment (PYTHONPATH and all) with ``CHILD_ENV`` laid over it."""
+    return {k: v for k, v in os.environ.items() if k not in CHILD_ENV_DROPPED} | CHILD_ENV
 
 
 class LaunchError(ValueError):
@@ -204,7 +230,7 @@ class Supervisor:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             preexec_fn=_die_with_parent,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env=child_environment(),
         )
         child.started_at = time.monotonic()
         child.restart_at = None

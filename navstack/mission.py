@@ -36,6 +36,7 @@ from navstack.stack import (
     launch_variables,
     make_supervisor,
     monitor_session,
+    wait_for_queryable,
 )
 from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.score import episode_metrics, scenario_score
@@ -275,6 +276,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         watcher = AliveWatcher(session, keys)
         missing = watcher.wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
+        if not missing and not wait_for_queryable(session, keys.episode_run, STARTUP_TIMEOUT_S):
+            missing = {"sim (its episode queryable)"}
         if missing:
             print(
                 f"navstack run: services not alive after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}; "

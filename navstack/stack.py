@@ -12,6 +12,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any, cast
 
 import zenoh
 
@@ -102,6 +103,21 @@ class AliveWatcher:
                 return set()
             time.sleep(0.05)
         return wanted - self.alive
+
+
+def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float) -> bool:
+    """Wait until a queryable on ``key`` is routable from ``session``: a service's liveliness token
+    comes before its queryables, and a query sent in between gets no reply at all."""
+    querier = session.declare_querier(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not cast(Any, querier.matching_status).matching:  # a MatchingStatus (the stubs say bool)
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+        return True
+    finally:
+        querier.undeclare()
 
 
 def monitor_session(zenoh_listen: str) -> zenoh.Session:

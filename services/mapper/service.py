@@ -44,7 +44,9 @@ class MapperNode:
         shell.input("goal", shell.keys.goal, Goal, latched=True)
         shell.on_episode(self.on_episode)
         self.cloud_ticks = ticks(0.1)
-        shell.add_loop(Loop("grid", self.cloud_ticks, 0.1, {"cloud": self.cloud_ticks, "pose": 1}, self.step))
+        shell.add_loop(
+            Loop("grid", self.cloud_ticks, 0.1, {"cloud": self.cloud_ticks, "pose": 1, "goal": 1}, self.step)
+        )
 
     def on_episode(self, _: EpisodeStart) -> None:
         self.graph = NavGraph(self.shell.params.graph)
@@ -70,11 +72,10 @@ class MapperNode:
             if due:
                 self.next_graph_wall = header.stamp + params.graph.period_s
         if due:
-            self.publish_graph(robot, grid, header)
+            self.publish_graph(robot, grid, header, inputs.get("goal"))
 
-    def publish_graph(self, robot: tuple[float, float], grid: OccupancyGrid, header: Header) -> None:
+    def publish_graph(self, robot: tuple[float, float], grid: OccupancyGrid, header: Header, goal: Goal | None) -> None:
         self.graph.update(robot, grid)
-        goal: Goal | None = self.shell.latest("goal")
         route = self.graph.route(robot, (goal.x, goal.y), grid) if goal is not None and not goal.cancel else None
         snapshot = self.graph.snapshot()
         self.shell.publish(

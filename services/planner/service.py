@@ -49,7 +49,7 @@ class PlannerNode:
                 "planner",
                 grid_ticks,
                 0.1,
-                {"pose": 1, "grid": grid_ticks, "graph": ticks(shell.params.graph.period_s)},
+                {"pose": 1, "grid": grid_ticks, "graph": ticks(shell.params.graph.period_s), "goal": 1},
                 self.step,
             )
         )
@@ -70,7 +70,7 @@ class PlannerNode:
         pose: Pose2D | None = inputs.get("pose")
         grid_msg: OccupancyGridMsg | None = inputs.get("grid")
         graph: NavGraphMsg | None = inputs.get("graph")
-        goal: Goal | None = self.shell.latest("goal")
+        goal: Goal | None = inputs.get("goal")
         if pose is None or grid_msg is None:
             return
         params = self.shell.params

@@ -7,8 +7,8 @@ errors, LiDAR and extra traffic; an unknown name is refused with an error reply.
 
 1. publish ``EpisodeStart`` (with the request's params) and wait until every stack service has
    answered ``Ready``: nothing of the previous episode survives in any process;
-2. per tick k (t = k * 0.05 s): publish the goal when it changes, raw odometry, the cloud on every
-   second tick (10 Hz) and the clock;
+2. per tick k (t = k * 0.05 s): publish the goal (lock-step: every tick; real time: when it
+   changes), raw odometry, the cloud on every second tick (10 Hz) and the clock;
 3. lock-step: wait for ``cmd_vel`` stamped k, then step the body; a stack that does not answer
    within ``--stall-timeout`` seconds of wall clock ends the episode as a stack failure.
    Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
@@ -81,9 +81,7 @@ from shared.schemas import (
 from shared.schemas.keys import STACK_SERVICES
 
 READY_TIMEOUT_S = 20.0
-MPC_PERIOD_TICKS = ticks(0.1)  # the MPC plans every this many ticks (10 Hz, paper section III.D)
 LIVE_WORLD = "E2"  # the live world when none is named
-LAST_PLAN_TIMEOUT_S = 0.5  # lock-step: wall clock to wait for the plan of the episode's last MPC tick
 
 
 class StackFailure(Exception):
@@ -113,6 +111,8 @@ class SimNode:
     def __init__(self, shell: ServiceShell) -> None:
         self.shell = shell
         self.stall_timeout_s: float = shell.options.extra.get("stall_timeout") or 5.0
+        # The MPC's loop period, from the params file the stack was launched with, as the MPC's own.
+        self.mpc_period_ticks = ticks(shell.params.mpc.dt)
         self.episode = 0
         self.interventions = 0  # of the running episode
         self._watchdog = CommandWatchdog()
@@ -303,13 +303,16 @@ class SimNode:
     ) -> None:
         """The plans still on their way after the last tick. In lock-step, the plan of the last MPC
         tick left before the last command, but on another key: it may arrive after it. Waiting
-        for it makes the plan count and the cost series the same run after run."""
+        for it makes the plan count and the cost series the same run after run; one that does
+        not come within the stall timeout fails the episode (it must never shorten the series)."""
         newest = self._collect_plans(episode, solve_ms, costs, last_tick)
         if last_tick < 0:
             return
-        due = last_tick - last_tick % MPC_PERIOD_TICKS
-        deadline = time.monotonic() + LAST_PLAN_TIMEOUT_S
-        while newest < due and time.monotonic() < deadline:
+        due = last_tick - last_tick % self.mpc_period_ticks
+        deadline = time.monotonic() + self.stall_timeout_s
+        while newest < due:
+            if time.monotonic() >= deadline:
+                raise StackFailure(f"no MPC plan for tick {due} within {self.stall_timeout_s:.1f} s")
             time.sleep(0.002)
             newest = max(newest, self._collect_plans(episode, solve_ms, costs, last_tick))
 
@@ -463,7 +466,9 @@ class SimNode:
             t = tick_time(tick)
             stamp = t if lockstep else time.time()
             header = Header(stamp=stamp, tick=tick if lockstep else -1, episode=episode, frame_id="odom")
-            if tracker.goal_index != goal_sent and tracker.current_goal is not None:
+            # Lock-step: the goal on every tick, so that loops use the goal of their tick, not the
+            # newest to have arrived. Real time: when it changes.
+            if tracker.current_goal is not None and (lockstep or tracker.goal_index != goal_sent):
                 goal_sent = tracker.goal_index
                 gx, gy = tracker.current_goal
                 if bridge is not None:
