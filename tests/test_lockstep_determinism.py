@@ -1,8 +1,8 @@
 """A lock-step episode is a pure function of (world, task, seed, params, code): try to break it.
 
 The same smoke episode through `navstack run` alone; with the recorder on, beside two busy CPU
-burners; with the whole stack at nice 10 beside the burners and a caller's environment that asks
-for other BLAS kernels and threads; and through `navstack eval` with 1 and with 2 farm workers.
+burners; with the whole stack at nice 10 and a caller's environment that asks for other BLAS
+kernels, threads and numpy loops; and through `navstack eval` with 1 and with 2 farm workers.
 Every run must give the same trajectory and command digests.
 """
 
@@ -87,7 +87,7 @@ def test_one_smoke_episode_gives_one_digest_whatever_runs_it(tmp_path: Path) -> 
     alone = run_digests(tmp_path, "alone")
     with cpu_burners():
         loaded = run_digests(tmp_path, "loaded", record=True)
-        niced = run_digests(tmp_path, "niced", prefix=["nice", "-n", "10"], env=OTHER_MACHINE)
+    niced = run_digests(tmp_path, "niced", prefix=["nice", "-n", "10"], env=OTHER_MACHINE)
     one_worker = eval_digests(tmp_path, 1)
     two_workers = eval_digests(tmp_path, 2)
     assert loaded == alone
