@@ -83,14 +83,21 @@ def eval_digests(tmp_path: Path, workers: int) -> tuple[str, str]:
     return first
 
 
-def test_one_smoke_episode_gives_one_digest_whatever_runs_it(tmp_path: Path) -> None:
-    alone = run_digests(tmp_path, "alone")
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str]:
+    """The digests of the smoke episode run alone, the reference of every test here."""
+    return run_digests(tmp_path_factory.mktemp("alone"), "alone")
+
+
+def test_beside_two_cpu_burners_with_the_recorder_on(alone: tuple[str, str], tmp_path: Path) -> None:
     with cpu_burners():
-        loaded = run_digests(tmp_path, "loaded", record=True)
-    niced = run_digests(tmp_path, "niced", prefix=["nice", "-n", "10"], env=OTHER_MACHINE)
-    one_worker = eval_digests(tmp_path, 1)
-    two_workers = eval_digests(tmp_path, 2)
-    assert loaded == alone
-    assert niced == alone
-    assert one_worker == alone
-    assert two_workers == alone
+        assert run_digests(tmp_path, "loaded", record=True) == alone
+
+
+def test_at_another_nice_level_with_another_machines_environment(alone: tuple[str, str], tmp_path: Path) -> None:
+    assert run_digests(tmp_path, "niced", prefix=["nice", "-n", "10"], env=OTHER_MACHINE) == alone
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_through_the_farm(alone: tuple[str, str], tmp_path: Path, workers: int) -> None:
+    assert eval_digests(tmp_path, workers) == alone
