@@ -71,6 +71,19 @@ class MpcParams(_Section):
     solver: Literal["ipopt", "rti"] = Field("ipopt", description="full IPOPT solve or one SQP step per tick")
     max_iter: int = Field(100, ge=1, le=1000, description="IPOPT iteration cap")
     failure_hold_s: float = Field(0.5, ge=0.0, description="how long a shifted plan may stand in after a failure [s]")
+    footprint_discs: int = Field(3, ge=1, le=8, description="discs covering the body in the clearance constraint")
+    clearance_steps: int = Field(
+        10, ge=1, le=200, description="predicted states 1..K whose footprint clearance is constrained"
+    )
+    clearance_planes: int = Field(2, ge=1, le=16, description="half-planes per disc and state in the constraint")
+    clearance_penalty: float = Field(
+        1.0e4, gt=0.0, description="exact-penalty (L1) weight of the clearance slack [1/m]"
+    )
+    slow_clearance_m: float = Field(
+        0.45, gt=0.0, le=5.0, description="footprint clearance from which the full speed box applies [m]"
+    )
+    v_tight: float = Field(0.25, gt=0.0, le=2.0, description="|vx| cap at a clearance of the margin [m/s]")
+    vy_tight: float = Field(0.1, ge=0.0, le=2.0, description="|vy| cap at a clearance of the margin [m/s]")
 
     @model_validator(mode="after")
     def _check_tunable_bounds(self) -> MpcParams:
@@ -91,9 +104,19 @@ class GridParams(_Section):
     half_width_m: float = Field(5.0, gt=0.5, le=50.0, description="h_w: the grid is 2*h_w on a side [m]")
     resolution_m: float = Field(0.25, gt=0.01, le=2.0, description="Delta, cell side [m]")
     sigma_m: float = Field(0.05, gt=0.0, le=2.0, description="Gaussian spread sigma [m]")
-    inflation_m: float = Field(0.30, ge=0.0, le=2.0, description="distance treated as contact: robot radius [m]")
+    inflation_m: float = Field(
+        Footprint().inscribed_radius_m + Footprint().margin_m,
+        ge=0.0,
+        le=2.0,
+        description="hard core r_c: the footprint's inscribed radius plus margin (set from [robot] unless given) [m]",
+    )
     p_thresh: float = Field(0.45, gt=0.0, lt=1.0, description="hard obstacle threshold on P(c)")
-    bridge_gap_m: float = Field(0.7, ge=0.0, le=2.0, description="join neighbouring returns closer than this [m]")
+    bridge_gap_m: float = Field(
+        Footprint().width_m + 2 * Footprint().margin_m,
+        ge=0.0,
+        le=2.0,
+        description="join returns closer than this: the body's width plus margins (from [robot] unless given) [m]",
+    )
     bridge_angle_deg: float = Field(
         4.0, ge=0.0, le=30.0, description="...and returns up to bridge_max_m apart within this bearing [deg]"
     )
@@ -105,7 +128,11 @@ class GridParams(_Section):
     memory_clear_m: float = Field(0.3, ge=0.0, description="a newer return this much farther clears an old one [m]")
     ground_z_m: float = Field(0.05, description="returns below this height are ground [m]")
     max_z_m: float = Field(1.5, description="returns above this height are ignored [m]")
-    self_radius_m: float = Field(0.30, ge=0.0, description="returns closer than this to the robot are its body [m]")
+    self_radius_m: float = Field(
+        Footprint().inscribed_radius_m,
+        ge=0.0,
+        description="returns nearer are the robot's own body: its inscribed radius (from [robot] unless given) [m]",
+    )
     max_range_m: float = Field(15.0, gt=0.0, description="returns farther than this are dropped [m]")
 
 
@@ -134,6 +161,17 @@ class PlannerParams(_Section):
     goal_margin_m: float = Field(
         1.5, ge=0.0, description="a goal this close outside the grid is planned to before the graph (eq. 7) [m]"
     )
+    footprint_w: float = Field(
+        4.0, ge=0.0, description="step cost added at the inscribed core, falling to 0 at the circumscribed radius"
+    )
+    unseen_w: float = Field(1.0, ge=0.0, description="step cost added to cells the robot cannot see past a hard cell")
+    recovery_after_s: float = Field(
+        5.0, gt=0.0, description="recover when the robot has moved less than recovery_progress_m for this long [s]"
+    )
+    recovery_progress_m: float = Field(0.3, gt=0.0, description="...the least movement that counts as progress [m]")
+    recovery_backup_m: float = Field(0.5, ge=0.0, description="how far a recovery backs up along the driven path [m]")
+    recovery_phase_s: float = Field(3.0, gt=0.0, description="longest back-up or turn of a recovery [s]")
+    recovery_wait_s: float = Field(1.0, ge=0.0, description="how long a recovery waits before re-planning [s]")
 
 
 class TrackerParams(_Section):
@@ -197,6 +235,29 @@ class StackParams(_Section):
     limits: RobotLimits = RobotLimits()
     robot: RobotParams = RobotParams()
     monitor: MonitorParams = MonitorParams()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _grid_from_the_footprint(cls, data: object) -> object:
+        """The grid's hard core (``inflation_m``: inscribed radius plus margin), its bridging gap
+        (``bridge_gap_m``: an opening narrower than the body's width plus margins cannot be passed)
+        and its self filter (``self_radius_m``: the inscribed radius; a 0.3 m filter hid a post beside
+        the body from the MPC) follow ``[robot]`` unless the file sets them."""
+        if not isinstance(data, dict) or not isinstance(data.get("robot", {}), dict):
+            return data
+        grid = data.get("grid", {})
+        if not isinstance(grid, dict):
+            return data
+        try:
+            footprint = RobotParams.model_validate(data.get("robot", {})).footprint()
+        except (ValidationError, ValueError):
+            return data  # the robot section's own validation names the bad key
+        derived = {
+            "inflation_m": footprint.inscribed_radius_m + footprint.margin_m,
+            "bridge_gap_m": footprint.width_m + 2 * footprint.margin_m,
+            "self_radius_m": footprint.inscribed_radius_m,
+        }
+        return {**data, "grid": {**derived, **grid}}
 
     def with_theta(self, theta: dict[str, float]) -> StackParams:
         """A copy with the tunable MPC values replaced (validated against the bounds)."""

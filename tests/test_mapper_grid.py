@@ -14,6 +14,7 @@ from services.mapper.grid import (
     RecentReturns,
     build_grid,
     densify,
+    distance_from_occupancy,
     filter_cloud,
     nearest_return_distance,
     occupancy_from_distance,
@@ -221,7 +222,7 @@ def test_densify_fills_segments_between_near_neighbours_only() -> None:
 def test_a_grazing_wall_blocks_the_grid() -> None:
     # Returns 0.6 m apart along a wall: discs of the contact radius alone leave gaps A* would use.
     wall = np.column_stack([np.full(16, 1.0), np.arange(-4.5, 4.51, 0.6), np.full(16, 0.5)])
-    thin = GridParams(inflation_m=0.15)  # hard radius ~0.19 m: 0.6 m apart, the discs leave gaps
+    thin = GridParams(inflation_m=0.15, bridge_gap_m=0.7)  # hard radius ~0.19 m: 0.6 m apart, the discs leave gaps
     for params, closed in ((thin.model_copy(update={"bridge_gap_m": 0.0, "bridge_max_m": 0.0}), False), (thin, True)):
         grid = build_grid(wall, (0.0, 0.0), params)
         column = grid.blocked[:, grid.world_to_cell((1.0, 0.0))[0]]
@@ -264,3 +265,12 @@ def test_recent_returns_keep_what_is_out_of_view_and_forget_what_a_ray_passed_th
     assert len(memory.update(0.0, np.zeros((0, 2)), (0.0, 0.0))) == 0
     with pytest.raises(ValueError):
         RecentReturns(horizon_s=1.0, step_m=0.0, bearing_bin_rad=0.1, clear_margin_m=0.3)
+
+
+def test_distance_from_occupancy_inverts_the_mapping() -> None:
+    contact = max(PARAMS.inflation_m, PARAMS.resolution_m / math.sqrt(2))
+    d = np.linspace(contact + 1e-3, contact + 7.0 * PARAMS.sigma_m, 50)
+    p = occupancy_from_distance(d, PARAMS).astype(np.float32)  # as the grid stores it
+    np.testing.assert_allclose(distance_from_occupancy(p, PARAMS), d, atol=1e-5)
+    assert distance_from_occupancy(np.float32(1.0), PARAMS) == pytest.approx(contact)
+    assert distance_from_occupancy(np.float32(0.0), PARAMS) == math.inf

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from services.mpc.bench import integrate
-from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, MpcSolution
+from services.mpc.nlp import SLACK_QUADRATIC, MpcController, MpcInputError, MpcPolicy, MpcSolution
+from shared.footprint import Footprint
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 N = 20  # a shorter horizon keeps the tests quick; the structure is the same
@@ -33,18 +34,29 @@ def rti() -> MpcController:
 
 
 def unpack(p: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-    """The documented parameter layout: x0, ref (N+1, 3), half-planes (N+1, M, 4), u_prev, theta."""
-    sizes = np.cumsum([3, 3 * (n + 1), 4 * m * (n + 1), 3])
-    assert len(p) == sizes[-1] + len(TUNABLE_NAMES)
-    x0, ref, planes, u_prev, theta = np.split(p, sizes)
+    """The documented parameter layout: x0, ref (N+1, 3), half-planes (N+1, M, 4), u_prev, theta
+    (then the clearance points, see ``clearance_points``)."""
+    sizes = np.cumsum([3, 3 * (n + 1), 4 * m * (n + 1), 3, len(TUNABLE_NAMES)])
+    x0, ref, planes, u_prev, theta, _ = np.split(p, sizes)
     return x0, ref.reshape(n + 1, 3), planes.reshape(n + 1, m, 4), u_prev, dict(zip(TUNABLE_NAMES, theta, strict=True))
+
+
+def clearance_points(controller: MpcController, p: np.ndarray) -> np.ndarray:
+    """The clearance returns (kc, D, P, 2) at the end of the parameter vector."""
+    shape = (controller.kc, len(controller.discs), controller.n_cp, 2)
+    return p[-int(np.prod(shape)) :].reshape(shape)
+
+
+def split_w(w: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decision vector: states (N+1, 3), controls (N, 3), then one clearance slack per constrained state."""
+    k = 3 * (n + 1)
+    return w[:k].reshape(n + 1, 3), w[k : k + 3 * n].reshape(n, 3), w[k + 3 * n :]
 
 
 def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
     """Eqs. 12-14 written out independently of the CasADi build, with the half-plane barrier:
     the logistic W / (1 + exp(alpha (d - r))) of the signed distance d = n'(x - p) to each plane."""
-    xs = w[: 3 * (n + 1)].reshape(n + 1, 3)
-    us = w[3 * (n + 1) :].reshape(n, 3)
+    xs, us, slack = split_w(w, n)
     _, ref, planes, u_prev, theta = unpack(p, n, m)
     q = np.array([theta["Q_x"], theta["Q_y"]])
     r = np.array([theta["R_vx"], theta["R_vy"], theta["R_omega"]])
@@ -59,6 +71,7 @@ def numpy_cost(w: np.ndarray, p: np.ndarray, n: int, m: int) -> float:
     for k in range(n):
         du = us[k] - (u_prev if k == 0 else us[k - 1])
         total += stage(k, 1.0) + r @ us[k] ** 2 + theta["R_jerk"] * du @ du
+    total += MpcParams().clearance_penalty * np.sum(slack) + SLACK_QUADRATIC * np.sum(slack**2)
     return float(total)
 
 
@@ -227,7 +240,10 @@ def test_rti_falls_back_to_ipopt_on_a_poor_step(rti: MpcController, surprise: st
         sol = rti.solve(pose, STRAIGHT, disc(pose[0] + 1.2, 0.5), u)
     else:  # relocalisation: the pose is 1.5 m and 1 rad off the warm start
         sol = rti.solve(pose + np.array([0.0, 1.5, 1.0]), STRAIGHT, np.empty((0, 2)), u)
-    assert sol.success and sol.status.startswith("rti->ipopt:residual"), sol.status
+    if surprise == "pop-up obstacle":  # a second SQP step may absorb it (RTI_STEPS), else IPOPT does
+        assert sol.success and sol.status in ("rti", "rti->ipopt:residual:Solve_Succeeded"), sol.status
+    else:
+        assert sol.success and sol.status.startswith("rti->ipopt:residual"), sol.status
 
 
 def test_yaw_error_is_wrapped_near_pi(ipopt: MpcController) -> None:
@@ -253,7 +269,7 @@ def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> N
     try:
         p_new = ipopt.parameters(x0, ref, planes, u_prev)
         assert float(ipopt.objective(w, p_new)) == pytest.approx(numpy_cost(w, p_new, N, ipopt.m), rel=1e-10)
-        assert dict(zip(TUNABLE_NAMES, p_new[-11:], strict=True))["Q_x"] == 400.0
+        assert unpack(p_new, N, ipopt.m)[4]["Q_x"] == 400.0
         with pytest.raises(MpcInputError, match="bounds"):
             ipopt.set_weights({"Q_x": 1e6})
         with pytest.raises(MpcInputError, match="unknown"):
@@ -292,3 +308,60 @@ def test_failure_policy_holds_then_stops_then_recovers() -> None:
     assert again is not None and policy.state == "ok" and again.stamp_s == 9.1
     policy.reset()
     assert policy.update(fake_solution(False), 9.2) is None
+
+
+def test_clearance_rows_match_a_numpy_transcription(ipopt: MpcController) -> None:
+    """Each row is |c - q| - (disc radius + margin) + s_k for disc centre c of state k and its return q."""
+    rng = np.random.default_rng(21)
+    w, p = random_point(ipopt, 21)
+    points = rng.uniform(-1.0, 1.0, size=(ipopt.kc, len(ipopt.discs), ipopt.n_cp, 2))
+    x0, ref, planes, u_prev, _ = unpack(p, ipopt.n, ipopt.m)
+    p = ipopt.parameters(x0, ref, planes, u_prev, points)
+    np.testing.assert_array_equal(clearance_points(ipopt, p), points)
+    xs, _, slack = split_w(w, ipopt.n)
+    footprint = Footprint()
+    _, radius = footprint.covering_discs(len(ipopt.discs))
+    expected = []
+    for k in range(ipopt.kc):
+        x, y, yaw = xs[k + 1]
+        rotation = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        for i, centre_body in enumerate(ipopt.discs):
+            centre = np.array([x, y]) + rotation @ centre_body
+            distance = np.sqrt(np.sum((points[k, i] - centre) ** 2, axis=1) + 1e-6)
+            expected.extend(distance - radius - footprint.margin_m + slack[k])
+    got = np.asarray(ipopt.constraints(w, p)).reshape(-1)[ipopt.n_eq :]
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_speed_box_shrinks_with_clearance(ipopt: MpcController) -> None:
+    prm, margin = MpcParams(), Footprint().margin_m
+    clearance = np.full(ipopt.n + 1, np.inf)
+    clearance[3] = margin  # tight at state 3: controls 2 and 3 are capped
+    clearance[6] = 0.5 * (margin + prm.slow_clearance_m)  # half way at state 6
+    lower, upper = ipopt.speed_box(clearance)
+    up, low = split_w(upper, ipopt.n)[1], split_w(lower, ipopt.n)[1]
+    np.testing.assert_allclose(up[[2, 3]], [[prm.v_tight, prm.vy_tight, LIMITS.omega_max]] * 2)
+    np.testing.assert_allclose(low[[2, 3], :2], [[-prm.v_tight, -prm.vy_tight]] * 2)
+    half = [0.5 * (prm.v_tight + LIMITS.vx_max), 0.5 * (prm.vy_tight + LIMITS.vy_max), LIMITS.omega_max]
+    np.testing.assert_allclose(up[[5, 6]], [half] * 2)
+    np.testing.assert_allclose(up[0], [LIMITS.vx_max, LIMITS.vy_max, LIMITS.omega_max])
+    np.testing.assert_allclose(low[0], [LIMITS.vx_min, -LIMITS.vy_max, -LIMITS.omega_max])
+    assert np.all(split_w(lower, ipopt.n)[2] == 0.0) and np.all(np.isinf(split_w(upper, ipopt.n)[2]))
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "rti"])
+def test_a_post_dead_ahead_is_passed_with_the_margin(solver: str) -> None:
+    """A 5 cm post 1 m ahead, on the straight path itself (no planner to route round it): the MPC
+    alone drives past it, and the footprint never comes closer than the margin."""
+    controller = MpcController(MpcParams(solver=solver), LIMITS)
+    footprint = Footprint()
+    post = disc(1.0, 0.0, radius=0.05, n=16)
+    pose, u = np.zeros(3), np.zeros(3)
+    least = math.inf
+    for _ in range(80):
+        sol = controller.solve(pose, STRAIGHT, post, u)
+        u = sol.controls[0] if sol.success else np.zeros(3)
+        pose = integrate(pose, u, 0.1)
+        least = min(least, footprint.clearance(pose, post))
+    assert pose[0] > 2.0  # past the post, not stopped in front of it
+    assert least >= footprint.margin_m

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from services.mapper.grid import OccupancyGrid, build_grid
+from services.mapper.navgraph import visible_cells
 from services.planner.astar import path_blocked
-from services.planner.rolling import plan_step
+from services.planner.rolling import cell_costs, plan_step
+from shared.footprint import Footprint
 from shared.params import GridParams, PlannerParams
 
 GRID = GridParams()
@@ -170,3 +172,54 @@ def test_a_path_through_a_door_is_moved_onto_its_centre_line() -> None:
     assert offset_in_door(centred.path) < 0.05
     assert offset_in_door(centred.path) < offset_in_door(raw.path)
     assert not path_blocked(centred.path, grid, P)
+
+
+def test_the_previous_source_is_kept_while_the_goal_is_off_the_grid() -> None:
+    # Same scene as above: with no history the near goal wins; after a graph plan the graph is kept
+    # while it gives a path, and after an eq. 7 plan the goal is kept over the graph.
+    grid = grid_of(walls(*box(-3.0, 3.0, 0.3)))
+    near_goal = (grid.bounds[2] + 0.5, 0.0)
+    frontier = [(-4.5, 4.5)]
+    assert plan_step(grid, ROBOT, near_goal, frontier, PLANNER, P, previous="graph").source == "graph"
+    assert plan_step(grid, ROBOT, near_goal, frontier, PLANNER, P, previous="goal").source == "goal"
+    far_goal = (grid.bounds[2] + 5.0, 0.0)
+    assert plan_step(grid, ROBOT, far_goal, frontier, PLANNER, P).source == "graph"
+    assert plan_step(grid, ROBOT, far_goal, frontier, PLANNER, P, previous="goal").source == "goal"
+    # A goal on the grid always wins, whatever came before.
+    assert plan_step(grid, ROBOT, (3.0, 0.0), frontier, PLANNER, P, previous="graph").source == "goal"
+
+
+def test_cell_costs_grade_the_footprint_and_charge_unseen_cells() -> None:
+    footprint = Footprint()
+    grid = grid_of(walls((2.0, -3.0, 2.0, 3.0)))  # a wall 1.9 m east of the robot
+    costs = cell_costs(grid, ROBOT, GRID, footprint, PLANNER.model_copy(update={"unseen_w": 0.0}))
+    centres = grid.cell_centers(np.argwhere(np.ones(grid.shape, dtype=bool))[:, ::-1])
+    distance = np.abs(centres[:, 0] - 2.0).reshape(grid.shape)  # exact distance to the (dense) wall
+    inner = footprint.inscribed_radius_m + footprint.margin_m
+    outer = footprint.circumscribed_radius_m + footprint.margin_m
+    row = grid.world_to_cell((0.0, 0.0))[1]
+    for col in range(grid.shape[1]):
+        d = distance[row, col]
+        if d > inner + 0.01:  # outside the hard core
+            expected = PLANNER.footprint_w * float(np.clip((outer - d) / (outer - inner), 0.0, 1.0))
+            assert costs[row, col] == pytest.approx(expected, abs=0.05)
+    unseen = cell_costs(grid, ROBOT, GRID, footprint, PLANNER.model_copy(update={"footprint_w": 0.0}))
+    behind, front = grid.world_to_cell((3.5, 0.0)), grid.world_to_cell((1.0, 0.0))
+    assert unseen[behind[1], behind[0]] == PLANNER.unseen_w and unseen[front[1], front[0]] == 0.0
+
+
+def test_a_path_avoids_unseen_space_behind_a_wall_end() -> None:
+    # A wall with a free end: the shortcut round its unseen far side costs more than the seen way.
+    grid = grid_of(walls((1.0, -0.5, 1.0, 3.0)))
+    goal = (2.0, 2.0)
+    plain = plan_step(grid, ROBOT, goal, None, PLANNER, P)
+    costs = cell_costs(grid, ROBOT, GRID, Footprint(), PLANNER)
+    careful = plan_step(grid, ROBOT, goal, None, PLANNER, P, costs)
+    assert plain.path is not None and careful.path is not None
+    seen = visible_cells(grid, ROBOT)
+
+    def unseen_share(path: np.ndarray) -> float:
+        cells = [grid.world_to_cell((float(x), float(y))) for x, y in path]
+        return float(np.mean([not seen[iy, ix] for ix, iy in cells]))
+
+    assert unseen_share(careful.path) <= unseen_share(plain.path)

@@ -11,19 +11,20 @@ through it. We use instead
 
     P(c) = 2 * (1 - Phi(max(0, d - r_c) / sigma)),    r_c = max(inflation_m, resolution / sqrt(2))
 
-which is 1 within the contact radius ``r_c`` (the robot radius) and keeps the paper's Gaussian
-fall-off, now from 1 to 0, beyond it. ``r_c`` is never below half a cell diagonal: a return
+which is 1 within the contact radius ``r_c`` (the footprint's inscribed radius plus margin) and
+keeps the paper's Gaussian fall-off, now from 1 to 0, beyond it. ``r_c`` is never below half a cell diagonal: a return
 anywhere inside a cell then sets that cell to 1, so every cell a wall passes through is blocked.
 Those cells form a 4-connected chain, which 8-connected A* cannot cross diagonally. The hard
-obstacle radius is ``r_c + sigma * Phi^-1(1 - P_thresh / 2)`` (0.238 m with the defaults).
+obstacle radius is ``r_c + sigma * Phi^-1(1 - P_thresh / 2)`` (0.243 m with the defaults: r_c is the
+footprint's inscribed radius plus margin, 0.205 m, see ``shared.params.StackParams``).
 
 Grazing walls. A LiDAR sweeping a wall at a shallow angle leaves returns far apart along it (at
 5 m range and 15 degrees incidence, 2-degree azimuth steps land 0.7 m apart), and a chain of
 blocked discs with gaps is no wall: A* slipped through and the robot oscillated at the fence.
 ``densify`` therefore joins each return to its nearest neighbours closer than ``bridge_gap_m``
 with points every half cell before the distances are taken. Openings narrower than the gap are
-closed; with the defaults (0.7 m) those are narrower than the robot plus its contact radius on
-each side anyway, so no passable door is lost. Far along a grazing wall the returns are sparser
+closed; the gap is the body's width plus its margins (0.41 m), so no passable opening is lost.
+Far along a grazing wall the returns are sparser
 still (0.9 m apart at 4 m on E2's corridor, with the non-repetitive azimuth), and A* planned
 through the gaps into a room the corridor has no door to, then away again a second later. So
 two returns up to ``bridge_max_m`` apart are joined too when, seen from the robot, they lie
@@ -56,7 +57,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 
 from shared.params import GridParams
 
@@ -244,6 +245,17 @@ def occupancy_from_distance(distance: ArrayLike, params: GridParams) -> FloatArr
     contact = _contact_radius(params)
     excess = np.maximum(np.asarray(distance, dtype=float) - contact, 0.0)
     return 2.0 * ndtr(-excess / params.sigma_m)  # 1 - Phi(x) = Phi(-x)
+
+
+def distance_from_occupancy(prob: ArrayLike, params: GridParams) -> FloatArray:
+    """The inverse of ``occupancy_from_distance`` at cell centres: the distance to the nearest
+    return [m], exact for 0 < P < 1 (out to r_c + 8 sigma), ``r_c`` where P = 1 (at most that),
+    inf where P = 0. Lets the planner grade costs by distance from the grid alone."""
+    p = np.asarray(prob, dtype=float)
+    contact = _contact_radius(params)
+    with np.errstate(divide="ignore"):
+        excess = -params.sigma_m * ndtri(np.clip(p, 0.0, 1.0) / 2.0)  # P = 2 Phi(-x/sigma)
+    return np.where(p <= 0.0, np.inf, contact + np.maximum(excess, 0.0))
 
 
 def thin(points_xy: FloatArray, step: float) -> FloatArray:

@@ -98,7 +98,7 @@ def _xy(value: ArrayLike, name: str) -> XY:
     return float(xy[0]), float(xy[1])
 
 
-def _visible_cells(grid: OccupancyGrid, origin: XY) -> np.ndarray:
+def visible_cells(grid: OccupancyGrid, origin: XY) -> np.ndarray:
     """(ny, nx) mask of the cells whose centre a ray from ``origin`` reaches unobstructed.
 
     Rays are sampled every half cell; samples within 0.75 cell of either end are not judged
@@ -213,7 +213,7 @@ class NavGraph:
         elif not math.isclose(grid.resolution, self._resolution):
             raise ValueError(f"grid resolution changed from {self._resolution} to {grid.resolution} m")
 
-        visible = _visible_cells(grid, robot)
+        visible = visible_cells(grid, robot)
         rows, cols = np.nonzero(visible)
         gx, gy = self._global_key(grid, (0, 0))
         self._explored.update(zip((cols + gx).tolist(), (rows + gy).tolist(), strict=True))

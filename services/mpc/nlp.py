@@ -15,6 +15,18 @@ state-major), chosen each tick around the warm-start positions of the predicted 
 barrier to the Euclidean distances to the M returns nearest to the robot's current position, for
 every state; the measured reasons are in the docstring of ``services.mpc.reference``.
 
+Footprint clearance (issue 15; the sigmoid barrier stays as the comfort term the tuner weighs):
+the body is covered by ``footprint_discs`` discs (``Footprint.covering_discs``), and for each
+predicted state k = 1..kc (``clearance_steps``) and disc, |c_i(x_k) - q| >= radius + margin - s_k
+for the ``clearance_planes`` returns q of the greedy half-plane cover around that disc's warm-start
+centre. s_k >= 0 is one slack per state with the exact (L1) penalty ``clearance_penalty`` * s_k
+(plus a small quadratic), so the NLP stays feasible when the robot is already too close, and
+the slack is zero whenever the margin can be kept. The control box shrinks with the warm start's
+footprint clearance (``speed_box``): slow through tight gaps, v_max in the open, and little
+sideways speed in tight space, where the body must face its way or turn in place (crabbing sweeps
+up to the body's length). Measured on a 5 cm post dead on a straight path 1 m ahead: the barrier
+alone drove the body 7 cm into it; with the constraint it passes at 5.7 cm.
+
 The reference (eq. 15) starts where the previous tick's reference expected to be, at most
 ``ref_max_lead_m`` ahead of the closest path point (``reference.advancing_start``; re-anchoring
 every tick stalled the robot in front of obstacles beside the path).
@@ -34,8 +46,9 @@ Solvers (``MpcParams.solver``), behind the same ``solve``:
   the corridor benchmark (Gauss-Newton, 1 iteration: 2.3 cm there; both measured with the
   earlier point barrier), and the eigen-based strategies fail in CasADi 3.8.2 (they crash
   ``stats()`` here; elsewhere they were seen to return the initial guess). QP solver osqp
-  (eps 1e-4: looser changed no trajectory); qrqp was faster at the median but showed 30 ms
-  spikes at p99, as others saw before.
+  (eps 1e-3: with the clearance rows the QP dominates the tick; 1e-4 -> 1e-3 took the median
+  from 1.26 to 0.88 ms in ``navstack bench mpc``, mean difference to IPOPT 8 -> 9 mm); qrqp was
+  faster at the median but showed 30 ms spikes at p99, as others saw before.
   RTI needs a converged point to start from: the first tick of an episode, and the tick after a
   failure, are full IPOPT solves. A poor step falls back to a full IPOPT solve in the same tick:
   non-finite values; a residual max |x_0 - x0, x_{k+1} - f(x_k, u_k)| above ``RTI_MAX_RESIDUAL``
@@ -60,8 +73,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from services.mpc.reference import advancing_start, horizon_obstacles, reference_trajectory
+from services.mpc.reference import FAR_SENTINEL_M, advancing_start, horizon_obstacles, reference_trajectory
 from services.mpc.tracker import shift_plan
+from shared.footprint import Footprint
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 FloatArray = NDArray[np.float64]
@@ -74,6 +88,15 @@ NU = 3  # control (v_x [m/s], v_y [m/s], omega [rad/s]), body frame
 RTI_MAX_RESIDUAL = 0.02
 RTI_COST_JUMP = 2.0  # accepted cost <= RTI_COST_JUMP * cost(shifted guess) + RTI_COST_SLACK
 RTI_COST_SLACK = 1.0
+RTI_STEPS = 2  # SQP steps at most per tick before the IPOPT fallback (the second only on a residual)
+
+# Clearance constraint inputs: half-planes are looked for this far from each disc's warm-start
+# position [m], among returns thinned to one per CLEARANCE_VOXEL_M cell [m] (a plane covers the
+# returns up to one voxel behind it, so this is also how far it may under-state a clearance).
+CLEARANCE_SEARCH_M = 1.5
+CLEARANCE_VOXEL_M = 0.01
+SLACK_QUADRATIC = 1.0e3  # [1/m^2] beside the L1 penalty; a slack of 1 cm costs 0.1 here, 100 there
+DISTANCE_EPS_M = 1e-3  # keeps the distance differentiable at zero [m]
 
 IPOPT_OPTIONS: dict[str, Any] = {
     "print_time": False,
@@ -109,7 +132,7 @@ RTI_OPTIONS: dict[str, Any] = {
         "error_on_fail": False,
         "warm_start_primal": True,
         "warm_start_dual": True,
-        "osqp": {"verbose": False, "eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 4000, "polish": False},
+        "osqp": {"verbose": False, "eps_abs": 1e-3, "eps_rel": 1e-3, "max_iter": 4000, "polish": False},
     },
 }
 
@@ -193,6 +216,12 @@ def _barrier_curvature(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r
     return block
 
 
+def _step(x: FloatArray, u: FloatArray, dt: float) -> FloatArray:
+    """``_dynamics`` in numpy."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    return np.array((x[0] + (u[0] * c - u[1] * s) * dt, x[1] + (u[0] * s + u[1] * c) * dt, x[2] + u[2] * dt))
+
+
 def _dynamics(x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
     """Holonomic forward-Euler step (eq. 11): body-frame velocity rotated by the yaw."""
     c, s = ca.cos(x[2]), ca.sin(x[2])
@@ -207,13 +236,19 @@ class MpcController:
     (N+1, M, 4) = (px, py, nx, ny) per state, u_prev (3), theta (11), each flattened row-major.
     """
 
-    def __init__(self, params: MpcParams, limits: RobotLimits) -> None:
+    def __init__(self, params: MpcParams, limits: RobotLimits, footprint: Footprint | None = None) -> None:
         self.params = params
         self.limits = limits
+        self.footprint = footprint or Footprint()
         n, m = params.horizon, params.n_obstacles
         self.n, self.m = n, m
-        self.n_w = NX * (n + 1) + NU * n
-        self.n_g = NX * (n + 1)
+        discs, disc_radius = self.footprint.covering_discs(params.footprint_discs)
+        self.discs = discs  # (D, 2) body frame [m]
+        self.kc = min(params.clearance_steps, n)  # constrained states 1..kc, one slack each
+        self.n_cp = params.clearance_planes
+        self.n_w = NX * (n + 1) + NU * n + self.kc
+        self.n_eq = NX * (n + 1)
+        self.n_g = self.n_eq + self.kc * len(discs) * self.n_cp
 
         # Variables and parameters.
         xs = ca.SX.sym("X", NX, n + 1)
@@ -224,8 +259,10 @@ class MpcController:
         u_prev = ca.SX.sym("u_prev", NU)
         theta = ca.SX.sym("theta", len(TUNABLE_NAMES))
         th = dict(zip(TUNABLE_NAMES, ca.vertsplit(theta), strict=True))
-        w = ca.veccat(xs, us)
-        p = ca.vertcat(x0, ca.vec(ref), ca.vec(obs), u_prev, theta)
+        slack = ca.SX.sym("S", self.kc)  # clearance slack of states 1..kc [m]
+        cpoints = ca.SX.sym("cpoints", 2, self.kc * len(discs) * self.n_cp)  # (state, disc, point)-major
+        w = ca.veccat(xs, us, slack)
+        p = ca.vertcat(x0, ca.vec(ref), ca.vec(obs), u_prev, theta, ca.vec(cpoints))
         self.n_p = p.shape[0]
 
         # Objective (eqs. 12-14), split into its quadratic part and the yaw and barrier terms.
@@ -238,23 +275,27 @@ class MpcController:
             du = us[:, k] - (u_prev if k == 0 else us[:, k - 1])
             quadratic += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
             quadratic += th["R_jerk"] * ca.sumsqr(du)
+        quadratic += SLACK_QUADRATIC * ca.sumsqr(slack)  # a strictly convex QP in the slacks (OSQP is slow on LPs)
         yaw_error = [xs[2, k] - ref[2, k] for k in range(n + 1)]
         cost = quadratic
         for k in range(n + 1):
             cost += stage_weight[k] * th["Q_psi"] * 2 * (1 - ca.cos(yaw_error[k]))
             cost += _barrier(xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"])
+        cost += params.clearance_penalty * ca.sum1(slack)  # exact (L1) penalty: zero slack whenever feasible
 
-        # Constraints: initial state and multiple-shooting continuity, all equalities.
+        # Constraints: initial state and multiple-shooting continuity (equalities), then the
+        # footprint clearance of states 1..kc (inequalities, >= 0): every covering disc at least
+        # its radius plus the margin from each of its returns, less the state's slack.
         g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
+        g += _clearance_rows(xs, slack, cpoints, discs, disc_radius + self.footprint.margin_m, self.n_cp)
         nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
         self.objective = ca.Function("mpc_cost", [w, p], [cost], ["w", "p"], ["J"])
         self.constraints = ca.Function("mpc_g", [w, p], [nlp["g"]], ["w", "p"], ["g"])
 
-        # Bounds: only the controls are boxed.
-        lower = np.tile([limits.vx_min, -limits.vy_max, -limits.omega_max], n)
-        upper = np.tile([limits.vx_max, limits.vy_max, limits.omega_max], n)
-        self.lbw = np.concatenate((np.full(NX * (n + 1), -np.inf), lower))
-        self.ubw = np.concatenate((np.full(NX * (n + 1), np.inf), upper))
+        # Bounds: the controls are boxed (the box shrinks with clearance each tick, see
+        # ``speed_box``), slacks are >= 0; equalities, then clearance rows >= 0.
+        self.lbg = np.zeros(self.n_g)
+        self.ubg = np.concatenate((np.zeros(self.n_eq), np.full(self.n_g - self.n_eq, np.inf)))
 
         # RTI Hessian: a convex (generalised Gauss-Newton) model of the Lagrangian's. The quadratic
         # part is exact; 2(1 - cos e) = (2 sin(e/2))^2 gets its Gauss-Newton curvature
@@ -268,6 +309,7 @@ class MpcController:
             hess[i : i + 2, i : i + 2] += _barrier_curvature(
                 xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"]
             )
+        # The clearance rows are dropped like the dynamics (Gauss-Newton); the slacks enter linearly.
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", self.n_g)
         self.gauss_newton_hessian = ca.Function(
             "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
@@ -307,39 +349,86 @@ class MpcController:
     # -- numeric helpers -------------------------------------------------------------------
 
     def parameters(
-        self, x0: FloatArray, reference: FloatArray, obstacles: FloatArray, u_prev: FloatArray
+        self,
+        x0: FloatArray,
+        reference: FloatArray,
+        obstacles: FloatArray,
+        u_prev: FloatArray,
+        clearance_points: FloatArray | None = None,
     ) -> FloatArray:
-        """The NLP parameter vector; ``obstacles`` is (N+1, M, 4) half-planes, or (M, 4) for every state."""
+        """The NLP parameter vector; ``obstacles`` is (N+1, M, 4) half-planes, or (M, 4) for every state;
+        ``clearance_points`` is (kc, D, P, 2) returns per constrained state and disc (None: far away)."""
         planes = np.asarray(obstacles, dtype=np.float64)
         if planes.shape not in ((self.n + 1, self.m, 4), (self.m, 4)):
             raise MpcInputError(f"obstacles must be ({self.n + 1}, {self.m}, 4) or ({self.m}, 4), got {planes.shape}")
         per_state = np.broadcast_to(planes, (self.n + 1, self.m, 4))
-        return np.concatenate((x0, reference.reshape(-1), per_state.reshape(-1), u_prev, self._theta))
+        shape = (self.kc, len(self.discs), self.n_cp, 2)
+        if clearance_points is None:
+            clearance_points = np.full(shape, FAR_SENTINEL_M)
+        cpoints = np.asarray(clearance_points, dtype=np.float64).reshape(-1)
+        if cpoints.size != int(np.prod(shape)):
+            raise MpcInputError(f"clearance points must be {shape}, got {np.asarray(clearance_points).shape}")
+        return np.concatenate((x0, reference.reshape(-1), per_state.reshape(-1), u_prev, self._theta, cpoints))
 
     def split(self, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Decision vector -> states (N+1, 3), controls (N, 3)."""
+        """Decision vector -> states (N+1, 3), controls (N, 3) (the slacks follow the controls)."""
         k = NX * (self.n + 1)
-        return w[:k].reshape(self.n + 1, NX), w[k:].reshape(self.n, NU)
+        return w[:k].reshape(self.n + 1, NX), w[k : k + NU * self.n].reshape(self.n, NU)
+
+    def speed_box(self, clearance: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Bounds (lbw, ubw) of the decision vector, the control box scaled by the predicted clearance.
+
+        ``clearance`` (N+1,) is the footprint's least distance to any return at each warm-start
+        state [m]; control k is capped by the lesser of states k and k+1. At a clearance of the margin
+        |vx| is capped at ``v_tight`` and |vy| at ``vy_tight`` (crabbing sweeps up to the body's
+        length, so in tight space the body must face its way or turn in place), rising linearly to
+        the full box at ``slow_clearance_m``.
+        """
+        prm, lim, margin = self.params, self.limits, self.footprint.margin_m
+        least = np.minimum(clearance[:-1], clearance[1:])
+        span = max(prm.slow_clearance_m - margin, 1e-6)
+        ratio = np.clip((least - margin) / span, 0.0, 1.0)
+        v_cap = np.minimum(prm.v_tight + (lim.vx_max - prm.v_tight) * ratio, lim.vx_max)
+        vy_cap = np.minimum(prm.vy_tight + (lim.vy_max - prm.vy_tight) * ratio, lim.vy_max)
+        lower = np.column_stack((np.maximum(lim.vx_min, -v_cap), -vy_cap, np.full(self.n, -lim.omega_max)))
+        upper = np.column_stack((v_cap, vy_cap, np.full(self.n, lim.omega_max)))
+        free = np.full(NX * (self.n + 1), np.inf)
+        slack = np.full(self.kc, np.inf)
+        return (
+            np.concatenate((-free, lower.reshape(-1), np.zeros(self.kc))),
+            np.concatenate((free, upper.reshape(-1), slack)),
+        )
 
     def _initial_guess(self, x0: FloatArray, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Warm start shifted by one step, or (cold) the reference states and zero controls."""
+        """Warm start shifted by one step, or (cold) standing still at x0.
+
+        Standing still, not the reference: a reference that runs through a post is a guess deep
+        inside the clearance constraint, from which IPOPT did not converge within its cap."""
         if self._warm is None:
-            states, controls = reference.copy(), np.zeros((self.n, NU))
-            states[0] = x0
-            return np.concatenate((states.reshape(-1), controls.reshape(-1))), np.zeros(self.n_w), np.zeros(self.n_g)
+            states, controls = np.tile(x0, (self.n + 1, 1)), np.zeros((self.n, NU))
+            w = np.concatenate((states.reshape(-1), controls.reshape(-1), np.zeros(self.kc)))
+            return w, np.zeros(self.n_w), np.zeros(self.n_g)
         w, lam_x, lam_g = self._warm
-        nx = NX * (self.n + 1)
-        w = np.concatenate((_shift(w[:nx], NX), _shift(w[nx:], NU)))
+        blocks = ((NX, NX * (self.n + 1)), (NU, NU * self.n), (1, self.kc))  # (block, length) of each part
+        w, lam_x = _shift_parts(w, blocks), _shift_parts(lam_x, blocks)
         w[:NX] = x0
-        lam_x = np.concatenate((_shift(lam_x[:nx], NX), _shift(lam_x[nx:], NU)))
-        return w, lam_x, _shift(lam_g, NX)
+        rows = len(self.discs) * self.n_cp
+        return w, lam_x, _shift_parts(lam_g, ((NX, self.n_eq), (rows, self.n_g - self.n_eq)))
 
     # -- solve -----------------------------------------------------------------------------
 
-    def solve(self, x0: object, path: object, obstacle_points: object, u_prev: object = (0.0, 0.0, 0.0)) -> MpcSolution:
+    def solve(
+        self,
+        x0: object,
+        path: object,
+        obstacle_points: object,
+        u_prev: object = (0.0, 0.0, 0.0),
+        reverse: bool = False,
+    ) -> MpcSolution:
         """One MPC tick. All inputs in the world frame: x0 (x, y, psi), path (K, 2), points (P, 2|3).
 
-        ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1}).
+        ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1});
+        ``reverse``: back along the path, facing away from it (``reference_trajectory``).
         Never raises on solver failure: check ``success``.
         """
         prm = self.params
@@ -348,23 +437,26 @@ class MpcController:
             s0 = None
             if self._expected is not None and pose.shape == (NX,):
                 s0 = advancing_start(path, pose[:2], self._expected, prm.ref_max_lead_m)
-            reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0)
+            reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0, reverse=reverse)
             guess = self._initial_guess(pose, reference)
             predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
             obstacles = horizon_obstacles(obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m)
+            clearance_points, clearance = self._clearance_inputs(obstacle_points, predicted)
         except ValueError as error:
             raise MpcInputError(str(error)) from None
         self._expected = reference[1, :2].copy()
         u_last = np.asarray(u_prev, dtype=np.float64).reshape(-1)
         if u_last.shape != (NU,) or not np.all(np.isfinite(u_last)):
             raise MpcInputError(f"u_prev must be 3 finite numbers, got {np.asarray(u_prev).tolist()!r}")
-        p = self.parameters(pose, reference, obstacles, u_last)
+        p = self.parameters(pose, reference, obstacles, u_last, clearance_points)
+        bounds = self.speed_box(clearance)
+        guess = (self._into_box(guess[0], bounds), *guess[1:])
 
         if self._rti is not None and self._warm is not None:
-            result, elapsed, status = self._rti_step(guess, p)
+            result, elapsed, status = self._rti_step(guess, p, bounds)
             iterations = 1
             if result is None:
-                result, more_ms, iterations_ipopt, ipopt_status = self._ipopt_solve(guess, p)
+                result, more_ms, iterations_ipopt, ipopt_status = self._ipopt_solve(guess, p, bounds)
                 elapsed += more_ms
                 iterations += iterations_ipopt
                 status = f"rti->ipopt:{status}:{ipopt_status}"
@@ -372,7 +464,7 @@ class MpcController:
             else:
                 success = True
         else:
-            result, elapsed, iterations, status = self._ipopt_solve(guess, p)
+            result, elapsed, iterations, status = self._ipopt_solve(guess, p, bounds)
             success = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
         w = result["x"]
@@ -393,34 +485,85 @@ class MpcController:
             reference=reference,
         )
 
+    def _into_box(self, w: FloatArray, bounds: tuple[FloatArray, FloatArray]) -> FloatArray:
+        """The guess with its controls clipped into this tick's box and its states rolled out again
+        when any was outside (a box that shrank with the clearance would otherwise start the RTI
+        step from an inconsistent point, whose large step failed the residual check)."""
+        clipped = np.clip(w, bounds[0], bounds[1])
+        if np.array_equal(clipped, w):
+            return w
+        states, controls = self.split(clipped)
+        for k in range(self.n):
+            states[k + 1] = _step(states[k], controls[k], self.params.dt)
+        nx = NX * (self.n + 1)
+        clipped[:nx] = states.reshape(-1)
+        return clipped
+
+    def _clearance_inputs(self, obstacle_points: object, predicted: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Returns (kc, D, P, 2) near each disc of the warm-start states 1..kc, and the footprint
+        clearance (N+1,) of the warm-start states 0..kc (inf past kc: the full box there, since
+        a tail capped like state kc turned the far plan from side to side between ticks).
+
+        The returns are the points of the greedy half-plane cover (``horizon_obstacles``) around the
+        disc's warm-start centre: the nearest one, then the nearest not behind its plane, and so on,
+        so that a disc between two posts sees both, and one beside a wall sees it once."""
+        cloud = np.asarray(obstacle_points, dtype=np.float64)
+        cloud = cloud.reshape(-1, cloud.shape[-1]) if cloud.size else np.empty((0, 2))
+        xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
+        reach = float(np.max(np.hypot(*(predicted[: self.kc + 1, :2] - predicted[0, :2]).T)))
+        near = xy[np.hypot(*(xy - predicted[0, :2]).T) <= reach + self.footprint.circumscribed_radius_m + 1.0]
+        if len(near):
+            _, first = np.unique(np.floor(near / CLEARANCE_VOXEL_M).astype(np.int64), axis=0, return_index=True)
+            near = near[np.sort(first)]
+        states = predicted[1 : self.kc + 1]
+        c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
+        dx, dy = self.discs[:, 0], self.discs[:, 1]
+        cx = states[:, None, 0] + c[:, None] * dx - s[:, None] * dy
+        cy = states[:, None, 1] + s[:, None] * dx + c[:, None] * dy
+        centres = np.stack((cx, cy), axis=-1).reshape(-1, 2)  # (kc * D, 2)
+        planes = horizon_obstacles(near, centres, self.n_cp, CLEARANCE_SEARCH_M, voxel_m=CLEARANCE_VOXEL_M)
+        points = planes[..., :2].reshape(self.kc, len(self.discs), self.n_cp, 2)
+        clearance = np.full(self.n + 1, np.inf)
+        clearance[: self.kc + 1] = self.footprint.clearances(predicted[: self.kc + 1], near)
+        return points, clearance
+
     def _ipopt_solve(
-        self, guess: tuple[FloatArray, ...], p: FloatArray
+        self, guess: tuple[FloatArray, ...], p: FloatArray, bounds: tuple[FloatArray, FloatArray]
     ) -> tuple[dict[str, FloatArray], float, int, str]:
         w0, lam_x0, lam_g0 = guess
+        lbw, ubw = bounds
         start = time.perf_counter()
-        result = self._ipopt(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
+        result = self._ipopt(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=lbw, ubx=ubw, lbg=self.lbg, ubg=self.ubg)
         elapsed = (time.perf_counter() - start) * 1e3
         stats = self._ipopt.stats()
         return result, elapsed, int(stats.get("iter_count", 0)), str(stats.get("return_status", "unknown"))
 
     def _rti_step(
-        self, guess: tuple[FloatArray, ...], p: FloatArray
+        self, guess: tuple[FloatArray, ...], p: FloatArray, bounds: tuple[FloatArray, FloatArray]
     ) -> tuple[dict[str, FloatArray] | None, float, str]:
-        """One SQP step; the result, or ``None`` with the reason when the step is poor."""
+        """One SQP step (a second one when the first leaves a residual, e.g. after a large turn the
+        clearance asked for); the result, or ``None`` with the reason when the step is poor."""
         assert self._rti is not None
-        w0, lam_x0, lam_g0 = guess
-        start = time.perf_counter()
-        result = self._rti(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
-        elapsed = (time.perf_counter() - start) * 1e3
-        w, g, cost = result["x"], result["g"], float(result["f"][0])
-        stats = self._rti.stats()
-        status = str(stats.get("return_status", "unknown"))
-        if status not in ("Maximum_Iterations_Exceeded", "Solve_Succeeded"):
-            return None, elapsed, f"qp:{status}"
-        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(g)) and math.isfinite(cost)):
-            return None, elapsed, "non-finite"
-        if float(np.max(np.abs(g))) > RTI_MAX_RESIDUAL:
-            return None, elapsed, "residual"
+        w0 = guess[0]
+        lbw, ubw = bounds
+        elapsed = 0.0
+        for attempt in range(RTI_STEPS):
+            start = time.perf_counter()
+            w_in, lam_x0, lam_g0 = guess
+            result = self._rti(x0=w_in, lam_x0=lam_x0, lam_g0=lam_g0, p=p, lbx=lbw, ubx=ubw, lbg=self.lbg, ubg=self.ubg)
+            elapsed += (time.perf_counter() - start) * 1e3
+            w, g, cost = result["x"], result["g"], float(result["f"][0])
+            stats = self._rti.stats()
+            status = str(stats.get("return_status", "unknown"))
+            if status not in ("Maximum_Iterations_Exceeded", "Solve_Succeeded"):
+                return None, elapsed, f"qp:{status}"
+            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(g)) and math.isfinite(cost)):
+                return None, elapsed, "non-finite"
+            if float(np.max(np.abs(g[: self.n_eq]))) <= RTI_MAX_RESIDUAL:
+                break
+            if attempt == RTI_STEPS - 1:
+                return None, elapsed, "residual"
+            guess = (w, result["lam_x"], result["lam_g"])
         guess_cost = float(self._cost(w=w0, p=p)["J"][0])
         if cost > RTI_COST_JUMP * guess_cost + RTI_COST_SLACK:
             return None, elapsed, "cost-jump"
@@ -430,6 +573,36 @@ class MpcController:
 def _shift(values: FloatArray, block: int) -> FloatArray:
     """Drop the first ``block`` entries and repeat the last block (a one-step receding shift)."""
     return np.concatenate((values[block:], values[-block:]))
+
+
+def _shift_parts(values: FloatArray, parts: tuple[tuple[int, int], ...]) -> FloatArray:
+    """``_shift`` applied to consecutive parts of ``values``, each given as (block, length)."""
+    out, start = [], 0
+    for block, length in parts:
+        out.append(_shift(values[start : start + length], block) if length else values[start:start])
+        start += length
+    return np.concatenate(out)
+
+
+def _clearance_rows(
+    xs: ca.SX, slack: ca.SX, points: ca.SX, discs: FloatArray, keep_m: float, per_disc: int
+) -> list[ca.SX]:
+    """Rows |c - q| - keep_m + s_k >= 0 for each disc centre c of states 1..kc and each of its returns q.
+
+    Distances to points, not to half-planes: a half-plane taken at a warm start that runs into a
+    post faces straight back along the path and leaves only "stop" feasible; the distance lets
+    the solver slide round the post."""
+    rows = []
+    for k in range(slack.shape[0]):
+        x, y, yaw = xs[0, k + 1], xs[1, k + 1], xs[2, k + 1]
+        c, s = ca.cos(yaw), ca.sin(yaw)
+        for i, (bx, by) in enumerate(discs):
+            px, py = x + bx * c - by * s, y + bx * s + by * c
+            j = (k * len(discs) + i) * per_disc
+            block = points[:, j : j + per_disc]
+            d = ca.sqrt((px - block[0, :]) ** 2 + (py - block[1, :]) ** 2 + DISTANCE_EPS_M**2)
+            rows.append(d.T - keep_m + slack[k])
+    return rows
 
 
 @dataclass(frozen=True)

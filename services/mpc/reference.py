@@ -90,7 +90,7 @@ def advancing_start(path: object, position: object, expected: object, max_lead_m
 
 
 def reference_trajectory(
-    path: object, x0: object, v_ref: float, N: int, dt: float, s0: float | None = None
+    path: object, x0: object, v_ref: float, N: int, dt: float, s0: float | None = None, reverse: bool = False
 ) -> FloatArray:
     """Reference states (N+1, 3) [m, m, rad] along ``path`` (K, 2) from the robot pose ``x0``.
 
@@ -98,7 +98,8 @@ def reference_trajectory(
     closest to the robot (eq. 15 as written; see ``MpcController`` for why it passes its own).
     Positions are linearly interpolated at s_k (eq. 15); yaw is the tangent of the segment that
     holds s_k, unwrapped so that psi_ref,0 lies within pi of the robot's yaw (a small wrapped
-    error, no 2*pi jump). A one-point path gives a constant reference at that point with the
+    error, no 2*pi jump); with ``reverse`` the yaw is the tangent turned by pi (backing along the
+    path, facing away from it). A one-point path gives a constant reference at that point with the
     robot's own yaw (a point has no tangent).
     """
     pose = _as_pose(x0)
@@ -121,7 +122,7 @@ def reference_trajectory(
     ref[:, 0] = np.interp(s, cumulative, points[:, 0])
     ref[:, 1] = np.interp(s, cumulative, points[:, 1])
     segment = np.clip(np.searchsorted(cumulative, s, side="right") - 1, 0, len(seg) - 1)
-    yaw = np.unwrap(np.arctan2(seg[segment, 1], seg[segment, 0]))
+    yaw = np.unwrap(np.arctan2(seg[segment, 1], seg[segment, 0]) + (math.pi if reverse else 0.0))
     ref[:, 2] = yaw + (pose[2] + wrap_angle(yaw[0] - pose[2]) - yaw[0])
     return ref
 

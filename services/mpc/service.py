@@ -34,7 +34,7 @@ from shared.schemas import EpisodeStart, Header, MpcPlan, PathMsg, PointCloud, P
 def _shape(params: StackParams) -> dict[str, Any]:
     """The settings that need a new NLP when they change (everything but the 11 weights)."""
     fixed = {k: v for k, v in params.mpc.model_dump().items() if k not in TUNABLE_NAMES}
-    return {"mpc": fixed, "limits": params.limits.model_dump()}
+    return {"mpc": fixed, "limits": params.limits.model_dump(), "robot": params.robot.model_dump()}
 
 
 class MpcNode:
@@ -52,7 +52,7 @@ class MpcNode:
 
     def _build(self, params: StackParams) -> None:
         self.params = params
-        self.controller = MpcController(params.mpc, params.limits)
+        self.controller = MpcController(params.mpc, params.limits, params.robot.footprint())
         self.policy = MpcPolicy(params.mpc.failure_hold_s, params.mpc.dt)
         self.built_shape = _shape(params)
         self.last_plan: MpcPlan | None = None
@@ -107,7 +107,7 @@ class MpcNode:
             self._publish_stop(header, reason, scan_age, path_age)
             return
         points = filter_cloud(cloud.points, (pose.x, pose.y), self.params.grid)
-        solution = self.controller.solve(x0, np.array(path.points), points, self._u_prev(pose, now))
+        solution = self.controller.solve(x0, np.array(path.points), points, self._u_prev(pose, now), path.reverse)
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)
         if plan is None:

@@ -121,8 +121,18 @@ def nearest_free(grid: OccupancyGrid, cell: Cell, p_thresh: float) -> Cell | Non
     return x, y
 
 
-def astar(grid: OccupancyGrid, start: Cell, goal: Cell, w_obs: float, p_thresh: float) -> list[Cell] | None:
+def astar(
+    grid: OccupancyGrid,
+    start: Cell,
+    goal: Cell,
+    w_obs: float,
+    p_thresh: float,
+    extra_cost: NDArray[np.float64] | None = None,
+) -> list[Cell] | None:
     """The cheapest 8-connected cell path from start to goal (both included), or None.
+
+    ``extra_cost`` (ny, nx) >= 0, if given, is added to eq. 8's ``w_obs * P`` of the cell entered
+    (the planner's footprint and unseen-space costs); the heuristic stays admissible.
 
     None when start or goal is a hard obstacle (use ``nearest_free`` first) or the goal is not
     reachable; reachability is checked first with a connected-component labelling, so an
@@ -150,7 +160,13 @@ def astar(grid: OccupancyGrid, start: Cell, goal: Cell, w_obs: float, p_thresh: 
     padded_free[1:-1, 1:-1] = free
     prob = np.zeros((ny + 2, width))
     prob[1:-1, 1:-1] = grid.prob
-    enter = (res * (1.0 + w_obs * prob)).ravel().tolist()  # cardinal cost of entering a cell
+    penalty = w_obs * prob
+    if extra_cost is not None:
+        extra = np.asarray(extra_cost, dtype=float)
+        if extra.shape != grid.shape or not (np.all(np.isfinite(extra)) and np.all(extra >= 0.0)):
+            raise ValueError(f"extra_cost must be finite, >= 0 and of the grid's shape {grid.shape}")
+        penalty[1:-1, 1:-1] += extra
+    enter = (res * (1.0 + penalty)).ravel().tolist()  # cardinal cost of entering a cell
     rows, cols = np.mgrid[0 : ny + 2, 0:width]
     heuristic = (res * np.hypot(cols - (gx + 1), rows - (gy + 1))).ravel().tolist()
     open_ok = padded_free.ravel().tolist()

@@ -57,9 +57,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import distance_transform_edt, map_coordinates
 
-from services.mapper.grid import OccupancyGrid
+from services.mapper.grid import OccupancyGrid, distance_from_occupancy
+from services.mapper.navgraph import visible_cells
 from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
-from shared.params import PlannerParams
+from shared.footprint import Footprint
+from shared.params import GridParams, PlannerParams
 
 Source = Literal["goal", "graph", "none"]
 CLEARANCE_SLACK_M = 0.02  # smoothing may take this much of the raw path's least clearance [m]
@@ -99,15 +101,16 @@ def _plan_to(
     params: PlannerParams,
     p_thresh: float,
     clearance: NDArray[np.float64],
+    extra_cost: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """Smoothed A* path from the robot towards ``point`` (eq. 7 clipped if off the grid), and its end;
-    ``clearance`` is the grid's ``_clearance_field``."""
+    ``clearance`` is the grid's ``_clearance_field``, ``extra_cost`` added to each cell's step cost."""
     target_cell, inside = local_target(grid, robot, point)
     goal_cell = nearest_free(grid, target_cell, p_thresh)
     start_cell = nearest_free(grid, grid.world_to_cell(robot), p_thresh)
     if goal_cell is None or start_cell is None:
         return None
-    cells = astar(grid, start_cell, goal_cell, params.w_obs, p_thresh)
+    cells = astar(grid, start_cell, goal_cell, params.w_obs, p_thresh, extra_cost)
     if cells is None:
         return None
     end = point if inside and goal_cell == target_cell else grid.cell_to_world(goal_cell)
@@ -181,8 +184,16 @@ def plan_step(
     graph_route: list[tuple[float, float]] | None,
     params: PlannerParams,
     p_thresh: float,
+    extra_cost: NDArray[np.float64] | None = None,
+    previous: Source | None = None,
 ) -> PlanResult:
-    """One rolling-horizon decision; see the module docstring for the order of the choices."""
+    """One rolling-horizon decision; see the module docstring for the order of the choices.
+
+    ``extra_cost`` (ny, nx) is added to every cell's step cost (``cell_costs``). ``previous`` is
+    the source of the last plan: while the goal is off the grid, that source is tried first and
+    kept while it still gives a path (hysteresis: a goal just off the grid made the source switch
+    175 times in 600 plans between goal, graph and none, and the robot dithered).
+    """
     robot = _xy(robot_xy, "robot_xy")
     goal = _xy(goal_xy, "goal_xy")
     if params.smooth_width % 2 == 0:
@@ -192,31 +203,71 @@ def plan_step(
     reach = params.waypoint_reached_m
     clearance = _clearance_field(grid, p_thresh)  # one distance transform for every A* target below
 
+    def to(point: tuple[float, float]) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
+        return _plan_to(grid, robot, point, params, p_thresh, clearance, extra_cost)
+
     goal_inside = grid.contains(goal)
     goal_near = goal_inside or _outside_distance(grid, goal) <= params.goal_margin_m
-    direct = _plan_to(grid, robot, goal, params, p_thresh, clearance) if goal_near else None
-    if direct is not None and (goal_inside or math.dist(direct[1], robot) > reach):
-        where = "on the grid" if goal_inside else f"within {params.goal_margin_m} m of the grid"
-        return PlanResult(direct[0], direct[1], "goal", f"goal {where} and reachable")
     notes = ["goal on the grid but unreachable" if goal_inside else "goal off the grid"]
 
-    if graph_route:
+    def by_goal() -> PlanResult | None:
+        direct = to(goal)
+        if direct is not None and (goal_inside or math.dist(direct[1], robot) > reach):
+            if goal_inside:
+                return PlanResult(direct[0], direct[1], "goal", "goal on the grid and reachable")
+            if goal_near:
+                return PlanResult(direct[0], direct[1], "goal", f"goal within {params.goal_margin_m} m of the grid")
+            return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
+        if not goal_inside:
+            notes.append("eq. 7 target unreachable" if direct is None else "eq. 7 target gives no progress (dead end)")
+        return None
+
+    def by_graph() -> PlanResult | None:
+        if not graph_route:
+            notes.append("no graph route")
+            return None
         waypoints = [_xy(w, "graph waypoint") for w in graph_route]
         while waypoints and math.dist(waypoints[0], robot) <= reach:
             del waypoints[0]  # passed
         on_grid = list(itertools.takewhile(grid.contains, waypoints))
         for waypoint in reversed(on_grid or waypoints[:1]):
-            via = _plan_to(grid, robot, waypoint, params, p_thresh, clearance)
+            via = to(waypoint)
             if via is not None:
                 return PlanResult(via[0], via[1], "graph", f"{notes[0]}; following the graph towards {waypoint}")
         notes.append("graph waypoints unreachable" if waypoints else f"every graph waypoint within {reach} m")
-    else:
-        notes.append("no graph route")
+        return None
 
-    if not goal_inside:
-        if not goal_near:
-            direct = _plan_to(grid, robot, goal, params, p_thresh, clearance)
-            if direct is not None and math.dist(direct[1], robot) > reach:
-                return PlanResult(direct[0], direct[1], "goal", "towards the goal through the grid boundary (eq. 7)")
-        notes.append("eq. 7 target unreachable" if direct is None else "eq. 7 target gives no progress (dead end)")
+    goal_first = goal_inside or previous == "goal" or (goal_near and previous != "graph")
+    order = [by_goal, by_graph] if goal_first else [by_graph, by_goal]
+    for choice in order:
+        result = choice()
+        if result is not None:
+            return result
     return PlanResult(None, None, "none", "; ".join(notes))
+
+
+def cell_costs(
+    grid: OccupancyGrid,
+    robot_xy: ArrayLike,
+    grid_params: GridParams,
+    footprint: Footprint,
+    params: PlannerParams,
+) -> NDArray[np.float64]:
+    """Per-cell step cost added to eq. 8's (ny, nx): the footprint's and the unseen space's.
+
+    Footprint: a cell whose centre is within the inscribed core of a return is hard already (the
+    grid's r_c); from there out to the circumscribed radius plus margin the cost falls linearly
+    from ``footprint_w`` to 0, so a path keeps the room a turning body needs where it can, and
+    takes a gap narrower than the circumscribed circle only when that is the way.
+    Unseen: cells that a ray from the robot cannot reach past a hard cell cost ``unseen_w`` more:
+    a wall the LiDAR has not seen yet is no shortcut (a route through such a wall made the robot
+    turn round in a tight spot after a re-plan).
+    """
+    distance = distance_from_occupancy(grid.prob, grid_params)
+    inner = footprint.inscribed_radius_m + footprint.margin_m
+    outer = footprint.circumscribed_radius_m + footprint.margin_m
+    graded = np.clip((outer - distance) / max(outer - inner, 1e-9), 0.0, 1.0)
+    cost = params.footprint_w * graded
+    if params.unseen_w > 0.0:
+        cost = cost + params.unseen_w * ~visible_cells(grid, _xy(robot_xy, "robot_xy"))
+    return np.asarray(cost, dtype=float)

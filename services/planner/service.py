@@ -17,10 +17,11 @@ import numpy as np
 
 from services.mapper.grid import OccupancyGrid
 from services.planner.astar import path_blocked
-from services.planner.rolling import plan_step
+from services.planner.recovery import Recovery
+from services.planner.rolling import Source, cell_costs, plan_step
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PathMsg, Pose2D
+from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PathMsg, Pose2D, RecoveryEvent
 
 
 def grid_from_message(message: OccupancyGridMsg, p_thresh: float) -> OccupancyGrid:
@@ -38,6 +39,7 @@ class PlannerNode:
         self.path: PathMsg | None = None
         self.planned_at = -float("inf")
         self.goal_id = -1
+        self.recovery = Recovery(shell.params.planner)
         shell.input("pose", shell.keys.pose, Pose2D)
         shell.input("grid", shell.keys.grid, OccupancyGridMsg)
         shell.input("graph", shell.keys.graph, NavGraphMsg)
@@ -58,6 +60,7 @@ class PlannerNode:
         self.path = None
         self.planned_at = -float("inf")
         self.goal_id = -1
+        self.recovery = Recovery(self.shell.params.planner)
 
     def ahead_blocked(self, pose: Pose2D, grid: OccupancyGrid) -> bool:
         """Whether the part of the current path still ahead of the robot runs into a blocked cell."""
@@ -91,11 +94,37 @@ class PlannerNode:
             self.shell.publish(self.shell.keys.path, PathMsg(header=header, points=[], source="none", reason=reason))
             return
         grid = grid_from_message(grid_msg, params.grid.p_thresh)
+        if goal.goal_id != self.goal_id:
+            self.recovery.reset()
+        count = self.recovery.count
+        action = self.recovery.update(now, (pose.x, pose.y, pose.psi), grid, (goal.x, goal.y))
+        if self.recovery.count > count and action is not None:
+            self.shell.count("recoveries")
+            reason = f"moved less than {params.planner.recovery_progress_m} m in {params.planner.recovery_after_s} s"
+            self.shell.log.info("recovery %d (%s): %s", self.recovery.count, action.phase, reason)
+            self.shell.publish(
+                self.shell.keys.recovery, RecoveryEvent(header=header, behaviour=action.phase, reason=reason)
+            )
+        if action is not None:
+            self.path = None  # re-plan from scratch once the recovery is over
+            self.shell.publish(
+                self.shell.keys.path,
+                PathMsg(
+                    header=header,
+                    points=[tuple(p) for p in action.path.tolist()] if action.path is not None else [],
+                    source="recovery" if action.path is not None else "none",
+                    reason=f"recovery: {action.phase}",
+                    reverse=action.reverse,
+                ),
+            )
+            return
         stale = now - self.planned_at >= params.planner.period_s - 1e-9
         changed = goal.goal_id != self.goal_id
         blocked = self.path is not None and bool(self.path.points) and self.ahead_blocked(pose, grid)
         if stale or changed or blocked or self.path is None or not self.path.points:
             self.shell.count("replans_blocked" if blocked and not stale else "replans")
+            source = self.path.source if self.path is not None and self.path.points else None
+            previous: Source | None = "goal" if source == "goal" else "graph" if source == "graph" else None
             result = plan_step(
                 grid,
                 (pose.x, pose.y),
@@ -103,7 +132,15 @@ class PlannerNode:
                 graph.route if graph else None,
                 params.planner,
                 params.grid.p_thresh,
+                cell_costs(grid, (pose.x, pose.y), params.grid, params.robot.footprint(), params.planner),
+                previous,
             )
+            if result.path is None and not (changed or blocked) and self.path is not None and self.path.points:
+                # Hysteresis for "none": the current path is still clear, so keep it rather than stop.
+                self.shell.count("kept_path")
+                self.planned_at = now
+                self.shell.publish(self.shell.keys.path, self.path.model_copy(update={"header": header}))
+                return
             self.planned_at = now
             self.goal_id = goal.goal_id
             self.path = PathMsg(

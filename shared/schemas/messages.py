@@ -141,8 +141,9 @@ class PathMsg(Message):
     header: Header
     points: list[XY]
     target: XY | None = None
-    source: Literal["goal", "graph", "none"] = "goal"
+    source: Literal["goal", "graph", "none", "recovery"] = "goal"
     reason: str = ""
+    reverse: bool = Field(False, description="drive the path backwards, facing away from it (a recovery's back-up)")
 
 
 class Goal(Message):
