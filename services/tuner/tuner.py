@@ -72,7 +72,7 @@ from services.tuner.farm import (
     suite_weights,
 )
 from services.tuner.farm_client import FarmClient, Progress
-from services.tuner.outbox import DEFAULT_STORAGE_RETRY_S, Outbox
+from services.tuner.outbox import DEFAULT_STORAGE_RETRY_S, STORAGE_ERRORS, Outbox, error_line
 from services.tuner.report import ReportError, write_study_report
 from services.tuner.score import ScoreInputError, aggregate, episode_metrics, scenario_score
 from services.tuner.space import (
@@ -735,6 +735,13 @@ def tune_command(args: argparse.Namespace) -> int:
     """``navstack tune``: run (or resume) a study; ``navstack tune report``: write its report."""
     if args.tune_command == "report":
         return report_command(args)
+    try:
+        return _run_study(args)
+    except STORAGE_ERRORS as error:  # reading the study before the outbox takes over: one line
+        raise FarmError(f"storage {args.storage} failed while opening the study: {error_line(error)}") from None
+
+
+def _run_study(args: argparse.Namespace) -> int:
     if args.study is None:
         raise FarmError("--study NAME is required")
     if args.trials is None:
