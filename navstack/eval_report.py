@@ -116,6 +116,22 @@ def world_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def safety_table(results: dict[str, Any]) -> str:
+    """Clearance, recoveries and the clutter metric per world and set (nominal plant)."""
+    lines = [
+        "| Set | World | clutter metric | least clearance m | clearance p5 of successes m | recoveries | "
+        "monitor interventions |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, row in results.get("safety", {}).items():
+        for world, m in row.items():
+            lines.append(
+                f"| {name} | {world} | {_num(m['clutter_metric'], 3)} | {_num(m['min_clearance_m'], 3)} | "
+                f"{_num(m['min_clearance_m_p5_successes'], 3)} | {m['recoveries']} | {m['monitor_interventions']} |"
+            )
+    return "\n".join(lines)
+
+
 # --- sentences -----------------------------------------------------------------------------------
 
 
@@ -455,29 +471,34 @@ def write_report(
     outcomes: Sequence[Outcome],
     sets: Sequence[ParamsSet],
     worlds: dict[str, World],
-    perturbed: tuple[str, World] | None,
+    perturbed: World | None,
     args: argparse.Namespace,
 ) -> Path:
-    """Write ``report.md`` and its figures into ``out``; returns the report's path."""
+    """Write ``report.md`` and its figures into ``out``; returns the report's path.
+
+    ``worlds``: the single-world columns by name (a family of generated worlds has no figures).
+    """
     from services.sim.plant import PLANTS, crossing_pedestrian
 
     config = results["config"]
     names = [s.name for s in sets]
     seed = config["seeds"][0]
-    trace = worlds[config["trajectory_world"]]
-    trace_tasks = trace.suite(config["suite"])
-    figures = [
-        (
-            "MPC objective over time",
-            plot_mpc_cost(outcomes, trace, trace_tasks, names, seed, out / f"mpc_cost_{trace.name}.png"),
-        ),
-        (
-            "Trajectories",
-            plot_trajectories(
-                outcomes, trace, trace_tasks, names, seed, "nominal", out / f"trajectories_{trace.name}.png"
+    figures = []
+    if config["trajectory_world"] is not None:
+        trace = worlds[config["trajectory_world"]]
+        trace_tasks = trace.suite(config["suite"])
+        figures += [
+            (
+                "MPC objective over time",
+                plot_mpc_cost(outcomes, trace, trace_tasks, names, seed, out / f"mpc_cost_{trace.name}.png"),
             ),
-        ),
-    ]
+            (
+                "Trajectories",
+                plot_trajectories(
+                    outcomes, trace, trace_tasks, names, seed, "nominal", out / f"trajectories_{trace.name}.png"
+                ),
+            ),
+        ]
     lines = [
         f"# Evaluation: {', '.join(names)}",
         "",
@@ -502,7 +523,7 @@ def write_report(
         "Change: relative, in percent of the first set's value.",
     ]
     if perturbed is not None:
-        world = perturbed[1]
+        world = perturbed
         tasks = world.suite(config["suite"])
         bare = [t.name for t in tasks if crossing_pedestrian(world, t) is None]
         lines += [
@@ -518,7 +539,8 @@ def write_report(
                 ),
             )
         )
-    lines += ["", "## Per world", "", world_table(results), "", "## Verdict", ""]
+    lines += ["", "## Per world", "", world_table(results), "", "## Safety", "", safety_table(results)]
+    lines += ["", "## Verdict", ""]
     lines += [f"- {sentence}" for sentence in verdict(results)]
     goal_lines = targets(results)
     if goal_lines:

@@ -23,6 +23,12 @@ Metric definitions (per world, over all its episodes of one params set):
   of the accepted MPC plans; ``collisions``: number of episodes that ended in a collision.
 * ``overall``: the mean over the worlds of each world's value (the paper's E_avg(1,2,3)),
   collisions summed.
+* ``safety`` (per set and world, nominal plant): mean ``clutter_metric`` (worlds with a proven
+  route), least ``min_clearance_m`` and its 5th percentile over the successes, ``recoveries``.
+
+``--worlds clutter`` is the family of generated clutter worlds: one column, one episode per seed
+of the suite (``--suite clutter``, its default ``all``, or ``clutter:K`` for the first K), each
+named by its world (``clutter-N``) in the results; it draws no trajectory figures.
 """
 
 from __future__ import annotations
@@ -46,8 +52,8 @@ import tomli_w
 import zenoh
 
 from navstack.errors import UsageError
-from navstack.mission import result_figures
-from services.sim.world import World, WorldError, load_world
+from navstack.mission import result_figures, safety_summary
+from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.farm import Assignment, Dispatcher, Job, JobKey
 from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
@@ -101,22 +107,42 @@ def parse_params_sets(specs: Sequence[str]) -> list[ParamsSet]:
     return sets
 
 
-def load_worlds(text: str, suite: str) -> list[tuple[str, World]]:
-    """``E1,E2,E3`` (names or files) as (reference sent to the sim, world), each with ``suite``."""
+@dataclass(frozen=True)
+class Column:
+    """One world column of Table I: a world with its suite's tasks, or a family of generated worlds
+    (``clutter``: one world and task per seed of the suite, named by its world in the results)."""
+
+    name: str
+    runs: tuple[tuple[str, World, Task], ...]  # (reference sent to the sim, world, task)
+    family: bool = False
+
+    @property
+    def world(self) -> World:
+        """The world of a single-world column (the first member of a family)."""
+        return self.runs[0][1]
+
+
+def load_worlds(text: str, suite: str) -> list[Column]:
+    """``E1,E2,E3`` (names, files or the family ``clutter``) as columns, each with ``suite``."""
     refs = [ref.strip() for ref in text.split(",") if ref.strip()]
     if not refs:
         raise UsageError("--worlds is empty")
-    worlds: list[tuple[str, World]] = []
+    columns: list[Column] = []
     for ref in refs:
         try:
-            world = load_world(ref)
-            world.suite(suite)
+            members = family_worlds(ref, suite)
+            if members is None:
+                world = load_world(ref)
+                column = Column(world.name, tuple((ref, world, task) for task in world.suite(suite)))
+            else:
+                worlds = [load_world(member) for member in members]
+                column = Column(ref.lower(), tuple((w.name, w, t) for w in worlds for t in w.tasks), family=True)
         except WorldError as error:
             raise UsageError(str(error)) from None
-        if any(w.name == world.name for _, w in worlds):
-            raise UsageError(f"world {world.name} given twice")
-        worlds.append((ref, world))
-    return worlds
+        if any(c.name == column.name for c in columns):
+            raise UsageError(f"world {column.name} given twice")
+        columns.append(column)
+    return columns
 
 
 @dataclass(frozen=True)
@@ -126,47 +152,52 @@ class Episode:
     index: int
     params_set: str
     world_ref: str  # as sent to the sim
-    world: str  # the world's name, the key of results
+    world: str  # the column's name (the world's, or the family's), the key of results
     task: str
     seed: int
     plant: str
     record_trace: bool
     time_budget_s: float  # [s] sim time the task may take
+    label: str = ""  # the task in the results: its name, or in a family its world's
+
+    @property
+    def task_label(self) -> str:
+        return self.label or self.task
 
 
 def plan_episodes(
     sets: Sequence[ParamsSet],
-    worlds: Sequence[tuple[str, World]],
-    suite: str,
+    worlds: Sequence[Column],
     seeds: Sequence[int],
-    perturbed: tuple[str, World] | None,
-    trace_world: str,
+    perturbed: Column | None,
+    trace_world: str | None,
 ) -> list[Episode]:
     """Every (world, task, seed, params set) nominal, then the perturbed world's; traces of the first seed.
 
     Trajectories are recorded on ``trace_world`` (nominal) and the perturbed world, first seed
     only: they feed the trajectory figures and cost a few hundred kB per episode.
     """
-    runs = [(NOMINAL, ref, world) for ref, world in worlds]
+    runs = [(NOMINAL, column) for column in worlds]
     if perturbed is not None:
-        runs.append((PERTURBED, *perturbed))
+        runs.append((PERTURBED, perturbed))
     episodes: list[Episode] = []
-    for plant, ref, world in runs:
-        for task in world.suite(suite):
+    for plant, column in runs:
+        for ref, world, task in column.runs:
             for seed in seeds:
                 for params_set in sets:
-                    trace = seed == seeds[0] and (plant == PERTURBED or world.name == trace_world)
+                    trace = seed == seeds[0] and (plant == PERTURBED or column.name == trace_world)
                     episodes.append(
                         Episode(
                             len(episodes),
                             params_set.name,
                             ref,
-                            world.name,
+                            column.name,
                             task.name,
                             seed,
                             plant,
                             trace,
                             float(task.time_budget_s),
+                            label=world.name if column.family else "",
                         )
                     )
     return episodes
@@ -245,7 +276,7 @@ class FarmRun(FarmClient):
             )
             verdict += f"  PL {r.path_length_m:.2f} m  sim {r.elapsed_s:.1f} s  wall {r.wall_s:.1f} s"
         self.progress.say(
-            f"[{len(self.outcomes)}/{len(self.episodes)}] {e.params_set} {e.world}/{e.task} seed {e.seed}"
+            f"[{len(self.outcomes)}/{len(self.episodes)}] {e.params_set} {e.world}/{e.task_label} seed {e.seed}"
             f"{' perturbed' if e.plant == PERTURBED else ''}: {verdict}"
         )
 
@@ -291,7 +322,7 @@ def episode_record(outcome: Outcome) -> dict[str, Any]:
     record: dict[str, Any] = {
         "params_set": e.params_set,
         "world": e.world,
-        "task": e.task,
+        "task": e.task_label,
         "seed": e.seed,
         "plant": e.plant,
         "ran": r is not None,
@@ -359,6 +390,20 @@ def build_results(
         per_world = {w: world_metrics([r for r in mine if r["world"] == w and r["plant"] == NOMINAL]) for w in worlds}
         table[params_set.name] = {**per_world, "overall": overall_metrics(list(per_world.values()))}
     results: dict[str, Any] = {"params_sets": table}
+    results["safety"] = {
+        params_set.name: {
+            w: safety_summary(
+                [
+                    o.result
+                    for o in outcomes
+                    if o.result is not None
+                    and (o.episode.params_set, o.episode.world, o.episode.plant) == (params_set.name, w, NOMINAL)
+                ]
+            )
+            for w in worlds
+        }
+        for params_set in sets
+    }
     if perturbed_world is not None:
         column = {}
         for params_set in sets:
@@ -404,11 +449,14 @@ def eval_command(args: argparse.Namespace) -> int:
     sets = parse_params_sets(args.params)
     worlds = load_worlds(args.worlds, args.suite)
     perturbed = load_worlds(args.perturbed, args.suite)[0] if args.perturbed else None
+    if perturbed is not None and perturbed.family:
+        raise UsageError(f"--perturbed takes one world, not the family {perturbed.name!r}")
     if args.study:
         _check_study(args.study, args.storage)
     seeds = [args.seed + k for k in range(args.repeats)]
-    trace_world = next((w.name for _, w in worlds if w.name == "E3"), worlds[-1][1].name)
-    episodes = plan_episodes(sets, worlds, args.suite, seeds, perturbed, trace_world)
+    singles = [c.name for c in worlds if not c.family]
+    trace_world = "E3" if "E3" in singles else (singles[-1] if singles else None)  # families: no figures
+    episodes = plan_episodes(sets, worlds, seeds, perturbed, trace_world)
     command = shlex.join(["navstack", *args.argv])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -434,22 +482,21 @@ def eval_command(args: argparse.Namespace) -> int:
         session.close()
     config = {
         "command": command,
-        "worlds": [w.name for _, w in worlds],
+        "worlds": [c.name for c in worlds],
         "suite": args.suite,
         "seeds": seeds,
         "params_files": {s.name: str(s.path) for s in sets},
-        "perturbed_world": perturbed[1].name if perturbed else None,
+        "perturbed_world": perturbed.name if perturbed else None,
         "trajectory_world": trace_world,
         "farm": args.connect or f"{args.workers} local worker(s)",
         "study": args.study,
         "storage": args.storage if args.study else None,
         "wall_s": time.monotonic() - started,
     }
-    results = build_results(
-        sets, [w.name for _, w in worlds], outcomes, perturbed[1].name if perturbed else None, config
-    )
+    results = build_results(sets, [c.name for c in worlds], outcomes, perturbed.name if perturbed else None, config)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    report = write_report(out, results, outcomes, sets, dict((w.name, w) for _, w in worlds), perturbed, args)
+    singles_by_name = {c.name: c.world for c in worlds if not c.family}
+    report = write_report(out, results, outcomes, sets, singles_by_name, perturbed.world if perturbed else None, args)
     not_run = sum(o.result is None for o in outcomes)
     print(f"navstack eval: {len(outcomes)} episodes ({not_run} not run); report in {report}", file=sys.stderr)
     return 1 if not_run else 0

@@ -167,7 +167,8 @@ def safety_summary(results: list[EpisodeResult]) -> dict[str, Any]:
 
     ``clutter_metric``: mean over the episodes on worlds with a proven route (None without one);
     ``min_clearance_m``: the least over all episodes; ``min_clearance_m_p5_successes``: its 5th
-    percentile over the successful episodes (the clutter target: >= 0.03 m in 95% of successes).
+    percentile over the successful episodes (the clutter target: >= 0.03 m in 95% of successes);
+    ``recoveries`` and ``monitor_interventions``: summed.
     """
     metrics = [r.clutter_metric for r in results if r.clutter_metric is not None]
     clearances = [r.min_clearance_m for r in results if r.min_clearance_m is not None]
@@ -177,6 +178,7 @@ def safety_summary(results: list[EpisodeResult]) -> dict[str, Any]:
         "min_clearance_m": min(clearances, default=None),
         "min_clearance_m_p5_successes": float(np.percentile(ok, 5)) if ok else None,
         "recoveries": sum(r.recoveries for r in results),
+        "monitor_interventions": sum(r.monitor_interventions for r in results),
     }
 
 
