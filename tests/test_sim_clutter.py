@@ -255,6 +255,16 @@ def test_clutter_worlds_load_by_name_with_their_route_length_and_suites() -> Non
     assert clutter.is_evaluation_world("clutter-99") and not clutter.is_evaluation_world("clutter-100")
 
 
+def test_the_tuner_refuses_the_evaluation_seeds_and_takes_the_training_ones() -> None:
+    from services.tuner.farm import FarmError
+    from services.tuner.tuner import suite_scenarios
+
+    with pytest.raises(FarmError, match="clutter-0: the clutter evaluation seeds are never tuned on"):
+        suite_scenarios("clutter", "smoke")
+    (scenario,) = suite_scenarios("clutter", "clutter-train:1")
+    assert (scenario.world, scenario.task) == ("clutter-100", clutter.TASK_NAME)
+
+
 def test_navstack_world_generate_writes_a_world_that_loads(tmp_path: Path) -> None:
     out = tmp_path / "c5.toml"
     cmd = [sys.executable, "-m", "navstack.cli", "world", "generate", "clutter", "--seed", "5", "--out", str(out)]

@@ -8,12 +8,14 @@ radius 0.05 m) or a box filling the cell. Difficulty runs from open fields to th
 gaps the footprint still passes: the density of seed N is spread evenly over
 [DENSITY_MIN, DENSITY_MAX] by the golden-ratio sequence, so any first few seeds span the range.
 
-The generator proves that the footprint (the rectangle, at every yaw, not a disc) can drive from
+The generator proves that the footprint (the rectangle, at every yaw, not a disc; the default
+``[robot]`` body, 0.70 x 0.31 m, so that a world is the same whoever loads it) can drive from
 the start to the goal keeping at least ``CLEARANCE_M`` (0.10 m) from every solid on each side
 (:mod:`services.sim.cspace`, on an exact raster of the posts, boxes and walls); a layout without
 such a route is rejected and regenerated with the next attempt of the seed's random stream. The
 world carries the proven route's length (the task's ``reference_route_m``): T_opt of the clutter
-metric is that length over v_max.
+metric is that length over v_max. It is the length of the lattice route (8-connected at 0.05 m,
+so up to 8% longer than an any-angle route through the same gaps).
 
 Named suites: ``clutter`` (seeds 0-99: evaluation only, never tuning) and ``clutter-train``
 (seeds 100-199). :func:`clutter_world_data` returns the world in the TOML layout of
