@@ -30,11 +30,11 @@ from shared.params import TUNABLE_NAMES, load_params
 from shared.runtime.zenoh_config import open_session
 from tests.conftest import REPO, free_port
 
-pytestmark = pytest.mark.integration
+RUN_TIMEOUT_S = 240.0  # [s] generous bound for one farm run on a loaded 2-core machine (slot start-up included)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(3 * RUN_TIMEOUT_S)]  # a test waits for 2 or 3 such steps
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 SCENARIOS = ("E1/e1_smoke", "E2/e2_smoke")
-RUN_TIMEOUT_S = 150.0  # [s] generous bound for one farm run on a loaded 2-core machine
 PG_URL = os.environ.get("NAVSTACK_TEST_PG_URL", "postgresql://navstack:navstack@127.0.0.1:5432/navstack_test")
 
 
