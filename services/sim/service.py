@@ -113,6 +113,7 @@ class SimNode:
         self.stall_timeout_s: float = shell.options.extra.get("stall_timeout") or 5.0
         # The MPC's loop period, from the params file the stack was launched with, as the MPC's own.
         self.mpc_period_ticks = ticks(shell.params.mpc.dt)
+        self._plan_tick = -1
         self.episode = 0
         self.interventions = 0  # of the running episode
         self._watchdog = CommandWatchdog()
@@ -282,18 +283,18 @@ class SimNode:
         self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]], last_tick: int | None = None
     ) -> int:
         """Solve time and (t, objective) of every accepted plan of ``episode`` received so far (up
-        to ``last_tick`` if given); returns the newest plan tick of the episode seen (-1: none)."""
-        newest = -1
+        to ``last_tick`` if given); returns the newest plan tick of the episode seen so far, in this
+        call or an earlier one (-1: none)."""
         while True:
             try:
                 plan = decode(self._plans.get_nowait(), MpcPlan)
             except queue.Empty:
-                return newest
+                return self._plan_tick
             except MessageError:
                 continue
             if plan.header.episode != episode or (last_tick is not None and plan.header.tick > last_tick):
                 continue
-            newest = max(newest, plan.header.tick)
+            self._plan_tick = max(self._plan_tick, plan.header.tick)
             if plan.success and not plan.held:
                 solve_ms.append(plan.solve_ms)
                 costs.append((plan.header.stamp, plan.cost))
@@ -305,16 +306,14 @@ class SimNode:
         tick left before the last command, but on another key: it may arrive after it. Waiting
         for it makes the plan count and the cost series the same run after run; one that does
         not come within the stall timeout fails the episode (it must never shorten the series)."""
-        newest = self._collect_plans(episode, solve_ms, costs, last_tick)
         if last_tick < 0:
             return
         due = last_tick - last_tick % self.mpc_period_ticks
         deadline = time.monotonic() + self.stall_timeout_s
-        while newest < due:
+        while self._collect_plans(episode, solve_ms, costs, last_tick) < due:
             if time.monotonic() >= deadline:
                 raise StackFailure(f"no MPC plan for tick {due} within {self.stall_timeout_s:.1f} s")
             time.sleep(0.002)
-            newest = max(newest, self._collect_plans(episode, solve_ms, costs, last_tick))
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
         plant = plant_profile(request.plant)
@@ -334,6 +333,7 @@ class SimNode:
         sim = self._simulator(world, plant, params.robot.footprint())
         sim.reset(task, seed=request.seed)
         tracker = EpisodeTracker(task)
+        self._plan_tick = -1  # the newest plan tick of this episode received so far
         for target in (self._commands, self._ready, self._plans, self._recoveries):
             self._drain(target)
         keys = self.shell.keys
