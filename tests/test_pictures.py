@@ -10,8 +10,9 @@ from navstack.pictures import task_figure
 from services.mapper.grid import OccupancyGrid
 from services.mapper.service import grid_message
 from services.sim.world import load_world
-from shared.schemas import EpisodeResult, Header, MpcPlan, NavGraphMsg, PathMsg, PointCloud
+from shared.schemas import Header, MpcPlan, NavGraphMsg, PathMsg, PointCloud
 from shared.schemas.messages import GraphEdge, GraphNode
+from tests.conftest import successful_result
 
 
 class Fixed:
@@ -48,29 +49,7 @@ def test_every_mark_has_a_legend_entry_outside_the_map() -> None:
         success=True,
     )
     cloud = PointCloud.from_points(header, np.array([[sx + 3, sy + 1, 0.5], [sx + 3, sy - 1, 0.5]]))
-    result = EpisodeResult(
-        episode=1,
-        world="E1",
-        task=task.name,
-        seed=0,
-        success=True,
-        collision=False,
-        timed_out=False,
-        goals_reached=1,
-        goal_count=1,
-        time_to_goal_s=9.0,
-        path_length_m=10.0,
-        elapsed_s=9.0,
-        d0=10.0,
-        d_remaining=0.0,
-        commands=[],
-        scan_min_distances=[],
-        mpc_solve_ms=[],
-        wall_s=3.0,
-        trajectory=[(0.0, sx, sy, 0.0), (9.0, gx, gy, 0.0)],
-        trajectory_digest="0" * 64,
-        command_digest="0" * 64,
-    )
+    result = successful_result(task.name, trajectory=[(0.0, sx, sy, 0.0), (9.0, gx, gy, 0.0)])
     figure = task_figure(world, task, result, Fixed(grid=grid, graph=graph, path=path, plan=plan, cloud=cloud))
     ax, colorbar = figure.axes
     assert "occupancy" in colorbar.get_ylabel()
