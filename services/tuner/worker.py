@@ -63,7 +63,8 @@ from shared.schemas import EpisodeRequest, EpisodeResult, JobResult, MessageErro
 from shared.schemas.messages import TuningJob
 
 log = logging.getLogger("navstack.worker")
-READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted
+READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted ...
+MAX_READY_TIMEOUT_S = 600.0  # [s] ... and the wait doubles after each such restart up to this (a loaded host)
 WORKER_LOGIN_PREFIX = "worker-"  # a worker's farm login is worker-<id>
 LIE_FACTOR = 0.8  # --fault-lie reports times and path lengths at this share of the truth
 CONNECT_RETRY_S = 1.0  # [s] between attempts to reach the farm router
@@ -176,6 +177,7 @@ class Slot:
         self.watcher = AliveWatcher(worker.local, self.keys)
         self.token: zenoh.LivelinessToken | None = None
         self.started_at = 0.0
+        self.ready_timeout_s = READY_TIMEOUT_S
         self.restart = threading.Event()  # set by the slot thread when its sim stopped answering
         self.queryable = worker.farm.declare_queryable(slot_jobs_key(worker.worker_id, index))
         self.thread = threading.Thread(target=self._serve, name=f"slot-{index}", daemon=True)
@@ -194,8 +196,12 @@ class Slot:
         for event in self.supervisor.poll():
             log.info("slot %s: %s", self.name, event)
         missing = set(self.expected) - self.watcher.alive
-        if self.restart.is_set() or (missing and time.monotonic() - self.started_at > READY_TIMEOUT_S):
-            why = "its sim stopped answering" if self.restart.is_set() else f"not alive after {READY_TIMEOUT_S:.0f} s"
+        if self.restart.is_set() or (missing and time.monotonic() - self.started_at > self.ready_timeout_s):
+            if self.restart.is_set():
+                why = "its sim stopped answering"
+            else:
+                why = f"not alive after {self.ready_timeout_s:.0f} s"
+                self.ready_timeout_s = min(MAX_READY_TIMEOUT_S, 2.0 * self.ready_timeout_s)
             log.warning("slot %s: %s; restarting its services", self.name, why)
             self.restart.clear()
             self.withdraw()
@@ -205,6 +211,7 @@ class Slot:
             self.started_at = time.monotonic()
         elif not missing and self.token is None:
             self.token = self.worker.farm.liveliness().declare_token(slot_token(self.worker.worker_id, self.index))
+            self.ready_timeout_s = READY_TIMEOUT_S
             log.info("slot %s: ready after %.1f s", self.name, time.monotonic() - self.started_at)
         elif missing and self.token is not None:
             self.withdraw()
