@@ -105,8 +105,11 @@ def _slot_count(text: str) -> int:
 
 
 def _share(text: str) -> float:
-    """A share of all in [0, 1]: a fraction, or 1 (all of them)."""
-    return 1.0 if text.strip() in {"1", "1.0"} else _fraction(text)
+    """A share in [0, 1], both ends included (none, all)."""
+    value = _number(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
+    return value
 
 
 def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
@@ -289,13 +292,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tune.add_argument(
         "--verify-tolerance",
-        type=float,
+        type=_share,
         default=0.02,
         help="score difference a re-run on another host may show (default 0.02; same host: exact)",
     )
     tune.add_argument(
         "--storage-retry",
-        type=float,
+        type=_positive_float,
         default=300.0,
         metavar="SECONDS",
         help="how long to keep retrying an unreachable study storage before giving up (default 300)",

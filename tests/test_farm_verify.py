@@ -42,33 +42,28 @@ from shared.digest import series_digest
 from shared.params import StackParams
 from shared.runtime.zenoh_config import open_session
 from shared.schemas.messages import EpisodeResult
+from tests.conftest import successful_result
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 SCENARIOS = [Scenario("E1", "a", 1.0, 20.0), Scenario("E2", "b", 1.0, 20.0)]
 
 
 def _result(**update: Any) -> EpisodeResult:
-    base = EpisodeResult(
+    commands = [(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 0.0)]
+    base = successful_result(
+        "t",
         episode=3,
-        world="E1",
-        task="t",
-        seed=0,
-        success=True,
-        collision=False,
-        timed_out=False,
-        goals_reached=1,
-        goal_count=1,
         time_to_goal_s=7.5,
         path_length_m=4.0,
         elapsed_s=7.6,
         d0=3.5,
         d_remaining=0.2,
-        commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 0.0)],
+        commands=commands,
         scan_min_distances=[1.0, 0.5, float("inf")],
         mpc_solve_ms=[4.0, 5.0],
         wall_s=1.0,
         trajectory_digest=series_digest([(0.0, 0.0, 0.0, 0.0), (0.1, 0.5, 0.0, 0.0)]),
-        command_digest=series_digest([(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 0.0)]),
+        command_digest=series_digest(commands),
     )
     return base.model_copy(update=update)
 
