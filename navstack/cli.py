@@ -59,6 +59,13 @@ def _existing_file(text: str) -> Path:
     return path
 
 
+def _existing_dir(text: str) -> Path:
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"no such folder: {text}")
+    return path
+
+
 def _pose(text: str) -> tuple[float, ...]:
     try:
         return parse_pose(text)
@@ -126,13 +133,18 @@ def _add_study(parser: argparse.ArgumentParser, required: bool = True) -> None:
     )
 
 
-def _add_zenoh(parser: argparse.ArgumentParser) -> None:
+def _add_zenoh(parser: argparse.ArgumentParser, default_listen: str | None) -> None:
     parser.add_argument(
         "--zenoh-listen",
-        default=DEFAULT_ENDPOINT,
-        help=f"endpoint of the stack's Zenoh router (default {DEFAULT_ENDPOINT})",
+        default=default_listen,
+        help=f"endpoint of the stack's Zenoh router (default {default_listen or 'a free port on 127.0.0.1'})",
     )
     parser.add_argument("--namespace", default="nav", help="key prefix of this stack instance (default nav)")
+    parser.add_argument(
+        "--secrets",
+        type=_existing_dir,
+        help="log-ins and access control on the router (deploy/farm/make-secrets.sh DIR; default: none)",
+    )
 
 
 def _add_client(parser: argparse.ArgumentParser) -> None:
@@ -188,7 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="stack params TOML (default: the profile's default_params, else the built-in baseline)",
     )
     up.add_argument("--realtime", action="store_true", help="wall-clock loops instead of lock-step")
-    up.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
+    up.add_argument(
+        "--log-dir", type=Path, default=Path("logs"), help="LOG_DIR/<namespace>/<start>-<pid>/<service>.log"
+    )
     up.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     up.add_argument(
         "--start", type=_pose, help="sim profile: where the robot stands, x,y[,yaw] (default: the world's spawn)"
@@ -199,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="sim profile: serve lock-step episodes on <ns>/sim/run instead of one live world taking goals",
     )
     _add_foxglove(up)
-    _add_zenoh(up)
+    _add_zenoh(up, DEFAULT_ENDPOINT)
 
     run = sub.add_parser("run", help="run a suite of missions through the real service processes")
     run.add_argument("--world", required=True, help="world name (E1, E2, E3, office, warehouse) or file")
@@ -215,8 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", type=Path, help="record the run to an MCAP file: Foxglove schemas and raw messages, sim time"
     )
     _add_foxglove(run)
-    run.add_argument("--log-dir", type=Path, default=Path("logs"), help="one log file per service here")
-    _add_zenoh(run)
+    run.add_argument(
+        "--log-dir", type=Path, default=Path("logs"), help="LOG_DIR/<namespace>/<start>-<pid>/<service>.log"
+    )
+    _add_zenoh(run, None)
 
     goal = sub.add_parser("goal", help="send a goal to a running stack (and follow it with --wait)")
     goal.add_argument(
@@ -450,9 +466,23 @@ def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
     return eval_command
 
 
+def join_negative_values(argv: Sequence[str]) -> list[str]:
+    """``--start -2.25,3`` as ``--start=-2.25,3``: argparse takes a value that starts with ``-`` (other
+    than a plain number) for an option, so negative coordinates would be refused."""
+    joined: list[str] = []
+    for arg in argv:
+        previous = joined[-1] if joined else ""
+        if re.match(r"^-[0-9.]", arg) and previous.startswith("--") and "=" not in previous:
+            joined[-1] = f"{previous}={arg}"
+        else:
+            joined.append(arg)
+    return joined
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)  # the exact command, for reports
+    command = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(join_negative_values(command))
+    args.argv = command  # the exact command, for reports
     try:
         return _handler(args)(args)
     except UsageError as error:

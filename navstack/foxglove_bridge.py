@@ -477,7 +477,9 @@ def open_bridge(args: Any, keys: StackKeys, footprint: Footprint, connect: str) 
         return None
     from navstack.stack import client_session
 
-    bridge = FoxgloveBridge(client_session(connect, args.foxglove_zenoh_config), keys, footprint)
+    secrets: Path | None = getattr(args, "secrets", None)  # navstack up/run --secrets: log in as foxglove
+    config = args.foxglove_zenoh_config or (secrets / "stack" / "foxglove.json5" if secrets else None)
+    bridge = FoxgloveBridge(client_session(connect, config), keys, footprint)
     if record is not None:
         bridge.record(record)
     if args.foxglove is not None:

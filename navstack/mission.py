@@ -28,14 +28,17 @@ import tomli_w
 import zenoh
 
 from deploy.supervisor import LaunchError, Supervisor
-from navstack.errors import UsageError
+from navstack.errors import NoStackError, UsageError
 from navstack.stack import (
     AliveWatcher,
     HealthWatch,
+    check_endpoint_free,
     connect_endpoint,
+    free_loopback_endpoint,
     launch_variables,
     make_supervisor,
     monitor_session,
+    run_log_dir,
     wait_for_queryable,
 )
 from services.sim.world import Task, World, WorldError, family_worlds, load_world
@@ -130,7 +133,10 @@ def _tasks(args: argparse.Namespace, world: World) -> list[Task]:
         return [world.adhoc_task(start, [g[:2] for g in args.goal])]
     if args.start:
         raise UsageError("--start needs at least one --goal")
-    return world.suite(args.suite)
+    tasks = world.suite(args.suite)
+    if not tasks:
+        raise UsageError(f"world {world.name} has no tasks in suite {args.suite!r}; give --start and --goal")
+    return tasks
 
 
 def planned_runs(args: argparse.Namespace) -> list[tuple[str, World | None, Task | None]]:
@@ -265,14 +271,24 @@ def run(args: argparse.Namespace) -> int:
         planned = planned_runs(args)
         params = load_params(args.params)
         first = planned[0][0] if planned else args.world  # the sim preloads it
-        variables = launch_variables(args.namespace, args.zenoh_listen, args.params, args.realtime, first)
-        supervisor = make_supervisor("sim", variables, args.log_dir / args.namespace)
+        zenoh_listen = args.zenoh_listen or free_loopback_endpoint()
+        check_endpoint_free(zenoh_listen)
+        variables = launch_variables(
+            args.namespace, zenoh_listen, args.params, args.realtime, first, secrets=args.secrets
+        )
+        log_dir = run_log_dir(args.log_dir, args.namespace)
+        supervisor = make_supervisor("sim", variables, log_dir)
     except (WorldError, ParamsError, LaunchError) as error:
         raise UsageError(str(error)) from None
+    print(f"navstack run: router on {zenoh_listen}, logs in {log_dir}", file=sys.stderr, flush=True)
     keys = StackKeys(args.namespace)
     recorder = None
     supervisor.start()
-    session = monitor_session(args.zenoh_listen)
+    try:
+        session = monitor_session(zenoh_listen, args.secrets)
+    except NoStackError as error:
+        supervisor.stop()
+        raise NoStackError(f"{error} (logs in {log_dir})") from None
     runs: list[TaskRun] = []
     lost: list[str] = []
     try:
@@ -282,15 +298,15 @@ def run(args: argparse.Namespace) -> int:
             missing = {"sim (its episode queryable)"}
         if missing:
             print(
-                f"navstack run: services not alive after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}; "
-                f"logs in {args.log_dir / args.namespace}",
+                f"navstack run: waited {STARTUP_TIMEOUT_S:.0f} s for the liveliness of {', '.join(SERVICES)}; "
+                f"not alive: {', '.join(sorted(missing))}; logs in {log_dir}",
                 file=sys.stderr,
             )
             return 1
         if args.record or args.foxglove is not None:
             from navstack.foxglove_bridge import open_bridge
 
-            recorder = open_bridge(args, keys, params.robot.footprint(), connect_endpoint(args.zenoh_listen))
+            recorder = open_bridge(args, keys, params.robot.footprint(), connect_endpoint(zenoh_listen))
         snapshots = None
         if args.png:
             from navstack.pictures import Snapshots

@@ -7,6 +7,7 @@ variables the same way and waits for the same liveliness tokens.
 from __future__ import annotations
 
 import os
+import socket
 import threading
 import time
 from collections import Counter
@@ -18,7 +19,7 @@ import zenoh
 
 from deploy.supervisor import HeartbeatWatch, LaunchError, Supervisor, load_launch
 from navstack.errors import NoStackError, UsageError
-from shared.runtime.zenoh_config import ConfigError, check_endpoint, open_session
+from shared.runtime.zenoh_config import CONNECT_TIMEOUT_S, ConfigError, check_endpoint, open_session
 from shared.schemas import Health, MessageError, ProcessStatus, StackKeys, SupervisorStatus, decode, encode
 from shared.schemas.keys import check_namespace
 
@@ -42,9 +43,12 @@ def launch_variables(
     realtime: bool,
     world: str | None = None,
     live_start: str | None = None,
+    secrets: Path | None = None,
 ) -> dict[str, str]:
     """The launch profile's variables; ``live_start`` (``"x,y[,yaw]"``, or ``""`` for the world's
-    spawn) makes the sim one live real-time world instead of lock-step episodes on request."""
+    spawn) makes the sim one live real-time world instead of lock-step episodes on request. With
+    ``secrets`` every process logs in as itself and the router applies the stack's access control
+    (``deploy/farm/make-secrets.sh``)."""
     live = live_start is not None
     try:
         check_endpoint(zenoh_listen)
@@ -60,7 +64,40 @@ def launch_variables(
         "world": world or "",
         "sim_mode": "live" if live else "",
         "start": live_start or "",
+        "secrets": str(secrets.resolve()) if secrets else "",
     }
+
+
+def free_loopback_endpoint() -> str:
+    """A TCP endpoint on 127.0.0.1 whose port is free now, for a router of our own."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def check_endpoint_free(listen: str) -> None:
+    """``LaunchError`` when something already listens on ``listen``: our router could not bind it,
+    and our services would join the stack that holds it."""
+    proto, _, address = listen.partition("/")
+    host, _, port_text = address.rpartition(":")
+    if proto not in {"tcp", "tls", "ws", "udp", "quic"} or not port_text.isdigit() or int(port_text) == 0:
+        return
+    host = host.strip("[]") or "0.0.0.0"
+    kind = socket.SOCK_DGRAM if proto in {"udp", "quic"} else socket.SOCK_STREAM
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, kind) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed port in TIME_WAIT is free
+        try:
+            sock.bind((host, int(port_text)))
+        except OSError as error:
+            raise LaunchError(
+                f"{listen} is busy ({error.strerror}): another stack or router holds it; pick another --zenoh-listen"
+            ) from None
+
+
+def run_log_dir(log_dir: Path, namespace: str) -> Path:
+    """This run's own log folder: ``LOG_DIR/<namespace>/<UTC date-time>-<pid>``."""
+    return log_dir / namespace / f"{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{os.getpid()}"
 
 
 def make_supervisor(
@@ -120,8 +157,20 @@ def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float) -> bo
         querier.undeclare()
 
 
-def monitor_session(zenoh_listen: str) -> zenoh.Session:
-    return open_session("peer", connect=[connect_endpoint(zenoh_listen)])
+def monitor_session(zenoh_listen: str, secrets: Path | None = None) -> zenoh.Session:
+    """The command line's own session: a client of the stack's router, as ``navstack`` with ``secrets``."""
+    connect = connect_endpoint(zenoh_listen)
+    try:
+        return open_session(
+            "client",
+            connect=[connect],
+            config_file=secrets / "stack" / "navstack.json5" if secrets else None,
+            connect_timeout_s=CONNECT_TIMEOUT_S,
+        )
+    except zenoh.ZError:
+        raise NoStackError(
+            f"waited {CONNECT_TIMEOUT_S:.0f} s for the stack's router at {connect}: not up, or it refused the log-in"
+        ) from None
 
 
 def client_session(connect: str, config_file: Path | None = None) -> zenoh.Session:

@@ -14,15 +14,17 @@ import time
 from pathlib import Path
 
 from deploy.supervisor import LaunchError, load_launch
-from navstack.errors import UsageError
+from navstack.errors import NoStackError, UsageError
 from navstack.stack import (
     AliveWatcher,
     HealthWatch,
     SupervisorAnnouncer,
+    check_endpoint_free,
     connect_endpoint,
     launch_variables,
     make_supervisor,
     monitor_session,
+    run_log_dir,
 )
 from shared.params import ParamsError, load_params
 from shared.schemas import StackKeys
@@ -34,8 +36,9 @@ def up(args: argparse.Namespace) -> int:
     try:
         launch = load_launch(args.profile)
         live_start = None if args.profile != "sim" or args.episodes else (",".join(map(str, args.start or ())))
+        check_endpoint_free(args.zenoh_listen)
         variables = launch_variables(
-            args.namespace, args.zenoh_listen, args.params, args.realtime, args.world, live_start
+            args.namespace, args.zenoh_listen, args.params, args.realtime, args.world, live_start, secrets=args.secrets
         )
         if args.world:
             from services.sim.world import WorldError, load_world
@@ -46,7 +49,8 @@ def up(args: argparse.Namespace) -> int:
                 raise UsageError(str(error)) from None
         params = launch.with_default_params(variables).get("params")  # what the services read
         footprint = load_params(Path(params) if params else None).robot.footprint()
-        supervisor = make_supervisor(args.profile, variables, args.log_dir / args.namespace, echo=True)
+        log_dir = run_log_dir(args.log_dir, args.namespace)
+        supervisor = make_supervisor(args.profile, variables, log_dir, echo=True)
     except (LaunchError, ParamsError) as error:
         raise UsageError(str(error)) from None
     expected = [p.name for p in launch.process if not p.router]
@@ -54,7 +58,11 @@ def up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     supervisor.start()
-    session = monitor_session(args.zenoh_listen)
+    try:
+        session = monitor_session(args.zenoh_listen, args.secrets)
+    except NoStackError as error:
+        supervisor.stop()
+        raise NoStackError(f"{error} (logs in {log_dir})") from None
     try:
         keys = StackKeys(args.namespace)
         bridge = None
@@ -68,7 +76,9 @@ def up(args: argparse.Namespace) -> int:
         missing = watcher.wait_for(expected, 20.0, supervisor)
         if missing:
             print(
-                f"navstack up: not alive after 20 s: {', '.join(sorted(missing))} (see {args.log_dir})", file=sys.stderr
+                f"navstack up: waited 20 s for the liveliness of {', '.join(expected)}; "
+                f"not alive: {', '.join(sorted(missing))} (logs in {log_dir})",
+                file=sys.stderr,
             )
         else:
             print(

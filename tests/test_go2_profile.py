@@ -149,6 +149,6 @@ def test_profile_uses_the_go2_params_unless_told_otherwise() -> None:
     explicit = Supervisor(launch, launch_variables("nav", "tcp/0.0.0.0:7447", given, False), Path("/nonexistent"))
     for supervisor, params in ((default, REPO / "params" / "go2.toml"), (explicit, given)):
         stack_args = [c.argv for c in supervisor.children if not c.spec.router]
-        assert all(f"--params={params}" in argv and "--realtime" in argv for argv in stack_args)
+        assert all(f"--params={params}" in argv and "--robot" in argv for argv in stack_args)
         assert {c.spec.name for c in supervisor.children} == {"router", *STACK}
     assert (LIMITS.vx_min, LIMITS.vx_max, LIMITS.vy_max, LIMITS.omega_max) == (-1.0, 1.0, 0.5, 1.5)

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.special import ndtr
 
@@ -274,3 +276,36 @@ def test_distance_from_occupancy_inverts_the_mapping() -> None:
     np.testing.assert_allclose(distance_from_occupancy(p, PARAMS), d, atol=1e-5)
     assert distance_from_occupancy(np.float32(1.0), PARAMS) == pytest.approx(contact)
     assert distance_from_occupancy(np.float32(0.0), PARAMS) == math.inf
+
+
+def test_densify_keeps_a_scan_thinned_to_one_point() -> None:
+    # Two returns in one half-cell: thinned to a single point, which has no neighbour to join.
+    points = np.array([[2.03, 1.03], [2.04, 1.04]])
+    out = densify(points, 0.7, 0.125, viewpoint=(0.0, 0.0), max_angle=0.07, angular_max_gap=1.2)
+    assert out.shape == (1, 2)
+    grid = build_grid(np.column_stack([points, np.full(2, 0.5)]), (0.0, 0.0), PARAMS)
+    assert grid.prob.max() > PARAMS.p_thresh
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    cloud=st.lists(st.tuples(st.floats(-6.0, 6.0), st.floats(-6.0, 6.0)), min_size=0, max_size=8).map(
+        lambda xy: np.asarray(xy, dtype=float).reshape(-1, 2)
+    ),
+    duplicates=st.integers(0, 3),
+    center=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
+)
+def test_the_grid_builds_from_any_sparse_cloud(cloud: np.ndarray, duplicates: int, center: tuple[float, float]) -> None:
+    """Random sparse clouds, with returns repeated (stacked rings) or a hair apart: never a crash, and
+    the cell under each return is blocked (thinning moves a return by less than the contact radius)."""
+    near = cloud[:duplicates] + 1e-3
+    points = np.vstack([cloud, cloud[:duplicates], near])
+    grid = build_grid(np.column_stack([points, np.full(len(points), 0.5)]), center, PARAMS)
+    assert grid.prob.shape == grid.shape and np.all(np.isfinite(grid.prob))
+    assert np.all((grid.prob >= 0.0) & (grid.prob <= 1.0))
+    for xy in points:
+        if grid.contains(xy):
+            col, row = grid.world_to_cell(xy)
+            assert grid.blocked[row, col], f"return {xy} not blocked"
+    if len(points) == 0:
+        assert not grid.blocked.any()

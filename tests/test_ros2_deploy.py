@@ -109,13 +109,14 @@ def test_cloud_rate_cap_and_priorities(ros2dds: dict) -> None:
 
 def test_bridge_connects_to_the_stack_router() -> None:
     bridge, router = load(BRIDGE), load(ROUTER)
-    assert get(bridge, "mode") == "peer" and get(router, "mode") == "router"
+    assert get(bridge, "mode") == "client" and get(router, "mode") == "router"
     for conf in (bridge, router):
         assert get(conf, "scouting/multicast/enabled") is False
     (router_listen,) = get(router, "listen/endpoints")
     assert router_listen == "tcp/0.0.0.0:7447"
     (connect,) = get(bridge, "connect/endpoints")
-    assert re.fullmatch(r"tcp/\d+\.\d+\.\d+\.\d+:7447", connect)
-    # the bridge listens elsewhere so it can share a host with the stack router
-    assert all(not e.endswith(":7447") for e in get(bridge, "listen/endpoints"))
+    assert re.fullmatch(r"tls/\d+\.\d+\.\d+\.\d+:7447", connect)
+    # a client listens on nothing: no Zenoh program on the robot network reaches the robot through it
+    assert get(bridge, "listen/endpoints") == []
+    assert get(bridge, "transport/auth/usrpwd/user") == "bridge"
     assert get(router, "plugins") == {}

@@ -4,19 +4,24 @@
 #   router-auth.json5       the farm router's (the tuner's) config, with one ACL rule per worker
 #   worker-<id>.json5       worker <id>'s link (login worker-<id>), one file per worker
 #   tuner-auth.json5        a tuner's or evaluator's link when it joins a separate router
+# and the stack's log-ins, for `navstack up/run --secrets OUT_DIR` (the same CA and router certificate):
+#   stack/credentials.txt   the stack router's log-ins, one identity per process (shared/runtime/access.py)
+#   stack/<identity>.json5  one identity's link (login <identity>)
 #
 #   deploy/farm/make-secrets.sh [OUT_DIR]          (default deploy/farm/secrets)
 #   FARM_WORKERS="a,b,c"  worker ids (default w1,w2,w3); letters, digits, '_' and '-'
-#   FARM_HOSTS="farm.lan,10.0.0.5"  names the router certificate holds (default localhost,127.0.0.1)
+#   FARM_HOSTS="farm.lan,10.0.0.5"  names the router certificate holds (default localhost,127.0.0.1;
+#                                   HOSTS is read too, for a stack host)
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 out="${1:-$here/secrets}"
-hosts="${FARM_HOSTS:-localhost,127.0.0.1}"
+hosts="${HOSTS:-${FARM_HOSTS:-localhost,127.0.0.1}}"
+identities="$(cd "$here/../.." && python3 -m shared.runtime.access)"
 IFS=',' read -ra workers <<< "${FARM_WORKERS:-w1,w2,w3}"
 for id in "${workers[@]}"; do
     [[ "$id" =~ ^[A-Za-z0-9_-]+$ ]] || { echo "make-secrets.sh: bad worker id '$id'" >&2; exit 2; }
 done
-mkdir -p "$out"
+mkdir -p "$out/stack"
 out="$(cd "$out" && pwd)"
 umask 077
 
@@ -64,5 +69,22 @@ sed "${paths[@]}" \
     -e "s|^ *// @WORKER_SUBJECTS@.*|${subjects%\\n}|" \
     -e "s|^ *// @WORKER_POLICIES@.*|${policies%\\n}|" \
     "$here/router-auth.json5" > "$out/router-auth.json5"
+# the stack: one login per process, each with its own password
+: > "$out/stack/credentials.txt"
+for identity in $identities; do
+    password="$(openssl rand -hex 16)"
+    printf '%s:%s\n' "$identity" "$password" >> "$out/stack/credentials.txt"
+    cat > "$out/stack/$identity.json5" <<JSON5
+// Zenoh login of "$identity" on the stack router (make-secrets.sh); for zenoh-bridge-ros2dds
+// copy transport.auth and transport.link.tls into its config.
+{
+  transport: {
+    auth: { usrpwd: { user: "$identity", password: "$password" } },
+    link: { tls: { root_ca_certificate: "$out/ca.pem" } },
+  },
+}
+JSON5
+done
+echo "make-secrets.sh: wrote the stack's logins ($(echo $identities | wc -w) identities) to $out/stack"
 echo "make-secrets.sh: wrote CA, router certificate ($san), logins for the tuner and worker(s)" \
     "${workers[*]}, and configs to $out"

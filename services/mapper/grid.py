@@ -282,6 +282,8 @@ def densify(
         return points_xy
     # One point per half-step cell first: returns of stacked rings share (x, y) and would use up the neighbours.
     points_xy = thin(points_xy, step)
+    if len(points_xy) < 2 or neighbours < 1:  # nothing to join (and a k=1 query returns 1-D arrays)
+        return points_xy
     k = min(neighbours + 1, len(points_xy))
     distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=reach)
     joined = np.isfinite(distance) & (distance > step)

@@ -12,8 +12,9 @@ process turns them into the stack's messages and back:
   the newest odometry waits (the newest one only) until odometry passes its stamp;
 * ``goal_pose`` (geometry_msgs/PoseStamped, as RViz and Foxglove send it) becomes a ``Goal`` on
   ``<ns>/goal`` with a new ``goal_id``;
-* ``<ns>/control/cmd_vel`` (our ``VelocityCommand``) is clipped per axis to the params' robot
-  limits, the last line of defence, and sent as geometry_msgs/Twist on ``cmd_vel`` on a
+* ``<ns>/control/cmd_vel`` (our ``VelocityCommand``) is clipped per axis to the robot limits of
+  the ``--params`` file as read at start (no message can change them), the last line of defence,
+  and sent as geometry_msgs/Twist on ``cmd_vel`` on a
   real-time, express publisher that drops rather than queues under congestion; with
   ``--sport-api`` also as a Go2 sport Move request (StopMove for a zero command) on
   ``api/sport/request``. A watchdog sends one zero Twist (and StopMove) when no fresh command
@@ -85,11 +86,16 @@ def ground_extrinsic(lidar_in_body: SensorExtrinsic, base_height_m: float) -> Se
 
 
 def clip_command(vx: float, vy: float, omega: float, limits: RobotLimits) -> tuple[float, float, float]:
-    """Each axis clipped to the robot's velocity box (as the tracker clips), [m/s] and [rad/s]."""
+    """Each axis clipped to the robot's velocity box (as the tracker clips), [m/s] and [rad/s];
+    a non-finite value is 0 (``max`` and ``min`` would pass a NaN through)."""
+
+    def clip(value: float, low: float, high: float) -> float:
+        return min(max(value, low), high) if math.isfinite(value) else 0.0
+
     return (
-        min(max(vx, limits.vx_min), limits.vx_max),
-        min(max(vy, -limits.vy_max), limits.vy_max),
-        min(max(omega, -limits.omega_max), limits.omega_max),
+        clip(vx, limits.vx_min, limits.vx_max),
+        clip(vy, -limits.vy_max, limits.vy_max),
+        clip(omega, -limits.omega_max, limits.omega_max),
     )
 
 
@@ -134,6 +140,7 @@ class Ros2Adapter:
 
     def __init__(self, shell: ServiceShell) -> None:
         self.shell = shell
+        self.limits = shell.params.limits  # from the --params file, read once at start
         extra = shell.options.extra
         ros_ns: str = extra.get("ros_namespace") or ""
         self.extrinsic = ground_extrinsic(
@@ -255,7 +262,7 @@ class Ros2Adapter:
 
     def on_command(self, command: VelocityCommand) -> None:
         self.watchdog.feed(time.monotonic())
-        vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.shell.params.limits)
+        vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.limits)
         if (vx, vy, omega) != (command.vx, command.vy, command.omega):
             self.shell.count("clipped")
         self._send(vx, vy, omega)

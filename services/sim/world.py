@@ -473,6 +473,12 @@ class World(_Model):
         }
         if time_budget_s is not None:
             data["time_budget_s"] = time_budget_s
+        xmin, ymin, xmax, ymax = self.bounds or self._content_bounds()
+        for what, (x, y) in [("start", start[:2]), *((f"goal {g[0]},{g[1]}", g) for g in goals)]:
+            if not (xmin <= x <= xmax and ymin <= y <= ymax):
+                raise WorldError(
+                    f"ad-hoc task: {what} is outside world {self.name} (x {xmin:g}..{xmax:g}, y {ymin:g}..{ymax:g})"
+                )
         try:
             return Task.model_validate(data)
         except ValidationError as error:

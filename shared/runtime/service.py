@@ -12,6 +12,12 @@ everything that is not the algorithm:
   inputs of that tick, never on timing.
 - ``EpisodeStart`` from the sim resets loops and inputs, applies the episode's params, and is
   answered with ``Ready`` so the sim starts tick 0 only when every service has dropped its state.
+  On a robot (``--robot``, set by the launch profile) there is no sim: an ``EpisodeStart`` from the
+  bus is refused and counted, so no message can switch on lock-step or replace the params read
+  from the ``--params`` file at start.
+- The session is a Zenoh client of the stack's router: it listens on nothing and reaches no other
+  process directly, so the router's access control sees every message. With ``--secrets DIR`` it
+  logs in as the service's own identity (``DIR/stack/<name>.json5``, ``deploy/farm/make-secrets.sh``).
 - A ``latched`` input (the goal) survives restarts: each holder answers a query for its newest
   message, and a (re)started service asks for it once, so it need not wait for the next change.
 - Liveliness is declared last, in ``run``, when every subscriber and queryable is: a token means
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import queue
 import signal
@@ -39,7 +46,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from shared.params import ParamsError, StackParams, load_params, parse_params
-from shared.runtime.zenoh_config import DEFAULT_ENDPOINT, ConfigError, open_session
+from shared.runtime.zenoh_config import CONNECT_TIMEOUT_S, DEFAULT_ENDPOINT, ConfigError, open_session
 from shared.schemas import (
     EpisodeStart,
     Health,
@@ -66,6 +73,8 @@ class ServiceOptions:
     zenoh_config: Path | None = None
     params: Path | None = None
     lockstep: bool = True
+    robot: bool = False
+    secrets: Path | None = None
     log_level: str = "INFO"
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -79,19 +88,31 @@ def service_parser(name: str, description: str) -> argparse.ArgumentParser:
     clock = parser.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help="sim-time lock-step")
     clock.add_argument("--realtime", dest="lockstep", action="store_false", help="wall-clock loops")
+    parser.add_argument(
+        "--robot",
+        action="store_true",
+        help="on a robot: real time, EpisodeStart (episodes, lock-step, params) from the bus refused and counted",
+    )
+    parser.add_argument(
+        "--secrets",
+        type=Path,
+        help="log in to the router as this service (DIR/stack/<name>.json5, deploy/farm/make-secrets.sh)",
+    )
     parser.add_argument("--log-level", default="INFO")
     return parser
 
 
 def parse_service_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> ServiceOptions:
     args = parser.parse_args(argv)
-    common = {"namespace", "connect", "zenoh_config", "params", "lockstep", "log_level"}
+    common = {"namespace", "connect", "zenoh_config", "params", "lockstep", "robot", "secrets", "log_level"}
     return ServiceOptions(
         namespace=args.namespace,
         connect=tuple(args.connect or (DEFAULT_ENDPOINT,)),
         zenoh_config=args.zenoh_config,
         params=args.params,
-        lockstep=args.lockstep,
+        lockstep=args.lockstep and not args.robot,
+        robot=args.robot,
+        secrets=args.secrets,
         log_level=args.log_level,
         extra={k: v for k, v in vars(args).items() if k not in common},
     )
@@ -155,6 +176,7 @@ class ServiceShell:
         self.heartbeat = 0
         self._loop_counts: Counter[str] = Counter()
         self._started = time.monotonic()
+        self._refusal_logged = -math.inf
         self._rates: dict[str, RateMeter] = {}
         self._inbox: queue.SimpleQueue[tuple[str, bytes, Callable[[bytes, str], None]]] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -167,7 +189,10 @@ class ServiceShell:
         self._latched: dict[str, Callable[[bytes, str], None]] = {}
         self._subscribers: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self.session = session or open_session("peer", options.connect, config_file=options.zenoh_config)
+        config_file = options.zenoh_config or (options.secrets / "stack" / f"{name}.json5" if options.secrets else None)
+        self.session = session or open_session(
+            "client", options.connect, config_file=config_file, connect_timeout_s=CONNECT_TIMEOUT_S
+        )
         self._token: Any = None  # declared in run(), once every endpoint of the service is
         self._health_pub = self.session.declare_publisher(self.keys.health(name))
         self.subscribe(self.keys.episode_start, EpisodeStart, self._on_episode_start)
@@ -310,6 +335,16 @@ class ServiceShell:
     # --- episodes and lock-step ---------------------------------------------------------------------
 
     def _on_episode_start(self, start: EpisodeStart) -> None:
+        if self.options.robot:
+            self.count("refused_episode_start")
+            if time.monotonic() - self._refusal_logged > 10.0:  # logged at most every 10 s
+                self._refusal_logged = time.monotonic()
+                self.report_error(
+                    f"refused EpisodeStart (episode {start.episode}) on {self.keys.episode_start}: "
+                    f"a robot takes no episodes, lock-step or params from the bus "
+                    f"({self.counts['refused_episode_start']} so far)"
+                )
+            return
         error = ""
         if start.params_toml:
             try:
@@ -474,6 +509,14 @@ def main_for(
     except (ParamsError, ConfigError, ValueError) as error:
         print(f"{name}: {error}", file=sys.stderr)
         return 2
+    except zenoh.ZError as error:  # no router within CONNECT_TIMEOUT_S, or credentials refused
+        print(f"{name}: cannot reach the router at {', '.join(options.connect)}: {error}", file=sys.stderr)
+        return 1
     build(shell)
     shell.run()
-    return 0
+    # The session is closed and the last words sent: skip the interpreter's teardown, where dropping
+    # zenoh's objects takes about 2 s more (past the supervisor's grace on a loaded machine).
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

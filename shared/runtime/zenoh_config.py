@@ -1,8 +1,11 @@
 """Zenoh session configuration shared by the router, every service, the tuner and the tests.
 
-Like ROS 2's rmw_zenoh: one router per host, every process a peer connected to it, multicast
-scouting off so that instances never find each other by accident. The lease is set explicitly
-(3 s) because a frozen (not dead) peer is only noticed when it expires.
+Like ROS 2's rmw_zenoh: one router per host, every process connected to it, multicast
+scouting off so that instances never find each other by accident. Services are clients: they
+listen on nothing and all their traffic passes the router, where authentication and access
+control apply (``shared.runtime.access``). A service's client keeps dialling a router that is not
+up yet for ``CONNECT_TIMEOUT_S``; every client redials a router that restarts. The lease is set
+explicitly (3 s) because a frozen (not dead) peer is only noticed when it expires.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LEASE_MS = 3000
+CONNECT_TIMEOUT_S = 60.0  # a router starting on a loaded machine
 
 Mode = Literal["router", "peer", "client"]
 
@@ -37,6 +41,7 @@ def session_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
+    connect_timeout_s: float | None = None,
 ) -> zenoh.Config:
     """A Zenoh config: from a JSON5 file when given, then mode, endpoints and our fixed settings."""
     if config_file is not None:
@@ -46,9 +51,12 @@ def session_config(
             raise ConfigError(f"{config_file}: cannot load Zenoh config: {error}") from None
     else:
         config = zenoh.Config()
-        config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
     config.insert_json5("mode", json.dumps(mode))
+    if mode == "client" and connect_timeout_s is not None:  # else zenoh's: fail at once
+        config.insert_json5("connect/timeout_ms", str(int(connect_timeout_s * 1000)))
+        config.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000}))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if listen:
@@ -61,5 +69,6 @@ def open_session(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
+    connect_timeout_s: float | None = None,
 ) -> zenoh.Session:
-    return zenoh.open(session_config(mode, connect, listen, config_file))
+    return zenoh.open(session_config(mode, connect, listen, config_file, connect_timeout_s))

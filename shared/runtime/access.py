@@ -1,0 +1,146 @@
+"""Who may publish what on a stack's router: the Zenoh access control of one stack instance.
+
+Every process logs in to the router with its own identity (a Zenoh user/password made by
+``deploy/farm/make-secrets.sh``), and the router admits a publication only from the identities that
+produce that key: the tracker and the collision monitor command the robot, the planner and the
+mpc publish the path and the plan, only the sim or the bridge's identity publishes sensor data,
+only the named clients (the goal tool, Foxglove) and the sources of goals publish goals. Anyone
+may subscribe, query and reply; a process may put its own health and hold its own liveliness
+token. Everything else is refused (``default_permission: "deny"``), and a client without valid
+credentials cannot connect at all.
+
+On a robot (``robot=True``) there is no sim: the ``sim`` identity gets no publishing role, so no
+login can publish an ``EpisodeStart``, odometry or clouds in its place.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from shared.schemas.keys import check_namespace
+
+# One identity per process: the stack's services (their process names), then its outside clients.
+SERVICE_IDENTITIES = ("sim", "odom_bridge", "mapper", "planner", "mpc", "tracker", "monitor", "ros2_adapter")
+CLIENT_IDENTITIES = (
+    "bridge",  # zenoh-bridge-ros2dds on the robot (or the sim with --bridge playing it)
+    "navstack",  # navstack run / up: watches liveliness, asks the sim for episodes
+    "goal",  # navstack goal
+    "foxglove",  # the Foxglove bridge
+)
+IDENTITIES = SERVICE_IDENTITIES + CLIENT_IDENTITIES
+GOAL_SOURCES = ("sim", "ros2_adapter", "goal", "foxglove")
+_OWN_KEYS = ("health/{who}", "sim/ready/{who}")
+_EVERYONE = (  # messages anyone logged in may send or receive, on any key
+    "declare_subscriber",
+    "declare_queryable",
+    "query",
+    "reply",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+
+def _ros_key(ros_namespace: str, name: str) -> str:
+    prefix = ros_namespace.strip("/")
+    return f"{prefix}/{name}" if prefix else name
+
+
+def publishers(namespace: str, ros_namespace: str = "", robot: bool = False) -> dict[str, tuple[str, ...]]:
+    """Key expression -> the identities that may put on it (``ros_namespace``: the bridge's)."""
+    check_namespace(namespace)
+
+    def ns(key: str) -> str:
+        return f"{namespace}/{key}"
+
+    def ros(key: str) -> str:
+        return _ros_key(ros_namespace, key)
+
+    table = {
+        ns("odom/raw"): ("sim",),
+        ns("sensors/cloud"): ("sim", "ros2_adapter"),
+        ns("odom/pose"): ("odom_bridge",),
+        ns("map/grid"): ("mapper",),
+        ns("map/graph"): ("mapper",),
+        ns("plan/path"): ("planner",),
+        ns("plan/recovery"): ("planner", "mpc"),
+        ns("control/plan"): ("mpc",),
+        ns("control/cmd_raw"): ("tracker",),
+        ns("control/cmd_vel"): ("tracker", "monitor"),
+        ns("goal"): GOAL_SOURCES,
+        ns("goal/**"): GOAL_SOURCES,
+        ns("sim/clock"): ("sim",),
+        ns("sim/episode"): ("sim",),
+        ns("sim/result"): ("sim",),
+        ns("health/supervisor"): ("navstack",),  # navstack up/run report their supervisor
+        ros("utlidar/**"): ("bridge",),
+        ros("goal_pose"): ("bridge",),
+        ros("cmd_vel"): ("ros2_adapter",),
+        ros("api/sport/request"): ("ros2_adapter",),
+    }
+    if robot:
+        table = {key: tuple(who for who in allowed if who != "sim") for key, allowed in table.items()}
+    return {key: allowed for key, allowed in table.items() if allowed}
+
+
+def access_control(namespace: str, ros_namespace: str = "", robot: bool = False) -> dict[str, Any]:
+    """The router's ``access_control`` config section for one stack instance."""
+    rules: list[dict[str, Any]] = [
+        {
+            "id": "everyone",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": list(_EVERYONE),
+            "key_exprs": ["**"],
+        },
+        {
+            "id": "deliver",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["put", "delete", "liveliness_token"],
+            "key_exprs": ["**"],
+        },
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "anyone", "usernames": list(IDENTITIES)}]
+    policies: list[dict[str, Any]] = [{"rules": ["everyone", "deliver"], "subjects": ["anyone"]}]
+    roles: dict[str, list[str]] = {who: [] for who in IDENTITIES}
+    for key, allowed in publishers(namespace, ros_namespace, robot).items():
+        for who in allowed:
+            roles[who].append(key)
+    for who, keys in roles.items():
+        own = [f"{namespace}/{pattern.format(who=who)}" for pattern in _OWN_KEYS]
+        rules.append(
+            {
+                "id": f"put-{who}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": own + keys,
+            }
+        )
+        rules.append(
+            {
+                "id": f"alive-{who}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["liveliness_token"],
+                "key_exprs": [f"{namespace}/alive/{who}"],
+            }
+        )
+        subjects.append({"id": who, "usernames": [who]})
+        policies.append({"rules": [f"put-{who}", f"alive-{who}"], "subjects": [who]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def main() -> None:
+    """``python -m shared.runtime.access``: the identities, one a line (for make-secrets.sh)."""
+    print("\n".join(IDENTITIES))
+
+
+if __name__ == "__main__":
+    main()
