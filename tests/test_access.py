@@ -10,6 +10,8 @@ reach the robot's ``cmd_vel``. With auth off the services still refuse the Episo
 
 from __future__ import annotations
 
+import contextlib
+import os
 import subprocess
 import sys
 import threading
@@ -38,10 +40,9 @@ from shared.schemas import (
 )
 from tests.conftest import REPO, free_port
 from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
-from tests.test_go2_profile import within_limits
+from tests.test_go2_profile import STACK, within_limits
 
 KEYS = StackKeys("go2acl")
-STACK = ["ros2_adapter", "odom_bridge", "mapper", "planner", "mpc", "tracker"]
 GO2 = load_params(REPO / "params" / "go2.toml")
 LIMITS = GO2.limits
 FORGED = (6.0, 4.0, 8.0)
@@ -150,6 +151,19 @@ class Forger:
         self._thread.join(5.0)
 
 
+def listening_sockets(pid: int) -> list[str]:
+    """The listening TCP/UDP sockets process ``pid`` holds (Linux /proc)."""
+    listening: set[str] = set()
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        with contextlib.suppress(OSError), open(f"/proc/net/{table}") as rows:
+            for row in list(rows)[1:]:
+                fields = row.split()
+                if fields[3] == ("0A" if table.startswith("tcp") else "07"):  # LISTEN, or an unconnected UDP
+                    listening.add(f"socket:[{fields[9]}]")
+    fds = Path(f"/proc/{pid}/fd")
+    return [link for fd in fds.iterdir() if (link := os.readlink(fd)) in listening]
+
+
 def robot_commands(twists: Collector, since: float) -> list[tuple[float, float, float]]:
     return [(t.vx, t.vy, t.omega) for t in map(decode_twist, twists.payloads(since))]
 
@@ -203,8 +217,9 @@ def test_forged_episode_start_cmd_vel_and_goal_do_not_reach_the_robot_with_auth_
         assert not any(decode(p, Goal).goal_id == FORGED_GOAL_ID for p in stack_goals.payloads())
         assert all((g.x, g.y) != FORGED_GOAL for g in map(decode_pose_stamped, goal_poses.payloads()))
         for name in STACK:
-            counts = decode(health[name].payloads()[-1], Health).counts
-            assert counts.get("refused_episode_start", 0) == 0, f"{name} got a forged EpisodeStart"
+            report = decode(health[name].payloads()[-1], Health)
+            assert report.counts.get("refused_episode_start", 0) == 0, f"{name} got a forged EpisodeStart"
+            assert listening_sockets(report.pid) == [], f"{name} listens"  # a client of the router only
     finally:
         for session in sessions:
             session.close()

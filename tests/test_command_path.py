@@ -327,6 +327,6 @@ def test_a_death_that_loses_a_lockstep_task_makes_run_exit_1_naming_the_service_
             run.kill()
             run.wait()
     assert run.returncode == 1, stdout + stderr
-    line = next(line for line in stderr.splitlines() if "lost" in line)
-    assert "mpc (exit -9)" in line and str(tmp_path / "losttest" / "mpc.log") in line
+    line = next(line for line in stderr.splitlines() if "mpc (exit -9)" in line)
+    assert "lost" in line and str(tmp_path / "losttest") in line and "/mpc.log" in line  # this run's own folder
     assert "no cmd_vel for tick" in stderr
