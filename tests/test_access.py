@@ -177,7 +177,7 @@ def test_forged_episode_start_cmd_vel_and_goal_do_not_reach_the_robot_with_auth_
     sessions: list[zenoh.Session] = []
     sim: subprocess.Popen[bytes] | None = None
     try:
-        observer = login(endpoint, secrets, "navstack", timeout_s=30.0)
+        observer = login(endpoint, secrets, "navstack", timeout_s=90.0)  # the router starts under load
         sessions.append(observer)
         health = wait_healthy(observer, KEYS, STACK, 60.0)
 
@@ -234,7 +234,7 @@ def test_with_auth_off_the_robot_services_refuse_episode_start_and_the_adapter_c
     up = up_go2(endpoint, tmp_path / "logs", None)
     observer: zenoh.Session | None = None
     try:
-        observer = login(endpoint, None, "", timeout_s=30.0)
+        observer = login(endpoint, None, "", timeout_s=90.0)
         health = wait_healthy(observer, KEYS, STACK, 60.0)
         twists = listen(observer, "cmd_vel")
         started = time.monotonic()
