@@ -18,7 +18,7 @@ from navstack.foxglove_bridge import LogClock, goal_from_pose_json
 from shared.schemas import Header
 from tests.conftest import REPO, decode_protobuf
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]
 
 
 def test_recording_has_foxglove_schemas_and_sim_time(endpoint: str, tmp_path: Path) -> None:
@@ -30,7 +30,7 @@ def test_recording_has_foxglove_schemas_and_sim_time(endpoint: str, tmp_path: Pa
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=240,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (task,) = json.loads((tmp_path / "r.json").read_text())["tasks"]

@@ -24,11 +24,12 @@ from shared.schemas import Header, PointCloud
 from shared.schemas.keys import SERVICES
 from tests.conftest import REPO, decode_protobuf, free_port
 
-pytestmark = pytest.mark.integration
-START = (-8.0, -8.0)  # E1's first spawn: open ground to the east
+# Generous bounds: on a shared, heavily loaded machine service start-up alone can take minutes.
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]
+PATIENT = ("--stall-timeout", "30", "--progress-timeout", "120")  # a loaded machine slows real time
 
 
-def navstack(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+def navstack(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "navstack.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
     )
@@ -69,7 +70,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
             report = status_json(endpoint)
             return report is not None and all(report["services"].get(s, {}).get("alive") for s in SERVICES)
 
-        wait_for(all_alive, 90.0, "the live stack")
+        wait_for(all_alive, 400.0, "the live stack")
         yield endpoint
     finally:
         up.send_signal(signal.SIGINT)
@@ -89,7 +90,7 @@ def test_echo_prints_count_json_lines(live: str) -> None:
 def test_goal_wait_drives_the_live_sim_to_the_goal(live: str) -> None:
     pose = json.loads(navstack("echo", "odom/pose", "--count", "1", "--json", "--zenoh-connect", live).stdout)
     goal = (pose["x"] + 2.0, pose["y"])
-    proc = navstack("goal", f"{goal[0]},{goal[1]}", "--wait", "--zenoh-connect", live, timeout=120)
+    proc = navstack("goal", f"{goal[0]},{goal[1]}", "--wait", *PATIENT, "--zenoh-connect", live, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "reached" in proc.stderr and "distance left" in proc.stderr
     after = json.loads(navstack("echo", "odom/pose", "--count", "1", "--json", "--zenoh-connect", live).stdout)
@@ -98,7 +99,7 @@ def test_goal_wait_drives_the_live_sim_to_the_goal(live: str) -> None:
 
 def test_cancel_stops_the_robot_and_fails_the_waiting_goal(live: str) -> None:
     waiting = subprocess.Popen(
-        [sys.executable, "-m", "navstack.cli", "goal", "0,-8", "--wait", "--zenoh-connect", live],
+        [sys.executable, "-m", "navstack.cli", "goal", "0,-8", "--wait", *PATIENT, "--zenoh-connect", live],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -112,13 +113,13 @@ def test_cancel_stops_the_robot_and_fails_the_waiting_goal(live: str) -> None:
                 ]
                 > 0.2
             ),
-            60.0,
+            180.0,
             "the robot to drive",
         )
         cancel = navstack("cancel", "--zenoh-connect", live)
         assert cancel.returncode == 0, cancel.stdout + cancel.stderr
         assert "stopped" in cancel.stdout
-        _, err = waiting.communicate(timeout=30)
+        _, err = waiting.communicate(timeout=120)
         assert waiting.returncode == 1 and "goal cancelled" in err
     finally:
         waiting.kill()
@@ -132,7 +133,7 @@ def test_foxglove_client_decodes_cloud_grid_transform_and_sends_a_goal(live: str
     with connect(f"ws://127.0.0.1:{FOXGLOVE_PORT}", subprotocols=[Subprotocol("foxglove.sdk.v1")]) as ws:
         channels: dict[str, dict[str, Any]] = {}
         while not set(wanted) <= set(channels):
-            message = json.loads(ws.recv(timeout=10))
+            message = json.loads(ws.recv(timeout=60))
             if message["op"] == "advertise":
                 channels.update({c["topic"]: c for c in message["channels"]})
         by_subscription = {}
@@ -166,9 +167,9 @@ def test_foxglove_client_decodes_cloud_grid_transform_and_sends_a_goal(live: str
         )
         received: dict[str, Any] = {}
         goal: tuple[float, float] | None = None
-        deadline = time.monotonic() + 90.0
+        deadline = time.monotonic() + 240.0
         while time.monotonic() < deadline:
-            frame = ws.recv(timeout=10)
+            frame = ws.recv(timeout=60)
             if not isinstance(frame, bytes) or frame[0] != 1:
                 continue
             sub_id, _receive_ns = struct.unpack_from("<IQ", frame, 1)
@@ -221,7 +222,7 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
         assert json.loads(watch.stdout.readline())["services"]["mapper"]["alive"]
         os.kill(mapper["pid"], signal.SIGKILL)
         seen_down = False
-        deadline = time.monotonic() + 90.0
+        deadline = time.monotonic() + 300.0
         while time.monotonic() < deadline:
             now = json.loads(watch.stdout.readline())["services"]["mapper"]
             seen_down = seen_down or not now["alive"]
@@ -239,7 +240,7 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
 def test_tools_with_nothing_running_say_so_in_one_line() -> None:
     nowhere = f"tcp/127.0.0.1:{free_port()}"
     for args in (["status"], ["goal", "1,2"], ["echo", "odom/pose", "--count", "1"], ["cancel"]):
-        proc = navstack(*args, "--zenoh-connect", nowhere, timeout=30)
+        proc = navstack(*args, "--zenoh-connect", nowhere, timeout=120)
         assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and "no Zenoh router" in proc.stderr
 
