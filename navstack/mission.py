@@ -47,7 +47,7 @@ from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, StackKeys, decode, encode
 from shared.schemas.keys import SERVICES
 
-STARTUP_TIMEOUT_S = 60.0
+STARTUP_TIMEOUT_S = 180.0  # a generous bound: on a loaded host the sim takes over a minute to load its world
 
 
 @dataclass
