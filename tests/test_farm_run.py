@@ -198,7 +198,7 @@ def test_sigkilled_worker_has_its_job_run_elsewhere(procs: Processes, secrets: P
     procs.start(
         "survivor", "worker", "--connect", endpoint, "--zenoh-config", str(secrets / f"worker-{survivor}.json5")
     )
-    procs.wait_for_text("doomed", "started (", 90)
+    procs.wait_for_text("doomed", "started (", RUN_TIMEOUT_S)
     time.sleep(1.0)  # mid-episode
     victim.kill()
     victim.wait()
@@ -228,7 +228,7 @@ def test_sigkilled_tuner_resumes_with_the_same_params(procs: Processes, tmp_path
     first = procs.start("first", *command)
 
     # kill the tuner once trial 0 holds one scenario's score but not the other's
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + RUN_TIMEOUT_S
     while True:
         assert time.monotonic() < deadline, procs.output("first")[-3000:]
         try:
