@@ -181,6 +181,9 @@ class TrackerParams(_Section):
     kp_xy: float = Field(1.0, ge=0.0, description="position correction gain [1/s]")
     kp_yaw: float = Field(1.0, ge=0.0, description="yaw correction gain [1/s]")
     stale_after_s: float = Field(0.5, gt=0.0, description="plan, pose or scan older than this: command zero [s]")
+    max_offset_m: float = Field(
+        0.5, gt=0.0, description="a plan whose state now is farther than this from the pose is not followed [m]"
+    )
     path_margin_s: float = Field(
         0.5, gt=0.0, description="a path older than planner.period_s plus this is stale: no plan, zero command [s]"
     )

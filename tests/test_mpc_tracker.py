@@ -90,3 +90,13 @@ def test_missing_plan_gives_zero_and_fresh_inputs_track() -> None:
 def test_malformed_plan_raises_value_error() -> None:
     with pytest.raises(ValueError, match="plan must be"):
         track(np.zeros((5, 3)), np.zeros((5, 3)), 0.1, 0.0, (0, 0, 0), LIMITS, PARAMS)
+
+
+def test_a_plan_solved_for_a_robot_elsewhere_is_not_followed() -> None:
+    # The plan expects the robot 0.05 m along x now; a pose 0.6 m to the side (an odometry jump,
+    # a pose from before a gap) would be dragged back by the correction term: zero instead.
+    states, controls = straight_plan(0.5, 0.0)
+    for offset, moves in ((0.6, False), (0.3, True)):
+        pose = (0.05, offset, 0.0)
+        command = command_or_stop(states, controls, 0.1, 0.1, pose, 0.0, 0.0, LIMITS, PARAMS)
+        assert (command != ZERO_COMMAND) is moves

@@ -5,7 +5,9 @@ at its current time (its age), feeds its control forward, and adds a proportiona
 towards the plan state one tracker period ahead (the pose the plan expects when the next
 command lands), all rotated into the body frame and clamped to the robot limits. Any stale
 input (plan, pose or scan older than ``stale_after_s``) or no plan at all gives a zero command:
-a robot that cannot see or does not know where it is must stand still.
+a robot that cannot see or does not know where it is must stand still. So does a plan whose state
+now lies more than ``max_offset_m`` from the pose: it was solved for a robot somewhere else (an
+odometry jump, a pose from before a gap), and following it would drag the robot there.
 """
 
 from __future__ import annotations
@@ -96,6 +98,14 @@ def track(
     )
 
 
+def plan_offset_m(plan_states: object, plan_controls: object, plan_dt: float, plan_age_s: float, pose: object) -> float:
+    """Distance [m] from the measured position to where the plan expects the robot now."""
+    xs, us = check_plan(plan_states, plan_controls, plan_dt)
+    expected, _ = sample_plan(xs, us, plan_dt, plan_age_s)
+    x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
+    return math.hypot(expected[0] - x, expected[1] - y)
+
+
 def command_or_stop(
     plan_states: object | None,
     plan_controls: object | None,
@@ -109,12 +119,15 @@ def command_or_stop(
 ) -> Command:
     """``track`` when plan, pose and scan are all fresh; zero otherwise.
 
-    A missing plan or pose (``None``) or an age above ``params.stale_after_s`` stops the robot;
-    a non-finite age counts as stale (an unknown age is not a fresh one).
+    A missing plan or pose (``None``), an age above ``params.stale_after_s`` (a non-finite age
+    counts as stale: an unknown age is not a fresh one) or a plan offset above
+    ``params.max_offset_m`` stops the robot.
     """
     ages = (plan_age_s, pose_age_s, scan_age_s)
     if plan_states is None or plan_controls is None or pose is None:
         return ZERO_COMMAND
     if not all(math.isfinite(a) and a <= params.stale_after_s for a in ages):
+        return ZERO_COMMAND
+    if plan_offset_m(plan_states, plan_controls, plan_dt, plan_age_s, pose) > params.max_offset_m:
         return ZERO_COMMAND
     return track(plan_states, plan_controls, plan_dt, plan_age_s, pose, limits, params)

@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Any
 
-from services.mpc.tracker import ZERO_COMMAND, command_or_stop
+from services.mpc.tracker import ZERO_COMMAND, command_or_stop, plan_offset_m
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import Header, MpcPlan, Pose2D, VelocityCommand
@@ -98,6 +98,13 @@ class TrackerNode:
                 reason = f"mpc: {plan.status}"
             elif path_stale:
                 reason = "stale path"
+            elif (
+                max(plan_age, pose_age, scan_age) <= params.tracker.stale_after_s
+                and plan_offset_m(plan.states, plan.controls, plan.dt, plan_age, (pose.x, pose.y, pose.psi))
+                > params.tracker.max_offset_m
+            ):
+                reason = "plan is not for this pose"
+                self.shell.count("plan_offset_stops")
             else:
                 reason = "stale input"
         if tick < 0 and reason and self.stopped:
