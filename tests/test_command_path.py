@@ -172,6 +172,7 @@ def test_each_service_killed_mid_mission_stops_the_robot_restarts_and_the_missio
     applied = np.asarray(result.commands)
     for name, tick, _, _ in kills:
         zero = next(k for k in range(tick, len(applied)) if not applied[k].any())
+        print(f"killed {name}: the sim applied zero {(zero - tick) * TICK_S:.2f} s later")
         # One tick of slack for the clock sample the test read, one for the tick the zero lands in.
         assert (zero - tick) * TICK_S <= STOP_WITHIN_S[name] + 2 * TICK_S, (name, zero - tick)
     # While the monitor was down, nothing reached cmd_vel although the tracker kept commanding.

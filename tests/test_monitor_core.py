@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.monitor.core import (
+    BLIND_RECOVERY_SCANS,
     SWEEP_DT_S,
     BlindCheck,
     check_command,
@@ -160,10 +161,12 @@ def test_obstacle_points_drop_ground_overhead_far_and_non_finite_returns() -> No
 def test_blindness_is_an_empty_scan_or_far_fewer_returns_than_usual() -> None:
     check = BlindCheck(0.25)
     assert check.blind(0)
-    for count in (1000, 1100, 900, 1000, 1050):
-        assert not check.blind(count)
+    trusted = [not check.blind(count) for count in (1000, 1100, 900, 1000, 1050)]
+    assert trusted == [False] * (BLIND_RECOVERY_SCANS - 1) + [True] * (6 - BLIND_RECOVERY_SCANS)
     assert check.blind(200)  # under a quarter of the usual 1000
-    assert not check.blind(700)
+    # Good scans again: trusted from the BLIND_RECOVERY_SCANS-th in a row on, not at once.
+    assert [check.blind(700) for _ in range(BLIND_RECOVERY_SCANS)] == [True] * (BLIND_RECOVERY_SCANS - 1) + [False]
+    assert check.blind(0) and check.blind(900) and not check.reset() and not check.blind(900)
     all_nan = np.full((500, 3), np.nan)
     assert usable_returns(all_nan, (0.0, 0.0, 0.0), 15.0) == 0
     far = np.array([[20.0, 0.0, 0.0], [1.0, 0.0, 0.0]])

@@ -38,6 +38,7 @@ SWEEP_DT_S = 0.05  # step of the swept poses [s]: a body point at 1.5 m/s moves 
 APPROACH_EPS_M = 1e-3  # a return counts only when the sweep brings the body nearer than this [m]
 BLIND_HISTORY = 20  # scans that make up the sensor's usual count
 BLIND_MIN_HISTORY = 5  # before this many good scans, only an empty scan is blind
+BLIND_RECOVERY_SCANS = 3  # after a blind scan, this many good ones in a row before the sensor is trusted
 
 
 @dataclass(frozen=True)
@@ -127,15 +128,19 @@ class BlindCheck:
     """Whether a scan is too sparse to trust: none in range, or under ``fraction`` of the usual count.
 
     The usual count is the median of the last good scans of the episode, so it follows the sensor
-    and the place (a scan in the open has fewer returns than one among shelves).
+    and the place (a scan in the open has fewer returns than one among shelves). A sensor that has
+    just been blind stays distrusted until ``BLIND_RECOVERY_SCANS`` good scans in a row: one that
+    flickers (or good scans mixed with forged empty ones) is no sensor to drive on.
     """
 
     def __init__(self, fraction: float) -> None:
         self.fraction = fraction
         self._counts: deque[int] = deque(maxlen=BLIND_HISTORY)
+        self._good_in_row = BLIND_RECOVERY_SCANS
 
     def reset(self) -> None:
         self._counts.clear()
+        self._good_in_row = BLIND_RECOVERY_SCANS
 
     @property
     def usual(self) -> float:
@@ -143,9 +148,9 @@ class BlindCheck:
 
     def blind(self, count: int) -> bool:
         """Judge one scan's usable return count; good scans update the usual count."""
-        if count <= 0:
-            return True
-        if len(self._counts) >= BLIND_MIN_HISTORY and count < self.fraction * self.usual:
+        if count <= 0 or (len(self._counts) >= BLIND_MIN_HISTORY and count < self.fraction * self.usual):
+            self._good_in_row = 0
             return True
         self._counts.append(count)
-        return False
+        self._good_in_row += 1
+        return self._good_in_row < BLIND_RECOVERY_SCANS
