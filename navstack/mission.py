@@ -114,7 +114,7 @@ def request_episode(
             progress.show(f"{label}  sim {progress.sim_time:6.1f} s  wall {time.monotonic() - started:6.1f} s")
     if not outcome:
         waited = time.monotonic() - started
-        why = "timed out" if waited >= timeout_s - 0.5 else "no sim serves it"
+        why = "timed out" if waited >= timeout_s - 0.5 else "no sim serves it, or it went away"
         raise RuntimeError(f"no answer from {keys.episode_run} after {waited:.1f} s ({why}; limit {timeout_s:.0f} s)")
     first = outcome[0]
     if isinstance(first, str):

@@ -28,7 +28,7 @@ from navstack.mission import params_toml, request_episode
 from navstack.stack import SUPERVISOR, AliveWatcher, HealthWatch, launch_variables, make_supervisor
 from shared.params import StackParams
 from shared.runtime.clock import TICK_S
-from shared.runtime.watchdog import COMMAND_TIMEOUT_S
+from shared.runtime.watchdog import STOP_WITHIN_S
 from shared.schemas import (
     Clock,
     EpisodeRequest,
@@ -139,8 +139,8 @@ LONG_RUN = EpisodeRequest(
 # How soon after the kill the sim must apply zero [s]: command silence trips the watchdogs; other
 # deaths make an input stale (pose, scan, plan: 0.5 s; path: replan period + margin, 1.5 s).
 STOP_WITHIN_S = {
-    "tracker": COMMAND_TIMEOUT_S,
-    "monitor": COMMAND_TIMEOUT_S,
+    "tracker": STOP_WITHIN_S,
+    "monitor": STOP_WITHIN_S,
     "mpc": 0.5,
     "odom_bridge": 0.5,
     "mapper": 1.5,

@@ -32,7 +32,7 @@ from services.ros2_adapter.cdr import (
 )
 from services.ros2_adapter.frames import GO2_L1_EXTRINSIC
 from services.ros2_adapter.service import GO2_BASE_HEIGHT_M
-from shared.runtime.watchdog import COMMAND_TIMEOUT_S
+from shared.runtime.watchdog import STOP_WITHIN_S
 from shared.runtime.zenoh_config import open_session
 from shared.schemas import Goal, Header, Health, PointCloud, StackKeys, VelocityCommand, decode, encode
 from tests.conftest import REPO, peer
@@ -236,7 +236,7 @@ def test_silence_after_a_command_gives_one_zero_twist_and_stop_move_within_the_w
     with twists.lock:
         arrivals = [(at - sent_at, decode_twist(p)) for at, p in twists.samples]
     assert [(t.vx, t.vy, t.omega) for _, t in arrivals] == pytest.approx([(0.5, 0.1, 0.2), (0.0, 0.0, 0.0)])
-    assert arrivals[1][0] < COMMAND_TIMEOUT_S + 0.1  # the zero came within the watchdog (+ one check period)
+    assert arrivals[1][0] < STOP_WITHIN_S + 0.1  # the promise, and 0.1 s for a loaded machine
     requests = [decode_sport_request(p) for p in sport.payloads()]
     assert [r.api_id for r in requests] == [SPORT_API_MOVE, SPORT_API_STOP_MOVE]
     assert decode(rig.health.wait(lambda p: bool(p), 2.0)[-1], Health).counts.get("watchdog_stops", 0) >= 1

@@ -2,7 +2,7 @@
 
 The collision monitor is the only publisher of ``cmd_vel``: the tracker's command reaches the
 robot only through it, so when this process is not running the robot gets no command at all (the
-sim and the robot adapter then zero it within ``COMMAND_TIMEOUT_S``), never an unchecked one.
+sim and the robot adapter then zero it within ``STOP_WITHIN_S``), never an unchecked one.
 Each command is checked against the newest raw scan (``services.monitor.core``), not the grid or
 the MPC's model, and marked with what was done to it (``VelocityCommand.intervention``), which
 the sim counts per episode.
@@ -24,7 +24,7 @@ from typing import Any
 from services.monitor.core import BlindCheck, Decision, check_command, obstacle_points, reach_m, usable_returns
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import COMMAND_TIMEOUT_S, CommandWatchdog
+from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
 
 BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
@@ -44,7 +44,7 @@ class MonitorNode:
         shell.on_episode(self.on_episode)
         shell.on_close(self.stop_robot)
         shell.add_loop(Loop("monitor", 1, TICK_S, {"cmd_raw": 1, "pose": 1, "cloud": ticks(0.1)}, self.step))
-        shell.add_loop(Loop("watchdog", 1, TICK_S, {}, self.watch, wall_only=True))
+        shell.add_loop(Loop("watchdog", 1, WATCHDOG_PERIOD_S, {}, self.watch, wall_only=True))
 
     def on_episode(self, _: EpisodeStart) -> None:
         self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)

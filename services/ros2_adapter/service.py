@@ -18,7 +18,7 @@ process turns them into the stack's messages and back:
   real-time, express publisher that drops rather than queues under congestion; with
   ``--sport-api`` also as a Go2 sport Move request (StopMove for a zero command) on
   ``api/sport/request``. A watchdog sends one zero Twist (and StopMove) when no fresh command
-  has come for ``COMMAND_TIMEOUT_S`` (0.25 s), then stays silent until commands return: the
+  has come for ``COMMAND_TIMEOUT_S`` (so within 0.25 s of the last), then stays silent until commands return: the
   robot stops by itself whichever process upstream dies or freezes.
 
 Cloud z is the height above the ground: the extrinsic is taken to the body's ground projection
@@ -48,9 +48,8 @@ from services.ros2_adapter.cdr import (
 )
 from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, PoseHistory, SensorExtrinsic, cloud_to_odom
 from shared.params import RobotLimits
-from shared.runtime.clock import TICK_S
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import CommandWatchdog
+from shared.runtime.watchdog import WATCHDOG_PERIOD_S, CommandWatchdog
 from shared.schemas import Goal, Header, PointCloud, VelocityCommand
 from shared.schemas.keys import check_namespace
 
@@ -162,7 +161,7 @@ class Ros2Adapter:
         shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
         self.watchdog = CommandWatchdog()
         shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
-        shell.add_loop(Loop("watchdog", 1, TICK_S, {}, self.watch, wall_only=True))
+        shell.add_loop(Loop("watchdog", 1, WATCHDOG_PERIOD_S, {}, self.watch, wall_only=True))
         shell.on_close(self.stop_robot)
 
     def _realtime_publisher(self, key: str) -> zenoh.Publisher:

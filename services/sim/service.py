@@ -12,7 +12,7 @@ errors, LiDAR and extra traffic; an unknown name is refused with an error reply.
 3. lock-step: wait for ``cmd_vel`` stamped k, then step the body; a stack that does not answer
    within ``--stall-timeout`` seconds of wall clock ends the episode as a stack failure.
    Real time: pace ticks to the wall clock and apply the newest command (zero once it is older
-   than ``COMMAND_TIMEOUT_S``, 0.25 s).
+   than ``COMMAND_TIMEOUT_S``: zero within 0.25 s of the last one).
 
 ``cmd_vel`` comes from the collision monitor; the commands it slowed or stopped are counted per
 episode (``EpisodeResult.monitor_interventions``).

@@ -1,15 +1,19 @@
-"""The command watchdog every hop to the robot keeps: zero after ``COMMAND_TIMEOUT_S`` of silence.
+"""The command watchdog every hop to the robot keeps: zero within ``STOP_WITHIN_S`` of silence.
 
 The monitor, the sim (real time) and the robot adapter each hold one, so that the robot stops by
-itself whichever process upstream dies or freezes. After the one zero the hop stays silent until
-commands return: a robot bridge sees an explicit stop, not a flood of them.
+itself whichever process upstream dies or freezes. A hop checks it every ``WATCHDOG_PERIOD_S``
+(the sim: every tick), so a command older than ``COMMAND_TIMEOUT_S`` is replaced by zero at most
+``STOP_WITHIN_S`` after it arrived. After the one zero the hop stays silent until commands return:
+a robot bridge sees an explicit stop, not a flood of them.
 """
 
 from __future__ import annotations
 
 import math
 
-COMMAND_TIMEOUT_S = 0.25  # a command older than this is no command [s]
+WATCHDOG_PERIOD_S = 0.05  # how often a hop checks [s]
+STOP_WITHIN_S = 0.25  # the promise: zero at most this long after the last command [s]
+COMMAND_TIMEOUT_S = STOP_WITHIN_S - WATCHDOG_PERIOD_S  # a command older than this is no command [s]
 
 
 class CommandWatchdog:
