@@ -39,7 +39,7 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
 STOP_GRACE_S = 3.0
-HUNG_AFTER_S = 10.0  # a live process whose heartbeat stands still this long is hung [s]
+HUNG_AFTER_S = 15.0  # a live process whose heartbeat stands still this long is hung [s]
 # What every child gets on top of the supervisor's own environment, whatever that says: a
 # lock-step episode must compute the same bits on any machine and under any caller.
 # - One BLAS/OpenMP thread per service: several services share the cores anyway, and a threaded

@@ -48,6 +48,7 @@ from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, S
 from shared.schemas.keys import SERVICES
 
 STARTUP_TIMEOUT_S = 180.0  # a generous bound: on a loaded host the sim takes over a minute to load its world
+QUERY_LOST_AFTER_S = 2.0  # a query that ends unanswered later than this had a sim: wait for its result
 
 
 @dataclass
@@ -89,7 +90,20 @@ def request_episode(
     """Run one episode on the sim of ``keys`` and wait for its result.
 
     ``on_wait`` runs every 0.25 s while waiting (supervision); an exception from it ends the wait.
+    The sim also publishes each result on ``keys.episode_result``: when the query ends without a
+    reply after the episode had started (a link dropped and took the pending query with it, as a
+    starved process's lease can), that announcement still delivers it.
     """
+    published: list[EpisodeResult] = []
+
+    def on_result(sample: zenoh.Sample) -> None:
+        with contextlib.suppress(MessageError):
+            result = decode(sample.payload.to_bytes(), EpisodeResult, keys.episode_result)
+            ours = result.world == request.world and result.seed == request.seed
+            if ours and (not request.task or result.task == request.task):
+                published.append(result)
+
+    announcements = session.declare_subscriber(keys.episode_result, on_result)
     replies = session.get(keys.episode_run, payload=encode(request), timeout=timeout_s)
     done = threading.Event()
     outcome: list[EpisodeResult | str] = []
@@ -107,11 +121,22 @@ def request_episode(
 
     threading.Thread(target=collect, daemon=True).start()
     started = time.monotonic()
-    while not done.wait(0.25):
-        if on_wait is not None:
-            on_wait()
-        if progress is not None:
-            progress.show(f"{label}  sim {progress.sim_time:6.1f} s  wall {time.monotonic() - started:6.1f} s")
+    try:
+        while True:
+            finished = done.wait(0.25)
+            elapsed = time.monotonic() - started
+            if (finished and (outcome or elapsed < QUERY_LOST_AFTER_S)) or published or elapsed > timeout_s:
+                break
+            if finished:
+                time.sleep(0.25)  # the query is gone; the sim's announcement may still come
+            if on_wait is not None:
+                on_wait()
+            if progress is not None:
+                progress.show(f"{label}  sim {progress.sim_time:6.1f} s  wall {time.monotonic() - started:6.1f} s")
+    finally:
+        announcements.undeclare()
+    if not outcome and published:
+        return published[0]
     if not outcome:
         waited = time.monotonic() - started
         why = "timed out" if waited >= timeout_s - 0.5 else "no sim serves it, or it went away"
@@ -319,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
         def supervise() -> None:
             for event in guard.check():
                 progress.show(f"navstack run: {event}", final=True)
-            if sim.process is None:
+            if len(sim.exit_codes) > marks.get("sim", 0):
                 raise StackDied(f"sim died during {label}: {', '.join(deaths_since(supervisor, marks))}")
 
         for index, (ref, loaded, chosen) in enumerate(planned, 1):
@@ -377,7 +402,8 @@ def run(args: argparse.Namespace) -> int:
         supervisor.stop()
     for line in lost:
         print(f"navstack run: {line}", file=sys.stderr)
-    print_table(runs)
+    if runs:
+        print_table(runs)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(

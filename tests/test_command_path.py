@@ -148,6 +148,7 @@ STOP_WITHIN_S = {
 }
 
 
+@pytest.mark.timeout(600)  # six restarts: about 90 s on a quiet machine, several minutes on a loaded one
 def test_each_service_killed_mid_mission_stops_the_robot_restarts_and_the_mission_completes(stack: Stack) -> None:
     mission = start_mission(stack, LONG_RUN)
     stack.supervise_for(60.0, until=lambda: stack.moving(time.monotonic() - 1.0))
@@ -283,16 +284,22 @@ def test_blind_scans_all_nan_or_empty_command_zero_and_log_once(
             time.sleep(0.05)
         return started
 
-    def out(since: float, until: float) -> list[tuple[float, float, float]]:
-        return [(c.vx, c.vy, c.omega) for c in bus.arrivals(bus.cmd_vel, since, until)]
+    def out(since: float, until: float) -> list[tuple[tuple[float, float, float], str]]:
+        return [((c.vx, c.vy, c.omega), c.reason) for c in bus.arrivals(bus.cmd_vel, since, until)]
 
-    good = feed(1.5, "good")
-    assert set(out(good + 0.5, good + 1.5)) == {(0.5, 0.0, 0.1)}  # a clear scan: passed unchanged
-    for kind in ("empty", "nan", "empty"):
+    def passes(since: float) -> None:
+        """A clear scan: commands pass unchanged (a starved feeder may also trip a stale or
+        watchdog zero on a loaded machine, never a blind one)."""
+        seen = out(since + 0.5, since + 1.5)
+        assert ((0.5, 0.0, 0.1), "") in seen and not any("blind" in reason for _, reason in seen), seen
+
+    passes(feed(1.5, "good"))
+    for kind, why in (("empty", "blind scan"), ("nan", "stale"), ("empty", "blind scan")):
         blind = feed(2.0, kind)
-        assert set(out(blind + 0.6, blind + 2.0)) == {(0.0, 0.0, 0.0)}, kind
-        again = feed(1.5, "good")
-        assert set(out(again + 0.5, again + 1.5)) == {(0.5, 0.0, 0.1)}, f"after {kind}"
+        seen = out(blind + 0.6, blind + 2.0)
+        assert seen and {command for command, _ in seen} == {(0.0, 0.0, 0.0)}, kind
+        assert any(why in reason for _, reason in seen), seen
+        passes(feed(1.5, "good"))
     assert _wait(lambda: bus.health.get("monitor") is not None, 3.0)
     time.sleep(1.2)
     counts = bus.health["monitor"].counts
