@@ -52,7 +52,7 @@ FORGED_GOAL_ID = 777_777
 
 def test_only_the_producers_may_put_the_keys_that_move_the_robot() -> None:
     table = publishers("nav")
-    assert table["nav/control/cmd_vel"] == ("tracker", "monitor")
+    assert table["nav/control/cmd_vel"] == ("monitor",)
     assert table["nav/control/cmd_raw"] == ("tracker",)
     assert table["nav/plan/path"] == ("planner",) and table["nav/control/plan"] == ("mpc",)
     assert set(table["utlidar/**"]) == set(table["goal_pose"]) == {"bridge"}

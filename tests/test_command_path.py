@@ -26,6 +26,7 @@ import zenoh
 from deploy.supervisor import HUNG_AFTER_S, Supervisor
 from navstack.mission import params_toml, request_episode
 from navstack.stack import SUPERVISOR, AliveWatcher, HealthWatch, launch_variables, make_supervisor
+from services.monitor.service import CHAIN
 from shared.params import StackParams
 from shared.runtime.clock import TICK_S
 from shared.runtime.watchdog import STOP_WITHIN_S
@@ -136,16 +137,9 @@ def start_mission(stack: Stack, request: EpisodeRequest) -> queue.SimpleQueue[Ep
 LONG_RUN = EpisodeRequest(
     world="E1", task="", start=(-8.0, -8.0, 0.0), goals=[(8.0, -8.0)], params_toml=params_toml(StackParams())
 )
-# How soon after the kill the sim must apply zero [s]: command silence trips the watchdogs; other
-# deaths make an input stale (pose, scan, plan: 0.5 s; path: replan period + margin, 1.5 s).
-STOP_WITHIN_S = {
-    "tracker": STOP_WITHIN_S,
-    "monitor": STOP_WITHIN_S,
-    "mpc": 0.5,
-    "odom_bridge": 0.5,
-    "mapper": 1.5,
-    "planner": 1.5,
-}
+# How soon after the kill the sim must apply zero [s], whichever service dies: command silence trips
+# the watchdogs, and the monitor stops the robot the moment a service of its chain loses liveliness.
+KILLED = ("tracker", "monitor", "mpc", "odom_bridge", "mapper", "planner")
 
 
 @pytest.mark.timeout(600)  # six restarts: about 90 s on a quiet machine, several minutes on a loaded one
@@ -153,7 +147,7 @@ def test_each_service_killed_mid_mission_stops_the_robot_restarts_and_the_missio
     mission = start_mission(stack, LONG_RUN)
     stack.supervise_for(60.0, until=lambda: stack.moving(time.monotonic() - 1.0))
     kills: list[tuple[str, int, float, int]] = []  # (service, killed tick, wall, old pid)
-    for name in STOP_WITHIN_S:
+    for name in KILLED:
         old_pid = stack.bus.health[name].pid
         killed_at, tick = time.monotonic(), stack.bus.tick
         os.kill(old_pid, signal.SIGKILL)
@@ -175,7 +169,7 @@ def test_each_service_killed_mid_mission_stops_the_robot_restarts_and_the_missio
         zero = next(k for k in range(tick, len(applied)) if not applied[k].any())
         print(f"killed {name}: the sim applied zero {(zero - tick) * TICK_S:.2f} s later")
         # One tick of slack for the clock sample the test read, one for the tick the zero lands in.
-        assert (zero - tick) * TICK_S <= STOP_WITHIN_S[name] + 2 * TICK_S, (name, zero - tick)
+        assert (zero - tick) * TICK_S <= STOP_WITHIN_S + 2 * TICK_S, (name, zero - tick)
     # While the monitor was down, nothing reached cmd_vel although the tracker kept commanding.
     _, _, monitor_killed, _ = next(k for k in kills if k[0] == "monitor")
     back = min(at for at, c in stack.bus.cmd_vel if at > monitor_killed + 0.05)
@@ -232,7 +226,8 @@ def test_a_frozen_service_is_flagged_hung_killed_and_restarted_by_navstack_up(en
 def monitor(
     endpoint: str, router: zenoh.Session, tmp_path: Path
 ) -> Iterator[tuple[zenoh.Session, StackKeys, Bus, Path]]:
-    """The monitor process alone, fed by the test as the tracker, odometry and LiDAR."""
+    """The monitor process alone, fed by the test as the tracker, odometry and LiDAR (the test holds
+    the liveliness tokens of the chain it plays, as the real services would)."""
     keys = StackKeys("blindtest")
     argv = [sys.executable, "-m", "services.monitor", "--namespace", keys.namespace, "--connect", endpoint]
     log = open(tmp_path / "monitor.log", "wb")  # noqa: SIM115 - closed below
@@ -240,9 +235,10 @@ def monitor(
     session = peer(endpoint)
     bus = Bus()
     bus.listen(session, keys)
+    tokens = {name: session.liveliness().declare_token(keys.alive(name)) for name in CHAIN}
     try:
         assert AliveWatcher(session, keys).wait_for(["monitor"], 30.0) == set()
-        yield session, keys, bus, tmp_path / "monitor.log"
+        yield session, keys, bus, tmp_path / "monitor.log", tokens
     finally:
         process.terminate()
         process.wait(10)
@@ -257,32 +253,38 @@ def _scan(rng: np.random.Generator) -> np.ndarray:
     return np.vstack([ground, wall])
 
 
+NAN_CLOUD = PointCloud.model_construct(
+    header=Header(stamp=0.0), count=500, data=np.full((500, 3), np.nan, dtype="<f4").tobytes()
+)
+
+
+def _feed(session: zenoh.Session, keys: StackKeys, rng: np.random.Generator, seconds: float, cloud: str) -> float:
+    """20 Hz pose and commands, 10 Hz clouds of the given kind; returns when it started."""
+    started = time.monotonic()
+    k = 0
+    while time.monotonic() < started + seconds:
+        header = Header(stamp=time.time(), frame_id="map")
+        session.put(keys.pose, encode(Pose2D(header=header, x=0.0, y=0.0, psi=0.0)))
+        if k % 2 == 0:
+            if cloud == "nan":
+                session.put(keys.cloud, encode(NAN_CLOUD))  # refused by the codec: no fresh scan
+            else:
+                points = _scan(rng) if cloud == "good" else np.empty((0, 3))
+                session.put(keys.cloud, encode(PointCloud.from_points(header, points)))
+        session.put(keys.cmd_raw, encode(VelocityCommand(header=header, vx=0.5, vy=0.0, omega=0.1)))
+        k += 1
+        time.sleep(0.05)
+    return started
+
+
 def test_blind_scans_all_nan_or_empty_command_zero_and_log_once(
-    monitor: tuple[zenoh.Session, StackKeys, Bus, Path],
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]],
 ) -> None:
-    session, keys, bus, log = monitor
+    session, keys, bus, log, _ = monitor
     rng = np.random.default_rng(0)
-    nan_cloud = PointCloud.model_construct(
-        header=Header(stamp=0.0), count=500, data=np.full((500, 3), np.nan, dtype="<f4").tobytes()
-    )
 
     def feed(seconds: float, cloud: str) -> float:
-        """20 Hz pose and commands, 10 Hz clouds of the given kind; returns when it started."""
-        started = time.monotonic()
-        k = 0
-        while time.monotonic() < started + seconds:
-            header = Header(stamp=time.time(), frame_id="map")
-            session.put(keys.pose, encode(Pose2D(header=header, x=0.0, y=0.0, psi=0.0)))
-            if k % 2 == 0:
-                if cloud == "nan":
-                    session.put(keys.cloud, encode(nan_cloud))  # refused by the codec: no fresh scan
-                else:
-                    points = _scan(rng) if cloud == "good" else np.empty((0, 3))
-                    session.put(keys.cloud, encode(PointCloud.from_points(header, points)))
-            session.put(keys.cmd_raw, encode(VelocityCommand(header=header, vx=0.5, vy=0.0, omega=0.1)))
-            k += 1
-            time.sleep(0.05)
-        return started
+        return _feed(session, keys, rng, seconds, cloud)
 
     def out(since: float, until: float) -> list[tuple[tuple[float, float, float], str]]:
         return [((c.vx, c.vy, c.omega), c.reason) for c in bus.arrivals(bus.cmd_vel, since, until)]
@@ -307,6 +309,23 @@ def test_blind_scans_all_nan_or_empty_command_zero_and_log_once(
     assert counts["stale_stops"] >= 5  # the NaN stretch: no valid scan arrives
     assert bus.health["monitor"].bad_messages >= 10
     assert log.read_text().count("blind: scan") == 1  # logged once, not once per scan or stretch
+
+
+def test_a_chain_service_losing_liveliness_stops_commands_at_once_until_it_returns(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]],
+) -> None:
+    session, keys, bus, _, tokens = monitor
+    rng = np.random.default_rng(1)
+    clear = _feed(session, keys, rng, 1.5, "good")
+    assert ((0.5, 0.0, 0.1), "") in [((c.vx, c.vy, c.omega), c.reason) for c in bus.arrivals(bus.cmd_vel, clear + 0.5)]
+    tokens.pop("mapper").undeclare()  # the mapper dies: the tracker would go on following an old plan
+    gone = _feed(session, keys, rng, 1.5, "good")
+    seen = bus.arrivals(bus.cmd_vel, gone + 0.1)
+    assert seen and all((c.vx, c.vy, c.omega) == (0.0, 0.0, 0.0) for c in seen), seen
+    assert "monitor: mapper not alive" in {c.reason for c in seen}
+    tokens["mapper"] = session.liveliness().declare_token(keys.alive("mapper"))  # restarted
+    back = _feed(session, keys, rng, 1.5, "good")
+    assert ((0.5, 0.0, 0.1), "") in [((c.vx, c.vy, c.omega), c.reason) for c in bus.arrivals(bus.cmd_vel, back + 0.5)]
 
 
 def test_a_death_that_loses_a_lockstep_task_makes_run_exit_1_naming_the_service_and_its_log(

@@ -9,8 +9,11 @@ the sim counts per episode.
 
 Zero is commanded when the scan is blind (no usable returns, or far fewer than usual: logged once
 per stretch of blindness, at most every ``BLIND_LOG_EVERY_S``) or when the pose or scan is older
-than ``tracker.stale_after_s``. In lock-step the monitor runs on every tick (it needs the
-command, pose and cloud of that tick); in real time it checks each command as it arrives, and a
+than ``tracker.stale_after_s``. In real time it also commands zero while any service of the chain
+that produced the command (``CHAIN``) has lost its liveliness token, at once when one goes: a dead
+mapper or planner leaves the tracker following an old plan, which must not move the robot.
+In lock-step the monitor runs on every tick (it needs the command, pose and cloud of that tick); in
+real time it checks each command as it arrives, and a
 watchdog sends one zero when commands stop for ``COMMAND_TIMEOUT_S``, then stays silent.
 """
 
@@ -28,6 +31,7 @@ from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, Comman
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
 
 BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
+CHAIN = ("odom_bridge", "mapper", "planner", "mpc", "tracker")  # what a command is computed from
 
 
 class MonitorNode:
@@ -38,6 +42,9 @@ class MonitorNode:
         self.cloud_blind = False
         self.blind_logged_at = -math.inf
         self.watchdog = CommandWatchdog(COMMAND_TIMEOUT_S)
+        self.alive: set[str] = set()
+        if not shell.lockstep:  # in lock-step a missing service stalls the sim, which stops the robot
+            shell.watch_alive(self.on_alive)
         shell.input("pose", shell.keys.pose, Pose2D)
         shell.input("cloud", shell.keys.cloud, PointCloud)
         shell.input("cmd_raw", shell.keys.cmd_raw, VelocityCommand, on_message=self.on_command)
@@ -91,6 +98,9 @@ class MonitorNode:
             pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
         if self._blind(cloud, pose):
             return stop, "monitor: blind scan"
+        if not self.shell.lockstep and (missing := self.chain_missing()):
+            self.shell.count("chain_stops")
+            return stop, f"monitor: {', '.join(missing)} not alive"
         if max(pose_age, cloud_age) > params.tracker.stale_after_s:
             self.shell.count("stale_stops")
             return stop, "monitor: stale pose or scan"
@@ -140,6 +150,19 @@ class MonitorNode:
             return
         self.watchdog.feed(time.monotonic())
         self.forward(-1, raw, self.shell.latest("pose"), self.shell.latest("cloud"))
+
+    def chain_missing(self) -> list[str]:
+        return [service for service in CHAIN if service not in self.alive]
+
+    def on_alive(self, service: str, alive: bool) -> None:
+        """Real time: a chain service that goes away stops the robot now, not at the next command."""
+        if alive:
+            self.alive.add(service)
+        elif service in self.alive:
+            self.alive.discard(service)
+            if service in CHAIN:
+                self.shell.count("chain_stops")
+                self._zero(f"monitor: {service} not alive")
 
     def watch(self, _tick: int, _inputs: dict[str, Any]) -> None:
         """Real time: one zero when the tracker falls silent, then silence until it returns."""

@@ -2,7 +2,7 @@
 
 Every process logs in to the router with its own identity (a Zenoh user/password made by
 ``deploy/farm/make-secrets.sh``), and the router admits a publication only from the identities that
-produce that key: the tracker and the collision monitor command the robot, the planner and the
+produce that key: only the collision monitor commands the robot (the tracker feeds it), the planner and the
 mpc publish the path and the plan, only the sim or the bridge's identity publishes sensor data,
 only the named clients (the goal tool, Foxglove) and the sources of goals publish goals. Anyone
 may subscribe, query and reply; a process may put its own health and hold its own liveliness
@@ -65,7 +65,7 @@ def publishers(namespace: str, ros_namespace: str = "", robot: bool = False) -> 
         ns("plan/recovery"): ("planner", "mpc"),
         ns("control/plan"): ("mpc",),
         ns("control/cmd_raw"): ("tracker",),
-        ns("control/cmd_vel"): ("tracker", "monitor"),
+        ns("control/cmd_vel"): ("monitor",),  # only the collision monitor: nothing bypasses it
         ns("goal"): GOAL_SOURCES,
         ns("goal/**"): GOAL_SOURCES,
         ns("sim/clock"): ("sim",),

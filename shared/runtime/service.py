@@ -218,6 +218,18 @@ class ServiceShell:
 
         self._subscribers.append(self.session.declare_subscriber(key, callback))
 
+    def watch_alive(self, handler: Callable[[str, bool], None]) -> None:
+        """Call ``handler(service, alive)`` on the main thread as this namespace's liveliness tokens
+        come and go (those already held are reported at once)."""
+
+        def callback(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self._inbox.put((str(sample.key_expr), b"", lambda _payload, key: handler(key.rsplit("/", 1)[-1], alive)))
+
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(self.keys.alive_all, callback, history=True)
+        )
+
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """Call ``handler(query)`` on the main thread; it may reply whenever it is done."""
 
