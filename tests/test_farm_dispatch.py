@@ -35,7 +35,7 @@ from services.tuner.tuner import (
 )
 from shared.digest import series_digest
 from shared.params import StackParams
-from shared.schemas.messages import EpisodeResult
+from tests.conftest import successful_result
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -119,24 +119,14 @@ def test_keys_and_tokens_parse_back() -> None:
 def test_suite_weights_and_metrics_conversion() -> None:
     assert suite_weights([0.06, 0.09]) == [0.06, 0.09]
     assert suite_weights([0.0, 0.0]) == [1.0, 1.0]  # smoke tasks carry no weight: weigh equally
-    result = EpisodeResult(
-        episode=1,
-        world="E1",
-        task="t",
-        seed=0,
-        success=True,
-        collision=False,
-        timed_out=False,
-        goals_reached=1,
-        goal_count=1,
+    result = successful_result(
+        "t",
         time_to_goal_s=7.5,
         path_length_m=4.0,
-        elapsed_s=9.0,
         d0=3.5,
         d_remaining=0.2,
         commands=[(0.1, 0.0, 0.0)] * 4,
         scan_min_distances=[1.0, 0.5],
-        mpc_solve_ms=[],
         wall_s=1.0,
         trajectory_digest=series_digest([(0.0, 0.0, 0.0, 0.0)]),
         command_digest=series_digest([(0.1, 0.0, 0.0)] * 4),

@@ -29,9 +29,10 @@ from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
+from shared.schemas.keys import STACK_SERVICES
 
 BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
-CHAIN = ("odom_bridge", "mapper", "planner", "mpc", "tracker")  # what a command is computed from
+CHAIN = tuple(s for s in STACK_SERVICES if s != "monitor")  # the services a command is computed from
 
 
 class MonitorNode:
