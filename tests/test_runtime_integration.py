@@ -86,7 +86,11 @@ def test_up_restarts_a_killed_service_and_stops_cleanly(endpoint: str, tmp_path)
         # Garbage on odom_bridge's input is counted while it keeps serving valid messages.
         session.put(keys.odom_raw, b"\x00\xffnot msgpack at all")
         session.put(keys.odom_raw, encode(Pose2D(header=Header(stamp=1.0), x=1.0, y=2.0, psi=7.0)))
+        # The live sim publishes its own odometry too: find the bridged copy of the injected pose.
+        seen_until = time.monotonic() + 10.0
         pose = poses.get(timeout=10.0)
+        while (pose.x, pose.y) != (1.0, 2.0) and time.monotonic() < seen_until:
+            pose = poses.get(timeout=10.0)
         assert (pose.x, pose.y) == (1.0, 2.0) and -3.1416 < pose.psi <= 3.1416
         deadline = time.monotonic() + 5.0
         while (
