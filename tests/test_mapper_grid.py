@@ -11,17 +11,9 @@ from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.special import ndtr
 
-from services.mapper.grid import (
-    OccupancyGrid,
-    RecentReturns,
-    build_grid,
-    densify,
-    distance_from_occupancy,
-    filter_cloud,
-    nearest_return_distance,
-    occupancy_from_distance,
-)
+from services.mapper.grid import RecentReturns, build_grid, densify, nearest_return_distance
 from services.planner.astar import astar
+from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, occupancy_from_distance
 from shared.params import GridParams
 
 PARAMS = GridParams()

@@ -12,9 +12,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from services.mapper.grid import OccupancyGrid, build_grid, filter_cloud
+from services.mapper.grid import build_grid
 from services.mapper.navgraph import NavGraph, dijkstra
 from services.planner.rolling import plan_step
+from shared.grid import OccupancyGrid, filter_cloud
 from shared.params import GraphParams, GridParams, PlannerParams
 
 GRID = GridParams(inflation_m=0.2)  # the synthetic worlds' gaps are laid out for a 0.2 m contact radius

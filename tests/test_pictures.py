@@ -7,9 +7,9 @@ from typing import Any
 import numpy as np
 
 from navstack.pictures import task_figure
-from services.mapper.grid import OccupancyGrid
 from services.mapper.service import grid_message
 from services.sim.world import load_world
+from shared.grid import OccupancyGrid
 from shared.schemas import Header, MpcPlan, NavGraphMsg, PathMsg, PointCloud
 from shared.schemas.messages import GraphEdge, GraphNode
 from tests.conftest import successful_result

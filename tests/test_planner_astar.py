@@ -9,7 +9,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from services.mapper.grid import OccupancyGrid, build_grid
+from services.mapper.grid import build_grid
 from services.planner.astar import (
     astar,
     local_target,
@@ -18,6 +18,7 @@ from services.planner.astar import (
     path_cost,
     resample_and_smooth,
 )
+from shared.grid import OccupancyGrid
 from shared.params import GridParams
 
 P_THRESH = 0.45

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from services.mapper.grid import OccupancyGrid, build_grid
-from services.mapper.navgraph import visible_cells
+from services.mapper.grid import build_grid
 from services.planner.astar import path_blocked
 from services.planner.rolling import cell_costs, plan_step
 from shared.footprint import Footprint
+from shared.grid import OccupancyGrid, visible_cells
 from shared.params import GridParams, PlannerParams
 
 GRID = GridParams()

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from services.mapper.grid import RecentReturns, build_grid, filter_cloud
+from services.mapper.grid import RecentReturns, build_grid
+from shared.grid import filter_cloud
 from shared.params import GridParams
 
 

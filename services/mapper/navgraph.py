@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.mapper.grid import OccupancyGrid
+from shared.grid import OccupancyGrid, visible_cells
 from shared.params import GraphParams
 
 XY = tuple[float, float]
@@ -96,29 +96,6 @@ def _xy(value: ArrayLike, name: str) -> XY:
     if xy.shape != (2,) or not np.all(np.isfinite(xy)):
         raise ValueError(f"{name} must be two finite numbers (x, y), got {value!r}")
     return float(xy[0]), float(xy[1])
-
-
-def visible_cells(grid: OccupancyGrid, origin: XY) -> np.ndarray:
-    """(ny, nx) mask of the cells whose centre a ray from ``origin`` reaches unobstructed.
-
-    Rays are sampled every half cell; samples within 0.75 cell of either end are not judged
-    (the robot may stand in an inflated cell, and an obstacle cell is itself seen).
-    """
-    ny, nx = grid.shape
-    cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
-    cells = np.column_stack([cols.ravel(), rows.ravel()])
-    vectors = grid.cell_centers(cells) - np.asarray(origin)
-    distance = np.hypot(vectors[:, 0], vectors[:, 1])
-    res = grid.resolution
-    along = np.arange(0.75 * res, float(distance.max()), 0.5 * res)  # [m] from the origin
-    judged = along[None, :] < distance[:, None] - 0.75 * res
-    fractions = along[None, :] / np.maximum(distance, 1e-9)[:, None]
-    local = np.asarray(origin) - np.asarray(grid.origin_xy)
-    sx = np.floor((local[0] + fractions * vectors[:, 0:1]) / res).astype(np.intp)
-    sy = np.floor((local[1] + fractions * vectors[:, 1:2]) / res).astype(np.intp)
-    flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
-    occluded = grid.blocked.ravel()[flat] & judged
-    return ~occluded.any(axis=1).reshape(ny, nx)
 
 
 class NavGraph:

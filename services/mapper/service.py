@@ -11,8 +11,9 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from services.mapper.grid import OccupancyGrid, RecentReturns, build_grid, filter_cloud
+from services.mapper.grid import RecentReturns, build_grid
 from services.mapper.navgraph import NavGraph
+from shared.grid import OccupancyGrid, filter_cloud
 from shared.runtime.clock import ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PointCloud, Pose2D

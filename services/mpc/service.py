@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from services.mapper.grid import filter_cloud
 from services.mpc.nlp import MpcController, MpcPolicy
 from services.mpc.tracker import sample_plan
+from shared.grid import filter_cloud
 from shared.params import TUNABLE_NAMES, StackParams
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for

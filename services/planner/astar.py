@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from services.mapper.grid import Cell, OccupancyGrid
+from shared.grid import Cell, OccupancyGrid
 
 _SQRT2 = math.sqrt(2.0)
 _MOVES: tuple[tuple[int, int, float], ...] = (

@@ -29,8 +29,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from services.mapper.grid import OccupancyGrid
 from shared.geometry import wrap_angle
+from shared.grid import OccupancyGrid
 from shared.params import PlannerParams
 
 Phase = Literal["backup", "turn", "wait"]

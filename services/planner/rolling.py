@@ -57,10 +57,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import distance_transform_edt, map_coordinates
 
-from services.mapper.grid import OccupancyGrid, distance_from_occupancy
-from services.mapper.navgraph import visible_cells
 from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
 from shared.footprint import Footprint
+from shared.grid import OccupancyGrid, distance_from_occupancy, visible_cells
 from shared.params import GridParams, PlannerParams
 
 Source = Literal["goal", "graph", "none"]

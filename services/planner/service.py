@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from services.mapper.grid import OccupancyGrid
 from services.planner.astar import path_blocked
 from services.planner.recovery import Recovery
 from services.planner.rolling import Source, cell_costs, plan_step
+from shared.grid import OccupancyGrid
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.schemas import EpisodeStart, Goal, Header, NavGraphMsg, OccupancyGridMsg, PathMsg, Pose2D, RecoveryEvent
