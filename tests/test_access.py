@@ -23,7 +23,6 @@ import tomli_w
 import zenoh
 
 from navstack.mission import request_episode
-from services.ros2_adapter.cdr import decode_pose_stamped, decode_twist, encode_pose_stamped, encode_twist
 from shared.params import load_params
 from shared.runtime.access import IDENTITIES, access_control, publishers
 from shared.runtime.zenoh_config import open_session
@@ -38,6 +37,7 @@ from shared.schemas import (
     decode,
     encode,
 )
+from shared.schemas.cdr import decode_pose_stamped, decode_twist, encode_pose_stamped, encode_twist
 from tests.conftest import REPO, free_port
 from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
 from tests.test_go2_profile import STACK, within_limits

@@ -21,7 +21,10 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from services.ros2_adapter.cdr import (
+from shared.runtime.watchdog import STOP_WITHIN_S
+from shared.runtime.zenoh_config import open_session
+from shared.schemas import Goal, Header, Health, PointCloud, StackKeys, VelocityCommand, decode, encode
+from shared.schemas.cdr import (
     SPORT_API_MOVE,
     SPORT_API_STOP_MOVE,
     decode_sport_request,
@@ -30,11 +33,8 @@ from services.ros2_adapter.cdr import (
     encode_pointcloud2,
     encode_pose_stamped,
 )
-from services.ros2_adapter.frames import GO2_L1_EXTRINSIC
-from services.ros2_adapter.service import GO2_BASE_HEIGHT_M
-from shared.runtime.watchdog import STOP_WITHIN_S
-from shared.runtime.zenoh_config import open_session
-from shared.schemas import Goal, Header, Health, PointCloud, StackKeys, VelocityCommand, decode, encode
+from shared.schemas.keys import ros_key
+from shared.sensor_mount import GO2_BASE_HEIGHT_M, GO2_L1_EXTRINSIC
 from tests.conftest import REPO, peer
 
 pytestmark = pytest.mark.integration
@@ -215,8 +215,6 @@ def test_malformed_cdr_is_counted_and_not_fatal(rig: AdapterRig) -> None:
 
 
 def test_ros_keys_map_as_the_bridge_maps_ros_names() -> None:
-    from services.ros2_adapter.service import ros_key
-
     assert ros_key("/bot1", "/cmd_vel") == "bot1/cmd_vel"
     assert ros_key("", "/utlidar/cloud") == "utlidar/cloud"
     assert ros_key("/", "goal_pose") == "goal_pose"

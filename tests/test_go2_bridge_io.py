@@ -17,13 +17,13 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from services.ros2_adapter.cdr import decode_odometry, decode_pointcloud2, encode_twist
-from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, SensorExtrinsic, cloud_to_odom
-from services.ros2_adapter.service import GO2_BASE_HEIGHT_M, ground_extrinsic
+from services.ros2_adapter.frames import cloud_to_odom
 from services.sim.bridge_io import ODOM_PERIOD_S, BridgeIO, world_to_sensor
 from services.sim.physics import RobotState
 from shared.runtime.zenoh_config import open_session
 from shared.schemas import MessageError
+from shared.schemas.cdr import decode_odometry, decode_pointcloud2, encode_twist
+from shared.sensor_mount import GO2_BASE_HEIGHT_M, GO2_L1_EXTRINSIC, SensorExtrinsic, ground_extrinsic
 
 MOUNT = SensorExtrinsic(x=0.3, y=-0.05, z=0.1, roll=0.2, pitch=2.9, yaw=-0.4)
 

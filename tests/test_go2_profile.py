@@ -19,9 +19,9 @@ import pytest
 import zenoh
 
 from navstack.mission import request_episode
-from services.ros2_adapter.cdr import TwistFrame, decode_twist
 from shared.params import load_params
 from shared.schemas import EpisodeRequest, EpisodeResult, Health, StackKeys, decode
+from shared.schemas.cdr import TwistFrame, decode_twist
 from tests.conftest import REPO, free_port, peer
 from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
 

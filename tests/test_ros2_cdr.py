@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
-from services.ros2_adapter import cdr
-from services.ros2_adapter.cdr import CdrError
+from shared.schemas import cdr
+from shared.schemas.cdr import CdrError
 
 STORE = get_typestore(Stores.ROS2_HUMBLE)
 for _name, _text in {

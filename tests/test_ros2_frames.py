@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, PoseHistory, SensorExtrinsic, cloud_to_odom
+from services.ros2_adapter.frames import PoseHistory, cloud_to_odom
+from shared.sensor_mount import GO2_L1_EXTRINSIC, SensorExtrinsic
 
 HALF_PI = math.pi / 2
 

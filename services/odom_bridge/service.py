@@ -12,6 +12,8 @@ import sys
 from shared.geometry import wrap_angle
 from shared.runtime.service import ServiceShell, main_for
 from shared.schemas import Header, Pose2D
+from shared.schemas.cdr import CdrError, decode_odometry
+from shared.schemas.keys import ODOM_KEY, ros_key
 
 
 def normalized(raw: Pose2D) -> Pose2D:
@@ -27,9 +29,6 @@ def build(shell: ServiceShell) -> None:
             "odom", shell.keys.odom_raw, Pose2D, on_message=lambda raw: shell.publish(shell.keys.pose, normalized(raw))
         )
         return
-    from services.ros2_adapter.cdr import CdrError, decode_odometry
-    from services.ros2_adapter.service import ODOM_KEY, ros_key
-
     extra = shell.options.extra
     key = ros_key(extra.get("ros_namespace") or "", extra.get("odom_key") or ODOM_KEY)
 

@@ -14,53 +14,12 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GO2_L1_EXTRINSIC", "PoseHistory", "SensorExtrinsic", "cloud_to_odom"]
+from shared.sensor_mount import SensorExtrinsic
 
-
-@dataclass(frozen=True, slots=True)
-class SensorExtrinsic:
-    """Pose of the sensor frame in the body frame (translation [m], ROS RPY angles [rad])."""
-
-    x: float = 0.0  # [m]
-    y: float = 0.0  # [m]
-    z: float = 0.0  # [m]
-    roll: float = 0.0  # [rad] about body x
-    pitch: float = 0.0  # [rad] about body y
-    yaw: float = 0.0  # [rad] about body z
-
-    def __post_init__(self) -> None:
-        values = (self.x, self.y, self.z, self.roll, self.pitch, self.yaw)
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"SensorExtrinsic values must be finite, got {values}")
-
-    def rotation(self) -> np.ndarray:
-        """3x3 rotation sensor -> body: Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
-        cr, sr = math.cos(self.roll), math.sin(self.roll)
-        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
-        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
-        return np.array(
-            [
-                [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                [-sp, cp * sr, cp * cr],
-            ]
-        )
-
-    def translation(self) -> np.ndarray:
-        return np.array([self.x, self.y, self.z])
-
-
-# Go2 L1 LiDAR mount, APPROXIMATE: the L1 sits at the front of the head, ~0.29 m ahead
-# of the body origin and ~0.05 m below it, pitched ~165 deg (mounted inverted, looking
-# forward and down).  Values follow Unitree's public Go2 description (its "radar" joint)
-# as recalled, not a measurement of ``utlidar_lidar``: check on the robot with
-# ``ros2 run tf2_ros tf2_echo base_link utlidar_lidar`` (or by the floor's height in the
-# transformed cloud) and pass your own SensorExtrinsic.
-GO2_L1_EXTRINSIC = SensorExtrinsic(x=0.28945, y=0.0, z=-0.046825, roll=0.0, pitch=2.8782, yaw=0.0)
+__all__ = ["PoseHistory", "cloud_to_odom"]
 
 
 def cloud_to_odom(

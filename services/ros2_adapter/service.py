@@ -29,14 +29,18 @@ A malformed payload is counted in health (``bad_messages``) and reported, never 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
 
 import zenoh
 
-from services.ros2_adapter.cdr import (
+from services.ros2_adapter.frames import PoseHistory, cloud_to_odom
+from shared.params import RobotLimits
+from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.watchdog import WATCHDOG_PERIOD_S, CommandWatchdog
+from shared.schemas import Goal, Header, PointCloud, VelocityCommand
+from shared.schemas.cdr import (
     CdrError,
     CloudFrame,
     decode_odometry,
@@ -46,42 +50,11 @@ from services.ros2_adapter.cdr import (
     encode_sport_stop,
     encode_twist,
 )
-from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, PoseHistory, SensorExtrinsic, cloud_to_odom
-from shared.params import RobotLimits
-from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import WATCHDOG_PERIOD_S, CommandWatchdog
-from shared.schemas import Goal, Header, PointCloud, VelocityCommand
-from shared.schemas.keys import check_namespace
+from shared.schemas.keys import CLOUD_KEY, CMD_VEL_KEY, GOAL_KEY, ODOM_KEY, SPORT_KEY, ros_key
+from shared.sensor_mount import GO2_BASE_HEIGHT_M, GO2_L1_EXTRINSIC, SensorExtrinsic, ground_extrinsic
 
 NAME = "ros2_adapter"
-# base_link of a standing Go2 above the ground, APPROXIMATE (check on the robot: the floor of
-# the transformed cloud must lie at z = 0) [m]
-GO2_BASE_HEIGHT_M = 0.32
-CLOUD_KEY = "utlidar/cloud"
-ODOM_KEY = "utlidar/robot_odom"
-GOAL_KEY = "goal_pose"
-CMD_VEL_KEY = "cmd_vel"
-SPORT_KEY = "api/sport/request"
 ODOM_MAX_GAP_S = 0.25  # a cloud further than this from odometry samples is dropped [s]
-
-
-def ros_key(ros_namespace: str, name: str) -> str:
-    """Zenoh key of a ROS 2 name as zenoh-bridge-ros2dds maps it (``/bot1`` + ``cmd_vel`` -> ``bot1/cmd_vel``)."""
-    prefix = ros_namespace.strip("/")
-    key = f"{prefix}/{name.strip('/')}" if prefix else name.strip("/")
-    try:
-        return check_namespace(key)
-    except ValueError:
-        raise ValueError(f"bad ROS key {key!r} (namespace {ros_namespace!r}, name {name!r})") from None
-
-
-def ground_extrinsic(lidar_in_body: SensorExtrinsic, base_height_m: float) -> SensorExtrinsic:
-    """The LiDAR pose relative to the body's ground projection (base_footprint), not base_link.
-
-    Planar odometry drops the body's height, so without this the cloud's z would be relative
-    to base_link and the floor would sit at -base_height instead of 0.
-    """
-    return dataclasses.replace(lidar_in_body, z=lidar_in_body.z + base_height_m)
 
 
 def clip_command(vx: float, vy: float, omega: float, limits: RobotLimits) -> tuple[float, float, float]:

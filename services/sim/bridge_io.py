@@ -28,25 +28,11 @@ import time
 import numpy as np
 import zenoh
 
-from services.ros2_adapter.cdr import (
-    CdrError,
-    decode_twist,
-    encode_odometry,
-    encode_pointcloud2,
-    encode_pose_stamped,
-)
-from services.ros2_adapter.frames import GO2_L1_EXTRINSIC, SensorExtrinsic
-from services.ros2_adapter.service import (
-    CLOUD_KEY,
-    CMD_VEL_KEY,
-    GO2_BASE_HEIGHT_M,
-    GOAL_KEY,
-    ODOM_KEY,
-    ground_extrinsic,
-    ros_key,
-)
 from services.sim.physics import RobotState, se2_integrate
 from shared.schemas import Header, MessageError, VelocityCommand
+from shared.schemas.cdr import CdrError, decode_twist, encode_odometry, encode_pointcloud2, encode_pose_stamped
+from shared.schemas.keys import CLOUD_KEY, CMD_VEL_KEY, GOAL_KEY, ODOM_KEY, ros_key
+from shared.sensor_mount import GO2_BASE_HEIGHT_M, GO2_L1_EXTRINSIC, SensorExtrinsic, ground_extrinsic
 
 ODOM_PERIOD_S = 0.02  # 50 Hz, like the Go2's /utlidar/robot_odom
 SENSOR_FRAME = "utlidar_lidar"
@@ -58,7 +44,7 @@ def world_to_sensor(
 ) -> np.ndarray:
     """(N, 3) world points into the sensor frame: p_s = R_s^T (Rz(-yaw) (p - (x, y, 0)) - t_s).
 
-    The exact inverse of ``services.ros2_adapter.frames.cloud_to_odom`` for the same pose and
+    The exact inverse of ``cloud_to_odom`` of the ros2_adapter (services/ros2_adapter/frames.py) for the same pose and
     extrinsic; float64 inside, float32 out (the wire type).
     """
     pts = np.asarray(points_world, dtype=np.float64)

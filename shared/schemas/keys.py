@@ -1,7 +1,8 @@
 """Key-expression layout of the bus: every key of a stack instance lives under ``<namespace>/``.
 
 Many sim+stack instances (tuning-farm slots) share one Zenoh network; their namespaces keep
-them apart. Farm keys live under ``farm/`` (shared by all instances).
+them apart. Farm keys live under ``farm/`` (shared by all instances). A robot's own ROS 2 topics
+arrive through zenoh-bridge-ros2dds on keys of their own (``ros_key``).
 """
 
 from __future__ import annotations
@@ -141,3 +142,22 @@ def farm_worker(worker_id: str) -> str:
 def farm_slot_jobs(worker_id: str, slot: int) -> str:
     """Queryable of one worker slot: a TuningJob in, a JobResult out."""
     return f"farm/jobs/{check_namespace(worker_id)}/{slot}"
+
+
+# ROS 2 names as zenoh-bridge-ros2dds carries them for a Go2 (deploy/go2/): Zenoh keys are the
+# ROS 2 names without the leading "/", under the bridge's own namespace (see ``ros_key``).
+CLOUD_KEY = "utlidar/cloud"
+ODOM_KEY = "utlidar/robot_odom"
+GOAL_KEY = "goal_pose"
+CMD_VEL_KEY = "cmd_vel"
+SPORT_KEY = "api/sport/request"
+
+
+def ros_key(ros_namespace: str, name: str) -> str:
+    """Zenoh key of a ROS 2 name as zenoh-bridge-ros2dds maps it (``/bot1`` + ``cmd_vel`` -> ``bot1/cmd_vel``)."""
+    prefix = ros_namespace.strip("/")
+    key = f"{prefix}/{name.strip('/')}" if prefix else name.strip("/")
+    try:
+        return check_namespace(key)
+    except ValueError:
+        raise ValueError(f"bad ROS key {key!r} (namespace {ros_namespace!r}, name {name!r})") from None
