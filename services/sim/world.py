@@ -353,7 +353,7 @@ class Task(_Model):
     start: Vec3 = Field(description="x [m], y [m], yaw [rad]")
     goals: list[Vec2] = Field(min_length=1, description="visited in order [m]")
     tolerance_m: float = Field(0.5, gt=0.0, description="a goal is reached within this distance [m]")
-    time_budget_s: float = Field(  # type: ignore[assignment]  # None is filled from d0 by _fill_budget
+    time_budget_s: float = Field(  # None is filled from d0 by _fill_budget
         default=None,
         validate_default=False,
         gt=0.0,
