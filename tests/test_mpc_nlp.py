@@ -1,15 +1,18 @@
-"""MPC NLP (eqs. 11-15): cost against a numpy transcription, gradient against finite differences,
-bounds, obstacle clearance in closed loop, yaw wrap, failure policy, RTI against IPOPT."""
+"""MPC NLP (eqs. 11-15): cost, and each cost term with its RTI Hessian model, against numpy
+transcriptions; the terms against the single cost block they replaced; gradient against finite
+differences, bounds, obstacle clearance in closed loop, yaw wrap, failure policy, RTI against IPOPT."""
 
 from __future__ import annotations
 
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from services.mpc.bench import integrate
-from services.mpc.nlp import SLACK_QUADRATIC, MpcController, MpcInputError, MpcPolicy, MpcSolution
+from services.mpc.cost import SLACK_QUADRATIC
+from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, MpcSolution
 from shared.footprint import Footprint
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
@@ -97,6 +100,152 @@ def test_cost_matches_the_numpy_transcription(ipopt: MpcController) -> None:
         assert float(ipopt.objective(w, p)) == pytest.approx(numpy_cost(w, p, ipopt.n, ipopt.m), rel=1e-10)
 
 
+def numpy_terms(w: np.ndarray, p: np.ndarray, n: int, m: int) -> dict[str, tuple[float, np.ndarray]]:
+    """Each cost term's value and RTI Hessian model (n_w x n_w), written out in numpy: the squares'
+    exact Hessians, the yaw's Gauss-Newton 2 Q cos^2(e/2) and the barrier's sum_j max(b''(d_j), 0) n_j n_j'
+    with b the logistic W / (1 + exp(alpha (d - r)))."""
+    xs, us, slack = split_w(w, n)
+    _, ref, planes, u_prev, th = unpack(p, n, m)
+    n_w = len(w)
+    e = xs - ref
+    yaw_cost = 2 * (1 - np.cos(e[:, 2]))
+    yaw_curv = 2 * np.cos(e[:, 2] / 2) ** 2  # 2 J^2 of the residual r = 2 sin(e/2), J = cos(e/2)
+    pos = th["Q_x"] * e[:, 0] ** 2 + th["Q_y"] * e[:, 1] ** 2
+
+    def state_diagonal(scale: np.ndarray, entries: tuple[float, float, float]) -> np.ndarray:
+        hess = np.zeros((n_w, n_w))
+        for k in range(n + 1):
+            for c in range(3):
+                hess[3 * k + c, 3 * k + c] = scale[k] * entries[c] * (yaw_curv[k] if c == 2 else 1.0)
+        return hess
+
+    stage = np.r_[np.ones(n), 0.0]
+    last = np.r_[np.zeros(n), 1.0]
+    diag = (2 * th["Q_x"], 2 * th["Q_y"], th["Q_psi"])
+    terms = {
+        "tracking": (float(stage @ (pos + th["Q_psi"] * yaw_cost)), state_diagonal(stage, diag)),
+        "terminal": (th["Q_T"] * float(last @ (pos + th["Q_psi"] * yaw_cost)), state_diagonal(th["Q_T"] * last, diag)),
+    }
+    d = np.sum((xs[:, None, :2] - planes[:, :, :2]) * planes[:, :, 2:], axis=2)  # (N+1, M)
+    z = np.exp(th["alpha_obs"] * (d - th["r_obs"]))
+    second = th["W_obs"] * th["alpha_obs"] ** 2 * z * (z - 1) / (1 + z) ** 3
+    barrier_hess = np.zeros((n_w, n_w))
+    for k in range(n + 1):
+        normals = planes[k, :, 2:]
+        barrier_hess[3 * k : 3 * k + 2, 3 * k : 3 * k + 2] = (np.maximum(second[k], 0) * normals.T) @ normals
+    terms["barrier"] = (float(np.sum(th["W_obs"] / (1 + z))), barrier_hess)
+    u0 = 3 * (n + 1)
+    r = np.array([th["R_vx"], th["R_vy"], th["R_omega"]])
+    effort_hess = np.zeros((n_w, n_w))
+    effort_hess[u0 : u0 + 3 * n, u0 : u0 + 3 * n] = np.diag(np.tile(2 * r, n))
+    terms["effort"] = (float(np.sum(us**2 @ r)), effort_hess)
+    difference = np.eye(n) - np.eye(n, k=-1)  # (D u)_k = u_k - u_{k-1}, u_{-1} a parameter
+    du = np.diff(np.vstack((u_prev, us)), axis=0)
+    jerk_hess = np.zeros((n_w, n_w))
+    jerk_hess[u0 : u0 + 3 * n, u0 : u0 + 3 * n] = 2 * th["R_jerk"] * np.kron(difference.T @ difference, np.eye(3))
+    terms["jerk"] = (th["R_jerk"] * float(np.sum(du**2)), jerk_hess)
+    slack_hess = np.zeros((n_w, n_w))
+    s0 = u0 + 3 * n
+    slack_hess[s0:, s0:] = np.diag(np.full(len(slack), 2 * SLACK_QUADRATIC))
+    penalty = MpcParams().clearance_penalty
+    terms["clearance"] = (float(penalty * np.sum(slack) + SLACK_QUADRATIC * np.sum(slack**2)), slack_hess)
+    return terms
+
+
+def test_each_cost_term_matches_its_numpy_transcription(ipopt: MpcController) -> None:
+    assert [term.name for term in ipopt.terms] == ["tracking", "terminal", "barrier", "effort", "jerk", "clearance"]
+    owned = [name for term in ipopt.terms for name in term.weights]
+    assert sorted(owned) == sorted(TUNABLE_NAMES)  # every tuned weight belongs to exactly one term
+    functions = {term.name: ipopt.term_function(term.name) for term in ipopt.terms}
+    for seed in range(2):
+        w, p = random_point(ipopt, 30 + seed)
+        w[-ipopt.kc :] = np.abs(w[-ipopt.kc :])  # slacks are >= 0
+        expected = numpy_terms(w, p, ipopt.n, ipopt.m)
+        total = 0.0
+        for name, function in functions.items():
+            cost, hess = function(w, p)
+            assert float(cost) == pytest.approx(expected[name][0], rel=1e-10), name
+            np.testing.assert_allclose(np.asarray(hess), expected[name][1], rtol=1e-10, atol=1e-9, err_msg=name)
+            total += float(cost)
+        assert float(ipopt.objective(w, p)) == pytest.approx(total, rel=1e-12)
+    with pytest.raises(KeyError, match="tracking"):
+        ipopt.term_function("footprint")
+
+
+def single_block(controller: MpcController) -> tuple[ca.Function, ca.Function]:
+    """The cost and its RTI Hessian model as one block (services/mpc/nlp.py before the named terms),
+    on fresh symbols in the documented layout: (w, p) -> J and (w, p) -> H."""
+    n, m, kc = controller.n, controller.m, controller.kc
+    w, p = ca.SX.sym("w", controller.n_w), ca.SX.sym("p", controller.n_p)
+    xs = ca.reshape(w[: 3 * (n + 1)], 3, n + 1)
+    us = ca.reshape(w[3 * (n + 1) : 3 * (n + 1) + 3 * n], 3, n)
+    slack = w[3 * (n + 1) + 3 * n :]
+    sizes = np.cumsum([0, 3, 3 * (n + 1), 4 * m * (n + 1), 3, len(TUNABLE_NAMES)])
+    ref = ca.reshape(p[int(sizes[1]) : int(sizes[2])], 3, n + 1)
+    obs = ca.reshape(p[int(sizes[2]) : int(sizes[3])], 4, m * (n + 1))
+    u_prev = p[int(sizes[3]) : int(sizes[4])]
+    th = dict(zip(TUNABLE_NAMES, ca.vertsplit(p[int(sizes[4]) : int(sizes[5])]), strict=True))
+
+    def barrier(position: ca.SX, planes: ca.SX) -> ca.SX:
+        d = (position[0] - planes[0, :]) * planes[2, :] + (position[1] - planes[1, :]) * planes[3, :]
+        return ca.sum2(th["W_obs"] / 2 * (1 - ca.tanh(th["alpha_obs"] / 2 * (d - th["r_obs"]))))
+
+    def barrier_curvature(position: ca.SX, planes: ca.SX) -> ca.SX:
+        block = ca.SX.zeros(2, 2)
+        w_obs, alpha, r = th["W_obs"], th["alpha_obs"], th["r_obs"]
+        for j in range(planes.shape[1]):
+            normal = planes[2:4, j]
+            z = alpha / 2 * (ca.dot(position - planes[0:2, j], normal) - r)
+            block += ca.fmax(w_obs * alpha**2 / 4 * (1 - ca.tanh(z) ** 2) * ca.tanh(z), 0) * (normal @ normal.T)
+        return block
+
+    stage_weight = [1.0] * n + [th["Q_T"]]
+    quadratic = ca.SX(0)
+    for k in range(n + 1):
+        e = xs[:2, k] - ref[:2, k]
+        quadratic += stage_weight[k] * (th["Q_x"] * e[0] ** 2 + th["Q_y"] * e[1] ** 2)
+    for k in range(n):
+        du = us[:, k] - (u_prev if k == 0 else us[:, k - 1])
+        quadratic += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
+        quadratic += th["R_jerk"] * ca.sumsqr(du)
+    quadratic += SLACK_QUADRATIC * ca.sumsqr(slack)
+    yaw_error = [xs[2, k] - ref[2, k] for k in range(n + 1)]
+    cost = quadratic
+    for k in range(n + 1):
+        cost += stage_weight[k] * th["Q_psi"] * 2 * (1 - ca.cos(yaw_error[k]))
+        cost += barrier(xs[:2, k], obs[:, k * m : (k + 1) * m])
+    cost += controller.params.clearance_penalty * ca.sum1(slack)
+    hess = ca.hessian(quadratic, w)[0]
+    for k in range(n + 1):
+        i = 3 * k
+        hess[i + 2, i + 2] += stage_weight[k] * th["Q_psi"] * 2 * ca.cos(yaw_error[k] / 2) ** 2
+        hess[i : i + 2, i : i + 2] += barrier_curvature(xs[:2, k], obs[:, k * m : (k + 1) * m])
+    assert kc == slack.shape[0]
+    return ca.Function("J_old", [w, p], [cost]), ca.Function("H_old", [w, p], [hess])
+
+
+def test_the_terms_sum_to_the_single_block_they_replaced_bit_for_bit(rti: MpcController) -> None:
+    """Same cost, gradient, exact Hessian and RTI model to the last bit (the summation order is the
+    old block's, see ``services.mpc.cost``), so closed-loop trajectories and digests stay the same.
+    A deliberate change of the cost changes this transcription with it."""
+    cost_old, hess_old = single_block(rti)
+    w_sym, p_sym = ca.SX.sym("w", rti.n_w), ca.SX.sym("p", rti.n_p)
+
+    def derivatives(cost: ca.Function) -> ca.Function:
+        j = cost(w_sym, p_sym)
+        return ca.Function("d", [w_sym, p_sym], [j, ca.gradient(j, w_sym), ca.hessian(j, w_sym)[0]])
+
+    old, new = derivatives(cost_old), derivatives(rti.objective)
+    lam_g = np.zeros(rti.n_g)
+    for seed in range(4):
+        w, p = random_point(rti, 40 + seed)
+        for got, want in zip(new(w, p), old(w, p), strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        model, model_old = rti.gauss_newton_hessian(w, p, 1.0, lam_g), hess_old(w, p)
+        assert model.sparsity() == model_old.sparsity()
+        np.testing.assert_array_equal(np.asarray(model), np.asarray(model_old))
+
+
 def test_parameters_lay_out_per_state_planes_and_broadcast_one_set(ipopt: MpcController) -> None:
     rng = np.random.default_rng(4)
     n, m = ipopt.n, ipopt.m
@@ -121,8 +270,6 @@ def test_parameters_lay_out_per_state_planes_and_broadcast_one_set(ipopt: MpcCon
 
 
 def test_gradient_matches_central_finite_differences(ipopt: MpcController) -> None:
-    import casadi as ca
-
     w_sym = ca.SX.sym("w", ipopt.n_w)
     p_sym = ca.SX.sym("p", ipopt.n_p)
     grad = ca.Function("g", [w_sym, p_sym], [ca.gradient(ipopt.objective(w_sym, p_sym), w_sym)])
@@ -145,8 +292,6 @@ def planes_at(states: np.ndarray, m: int, offset_m: float) -> np.ndarray:
 
 
 def test_gauss_newton_hessian_is_psd_and_exact_where_the_barrier_is_convex(rti: MpcController) -> None:
-    import casadi as ca
-
     w, p = random_point(rti, 11)
     lam_g = np.zeros(rti.n_g)
     hess = np.asarray(rti.gauss_newton_hessian(w, p, 1.0, lam_g))

@@ -1,6 +1,8 @@
 """Nonlinear MPC of paper section III.D (eqs. 11-15): CasADi multiple shooting, IPOPT or RTI.
 
-Problem (built once per controller, in SX; each tick only parameter values change):
+Problem (built once per controller, in SX; each tick only parameter values change; the cost is
+the sum of the named terms of ``services.mpc.cost``: tracking, terminal, barrier, effort, jerk,
+clearance):
 
     min  sum_{k<N} [e_k'Q e_k + u_k'R u_k + R_jerk |u_k - u_{k-1}|^2 + J_obs,k(x_k)]
          + Q_T e_N'Q e_N + J_obs,N(x_N)
@@ -40,7 +42,7 @@ Solvers (``MpcParams.solver``), behind the same ``solve``:
   warm_start_init_point and a small mu_init), adaptive mu, no NLP scaling, no MUMPS scaling:
   each chosen by closed-loop measurement (median 12 -> 4 ms against plain warm-started IPOPT).
 - "rti": real-time iteration, one SQP step per tick (sqpmethod, max_iter 1, no line search).
-  The Hessian is a convex generalised Gauss-Newton model built here (see ``_barrier_curvature``)
+  The Hessian is a convex generalised Gauss-Newton model, each cost term's (``services.mpc.cost``),
   rather than CasADi's convexify: "regularize" shifts the whole Hessian by a Gershgorin bound
   and damped the steps so much that even 3 SQP iterations per tick stayed 4.6 cm from IPOPT in
   the corridor benchmark (Gauss-Newton, 1 iteration: 2.3 cm there; both measured with the
@@ -73,15 +75,23 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from services.mpc.cost import (
+    NU,
+    NX,
+    Clearance,
+    SpeedBox,
+    default_terms,
+    gauss_newton_hessian,
+    objective,
+    symbols,
+    term_function,
+)
 from services.mpc.reference import FAR_SENTINEL_M, advancing_start, horizon_obstacles, reference_trajectory
 from services.mpc.tracker import shift_plan
 from shared.footprint import Footprint
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 FloatArray = NDArray[np.float64]
-
-NX = 3  # state (p_x [m], p_y [m], psi [rad])
-NU = 3  # control (v_x [m/s], v_y [m/s], omega [rad/s]), body frame
 
 # RTI step acceptance (see module docstring). The residual is max |x_0 - x0, x_{k+1} - f(x_k, u_k)|
 # [m or rad] after the step; a good warm-started step leaves it below 1e-3.
@@ -95,8 +105,6 @@ RTI_STEPS = 2  # SQP steps at most per tick before the IPOPT fallback (the secon
 # returns up to one voxel behind it, so this is also how far it may under-state a clearance).
 CLEARANCE_SEARCH_M = 1.5
 CLEARANCE_VOXEL_M = 0.01
-SLACK_QUADRATIC = 1.0e3  # [1/m^2] beside the L1 penalty; a slack of 1 cm costs 0.1 here, 100 there
-DISTANCE_EPS_M = 1e-3  # keeps the distance differentiable at zero [m]
 
 IPOPT_OPTIONS: dict[str, Any] = {
     "print_time": False,
@@ -190,32 +198,6 @@ class _BufferedCall:
         return dict(self._buffer.stats())
 
 
-def _barrier(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
-    """Sum over barrier half-planes of W/2 (1 - tanh(alpha/2 (d - r))) (eq. 14, overflow-free form).
-
-    Each column of ``planes`` is a LiDAR return p and the unit normal n pointing from it towards
-    the predicted state's warm-start position; d = n'(x - p) is the signed distance to the
-    half-plane through p (see ``services.mpc.reference.horizon_obstacles`` for why).
-    """
-    d = (position[0] - planes[0, :]) * planes[2, :] + (position[1] - planes[1, :]) * planes[3, :]
-    return ca.sum2(w / 2 * (1 - ca.tanh(alpha / 2 * (d - r))))
-
-
-def _barrier_curvature(position: ca.SX, planes: ca.SX, w: ca.SX, alpha: ca.SX, r: ca.SX) -> ca.SX:
-    """PSD 2x2 Hessian of the barrier in the position: sum_j max(b''(d_j), 0) n_j n_j'.
-
-    b(d) = W/2 (1 - tanh(z)), z = alpha/2 (d - r): b'' = W alpha^2/4 sech^2(z) tanh(z); d is linear
-    in the position, so this is the exact Hessian with its negative curvature clipped.
-    """
-    block = ca.SX.zeros(2, 2)
-    for j in range(planes.shape[1]):
-        normal = planes[2:4, j]
-        z = alpha / 2 * (ca.dot(position - planes[0:2, j], normal) - r)
-        curvature = ca.fmax(w * alpha**2 / 4 * (1 - ca.tanh(z) ** 2) * ca.tanh(z), 0)
-        block += curvature * (normal @ normal.T)
-    return block
-
-
 def _step(x: FloatArray, u: FloatArray, dt: float) -> FloatArray:
     """``_dynamics`` in numpy."""
     c, s = math.cos(x[2]), math.sin(x[2])
@@ -250,69 +232,48 @@ class MpcController:
         self.n_eq = NX * (n + 1)
         self.n_g = self.n_eq + self.kc * len(discs) * self.n_cp
 
-        # Variables and parameters.
-        xs = ca.SX.sym("X", NX, n + 1)
-        us = ca.SX.sym("U", NU, n)
-        x0 = ca.SX.sym("x0", NX)
-        ref = ca.SX.sym("ref", NX, n + 1)
-        obs = ca.SX.sym("obs", 4, m * (n + 1))  # M barrier half-planes (p, n) per predicted state
-        u_prev = ca.SX.sym("u_prev", NU)
-        theta = ca.SX.sym("theta", len(TUNABLE_NAMES))
-        th = dict(zip(TUNABLE_NAMES, ca.vertsplit(theta), strict=True))
-        slack = ca.SX.sym("S", self.kc)  # clearance slack of states 1..kc [m]
-        cpoints = ca.SX.sym("cpoints", 2, self.kc * len(discs) * self.n_cp)  # (state, disc, point)-major
-        w = ca.veccat(xs, us, slack)
-        p = ca.vertcat(x0, ca.vec(ref), ca.vec(obs), u_prev, theta, ca.vec(cpoints))
-        self.n_p = p.shape[0]
+        # Variables, parameters and the cost terms (``services.mpc.cost``).
+        s = symbols(n, m, self.kc, self.kc * len(discs) * self.n_cp)
+        self.symbols = s
+        self.n_p = s.p.shape[0]
+        keep_m = disc_radius + self.footprint.margin_m
+        clearance = Clearance(params.clearance_penalty, discs, keep_m, self.n_cp)
+        self.terms = default_terms(clearance)
+        self.speed = SpeedBox(
+            vx_min=limits.vx_min,
+            vx_max=limits.vx_max,
+            vy_max=limits.vy_max,
+            omega_max=limits.omega_max,
+            v_tight=params.v_tight,
+            vy_tight=params.vy_tight,
+            slow_clearance_m=params.slow_clearance_m,
+            margin_m=self.footprint.margin_m,
+        )
 
-        # Objective (eqs. 12-14), split into its quadratic part and the yaw and barrier terms.
-        stage_weight = [1.0] * n + [th["Q_T"]]  # Q on x_0..x_{N-1}, Q_T * Q on x_N
-        quadratic = ca.SX(0)
-        for k in range(n + 1):
-            e = xs[:2, k] - ref[:2, k]
-            quadratic += stage_weight[k] * (th["Q_x"] * e[0] ** 2 + th["Q_y"] * e[1] ** 2)
-        for k in range(n):
-            du = us[:, k] - (u_prev if k == 0 else us[:, k - 1])
-            quadratic += th["R_vx"] * us[0, k] ** 2 + th["R_vy"] * us[1, k] ** 2 + th["R_omega"] * us[2, k] ** 2
-            quadratic += th["R_jerk"] * ca.sumsqr(du)
-        quadratic += SLACK_QUADRATIC * ca.sumsqr(slack)  # a strictly convex QP in the slacks (OSQP is slow on LPs)
-        yaw_error = [xs[2, k] - ref[2, k] for k in range(n + 1)]
-        cost = quadratic
-        for k in range(n + 1):
-            cost += stage_weight[k] * th["Q_psi"] * 2 * (1 - ca.cos(yaw_error[k]))
-            cost += _barrier(xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"])
-        cost += params.clearance_penalty * ca.sum1(slack)  # exact (L1) penalty: zero slack whenever feasible
+        # Objective (eqs. 12-14): the terms' sum, and its sum-of-squares part for the RTI Hessian.
+        cost, squares = objective(self.terms, s)
 
         # Constraints: initial state and multiple-shooting continuity (equalities), then the
         # footprint clearance of states 1..kc (inequalities, >= 0): every covering disc at least
         # its radius plus the margin from each of its returns, less the state's slack.
-        g = [xs[:, 0] - x0] + [xs[:, k + 1] - _dynamics(xs[:, k], us[:, k], params.dt) for k in range(n)]
-        g += _clearance_rows(xs, slack, cpoints, discs, disc_radius + self.footprint.margin_m, self.n_cp)
-        nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        self.objective = ca.Function("mpc_cost", [w, p], [cost], ["w", "p"], ["J"])
-        self.constraints = ca.Function("mpc_g", [w, p], [nlp["g"]], ["w", "p"], ["g"])
+        g = [s.xs[:, 0] - s.x0] + [s.xs[:, k + 1] - _dynamics(s.xs[:, k], s.us[:, k], params.dt) for k in range(n)]
+        g += clearance.rows(s)
+        nlp = {"x": s.w, "p": s.p, "f": cost, "g": ca.vertcat(*g)}
+        self.objective = ca.Function("mpc_cost", [s.w, s.p], [cost], ["w", "p"], ["J"])
+        self.constraints = ca.Function("mpc_g", [s.w, s.p], [nlp["g"]], ["w", "p"], ["g"])
 
         # Bounds: the controls are boxed (the box shrinks with clearance each tick, see
         # ``speed_box``), slacks are >= 0; equalities, then clearance rows >= 0.
         self.lbg = np.zeros(self.n_g)
         self.ubg = np.concatenate((np.zeros(self.n_eq), np.full(self.n_g - self.n_eq, np.inf)))
 
-        # RTI Hessian: a convex (generalised Gauss-Newton) model of the Lagrangian's. The quadratic
-        # part is exact; 2(1 - cos e) = (2 sin(e/2))^2 gets its Gauss-Newton curvature
-        # 2 cos^2(e/2); each half-plane barrier term has the rank-one Hessian b''(d) n n', kept where
-        # b'' > 0 and dropped elsewhere (an exact per-term eigenvalue clip); the dynamics' second
-        # derivatives are dropped. PSD by construction: no convexify step is needed.
-        hess = ca.hessian(quadratic, w)[0]
-        for k in range(n + 1):
-            i = NX * k
-            hess[i + 2, i + 2] += stage_weight[k] * th["Q_psi"] * 2 * ca.cos(yaw_error[k] / 2) ** 2
-            hess[i : i + 2, i : i + 2] += _barrier_curvature(
-                xs[:2, k], obs[:, k * m : (k + 1) * m], th["W_obs"], th["alpha_obs"], th["r_obs"]
-            )
-        # The clearance rows are dropped like the dynamics (Gauss-Newton); the slacks enter linearly.
+        # RTI Hessian: a convex (generalised Gauss-Newton) model of the Lagrangian's, the terms'
+        # (``cost.gauss_newton_hessian``); the dynamics' second derivatives are dropped, and the
+        # clearance rows' too (the slacks enter linearly).
+        hess = gauss_newton_hessian(self.terms, s, squares)
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", self.n_g)
         self.gauss_newton_hessian = ca.Function(
-            "mpc_hess_ggn", [w, p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
+            "mpc_hess_ggn", [s.w, s.p, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
         )
 
         results = ("x", "f", "g", "lam_x", "lam_g")
@@ -348,6 +309,13 @@ class MpcController:
 
     # -- numeric helpers -------------------------------------------------------------------
 
+    def term_function(self, name: str) -> ca.Function:
+        """(w, p) -> (J, H): the named cost term's value and RTI Hessian model (built on each call)."""
+        for term in self.terms:
+            if term.name == name:
+                return term_function(term, self.symbols)
+        raise KeyError(f"no cost term {name!r}; the terms are {[term.name for term in self.terms]}")
+
     def parameters(
         self,
         x0: FloatArray,
@@ -379,19 +347,9 @@ class MpcController:
         """Bounds (lbw, ubw) of the decision vector, the control box scaled by the predicted clearance.
 
         ``clearance`` (N+1,) is the footprint's least distance to any return at each warm-start
-        state [m]; control k is capped by the lesser of states k and k+1. At a clearance of the margin
-        |vx| is capped at ``v_tight`` and |vy| at ``vy_tight`` (crabbing sweeps up to the body's
-        length, so in tight space the body must face its way or turn in place), rising linearly to
-        the full box at ``slow_clearance_m``.
+        state [m]; the control box is ``cost.SpeedBox``'s, the states are free, the slacks >= 0.
         """
-        prm, lim, margin = self.params, self.limits, self.footprint.margin_m
-        least = np.minimum(clearance[:-1], clearance[1:])
-        span = max(prm.slow_clearance_m - margin, 1e-6)
-        ratio = np.clip((least - margin) / span, 0.0, 1.0)
-        v_cap = np.minimum(prm.v_tight + (lim.vx_max - prm.v_tight) * ratio, lim.vx_max)
-        vy_cap = np.minimum(prm.vy_tight + (lim.vy_max - prm.vy_tight) * ratio, lim.vy_max)
-        lower = np.column_stack((np.maximum(lim.vx_min, -v_cap), -vy_cap, np.full(self.n, -lim.omega_max)))
-        upper = np.column_stack((v_cap, vy_cap, np.full(self.n, lim.omega_max)))
+        lower, upper = self.speed.controls(clearance)
         free = np.full(NX * (self.n + 1), np.inf)
         slack = np.full(self.kc, np.inf)
         return (
@@ -582,27 +540,6 @@ def _shift_parts(values: FloatArray, parts: tuple[tuple[int, int], ...]) -> Floa
         out.append(_shift(values[start : start + length], block) if length else values[start:start])
         start += length
     return np.concatenate(out)
-
-
-def _clearance_rows(
-    xs: ca.SX, slack: ca.SX, points: ca.SX, discs: FloatArray, keep_m: float, per_disc: int
-) -> list[ca.SX]:
-    """Rows |c - q| - keep_m + s_k >= 0 for each disc centre c of states 1..kc and each of its returns q.
-
-    Distances to points, not to half-planes: a half-plane taken at a warm start that runs into a
-    post faces straight back along the path and leaves only "stop" feasible; the distance lets
-    the solver slide round the post."""
-    rows = []
-    for k in range(slack.shape[0]):
-        x, y, yaw = xs[0, k + 1], xs[1, k + 1], xs[2, k + 1]
-        c, s = ca.cos(yaw), ca.sin(yaw)
-        for i, (bx, by) in enumerate(discs):
-            px, py = x + bx * c - by * s, y + bx * s + by * c
-            j = (k * len(discs) + i) * per_disc
-            block = points[:, j : j + per_disc]
-            d = ca.sqrt((px - block[0, :]) ** 2 + (py - block[1, :]) ** 2 + DISTANCE_EPS_M**2)
-            rows.append(d.T - keep_m + slack[k])
-    return rows
 
 
 @dataclass(frozen=True)
