@@ -6,7 +6,7 @@ import argparse
 import json
 
 from navstack.errors import UsageError
-from services.sim.world import WorldError
+from shared.worlds import WorldError
 
 
 def bench(args: argparse.Namespace) -> int:

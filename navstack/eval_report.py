@@ -29,7 +29,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from navstack.pictures import draw_world
-from services.sim.world import Task, World
+from shared.worlds import Task, World
 
 if TYPE_CHECKING:
     from navstack.evaluate import Outcome, ParamsSet

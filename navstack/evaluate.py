@@ -53,13 +53,13 @@ import zenoh
 
 from navstack.errors import UsageError
 from navstack.mission import result_figures, safety_summary
-from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.farm import Assignment, Dispatcher, Job, JobKey
 from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
+from shared.worlds import Task, World, WorldError, family_worlds, load_world
 
 METRICS = ("success_rate", "path_length_m", "mpc_solve_ms_mean", "time_to_goal_s", "collisions")
 NOMINAL, PERTURBED = "nominal", "perturbed"

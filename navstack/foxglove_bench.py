@@ -24,10 +24,10 @@ from navstack.errors import UsageError
 from navstack.foxglove_bridge import FoxgloveBridge
 from navstack.mission import episode_timeout_s, params_toml, request_episode
 from navstack.stack import AliveWatcher, client_session, connect_endpoint, launch_variables, make_supervisor
-from services.sim.world import WorldError, load_world
 from shared.params import load_params
 from shared.schemas import EpisodeRequest, StackKeys
 from shared.schemas.keys import SERVICES
+from shared.worlds import WorldError, load_world
 
 MODES = ("off", "server_no_client", "recording")
 

@@ -41,11 +41,11 @@ from navstack.stack import (
     run_log_dir,
     wait_for_queryable,
 )
-from services.sim.world import Task, World, WorldError, family_worlds, load_world
 from services.tuner.score import episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, StackKeys, decode, encode
 from shared.schemas.keys import SERVICES
+from shared.worlds import Task, World, WorldError, family_worlds, load_world
 
 STARTUP_TIMEOUT_S = 180.0  # a generous bound: on a loaded host the sim takes over a minute to load its world
 QUERY_LOST_AFTER_S = 2.0  # a query that ends unanswered later than this had a sim: wait for its result

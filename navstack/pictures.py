@@ -13,7 +13,6 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
-from services.sim.world import Task, World
 from shared.schemas import (
     EpisodeResult,
     MessageError,
@@ -25,6 +24,7 @@ from shared.schemas import (
     StackKeys,
     decode,
 )
+from shared.worlds import Task, World
 
 GROUND_Z_M = 0.05  # returns below this height are the floor [m]
 

@@ -41,7 +41,7 @@ def up(args: argparse.Namespace) -> int:
             args.namespace, args.zenoh_listen, args.params, args.realtime, args.world, live_start, secrets=args.secrets
         )
         if args.world:
-            from services.sim.world import WorldError, load_world
+            from shared.worlds import WorldError, load_world
 
             try:
                 load_world(args.world)

@@ -10,8 +10,7 @@ from typing import Any
 import tomli_w
 
 from navstack.errors import UsageError
-from services.sim import clutter
-from services.sim.world import WorldError, parse_world
+from shared.worlds import WorldError, clutter, parse_world
 
 
 def _value(value: Any) -> str:

@@ -31,8 +31,8 @@ from services.sim.plant import (
 from services.sim.route import Route, reference_route
 from services.sim.service import seen_from_odometry
 from services.sim.tools import ROBOT_RADIUS_M, blocking_footprints, polygon_distance
-from services.sim.world import SHIPPED_WORLDS, load_world
 from shared.schemas import EpisodeRequest, StackKeys, encode
+from shared.worlds import SHIPPED_WORLDS, load_world
 from tests.conftest import REPO
 
 TASKS = [(w, t.name) for w in SHIPPED_WORLDS for t in load_world(w).tasks]

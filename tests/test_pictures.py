@@ -8,10 +8,10 @@ import numpy as np
 
 from navstack.pictures import task_figure
 from services.mapper.service import grid_message
-from services.sim.world import load_world
 from shared.grid import OccupancyGrid
 from shared.schemas import Header, MpcPlan, NavGraphMsg, PathMsg, PointCloud
 from shared.schemas.messages import GraphEdge, GraphNode
+from shared.worlds import load_world
 from tests.conftest import successful_result
 
 

@@ -1,4 +1,4 @@
-"""Procedural clutter worlds (services.sim.clutter) and the footprint configuration space (services.sim.cspace).
+"""Procedural clutter worlds (shared.worlds.clutter) and the footprint configuration space (shared.worlds.cspace).
 
 The route proof is checked against an independent brute-force footprint check: the solids sampled
 as dense point sets (posts exactly, box and wall outlines every 5 mm) and the rectangle's signed
@@ -17,10 +17,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from services.sim import clutter
-from services.sim.cspace import Cspace, Lattice, Solids
-from services.sim.world import WorldError, family_worlds, load_world, parse_world, select_tasks
 from shared.footprint import Footprint
+from shared.worlds import WorldError, clutter, family_worlds, load_world, parse_world, select_tasks
+from shared.worlds.cspace import Cspace, Lattice, Solids
 
 FP = Footprint()
 SAMPLE_M = 0.005  # [m] outline sampling of the brute-force check: it overestimates by at most half

@@ -9,8 +9,8 @@ import pytest
 
 from services.sim.episode import EpisodeError, EpisodeTracker, clutter_metric, scan_min_distance
 from services.sim.physics import RobotState
-from services.sim.world import Task
 from shared.footprint import Footprint
+from shared.worlds import Task
 
 TASK = Task(name="t", kind="straight", start=(0.0, 0.0, 0.0), goals=[(4.0, 0.0), (4.0, 3.0)], time_budget_s=30.0)
 

@@ -10,7 +10,7 @@ import pytest
 
 from services.sim.lidar import MAX_BATCH, Lidar, LidarConfig, add_merged_mesh, primitive_body, ray_directions
 from services.sim.physics import Simulator
-from services.sim.world import Box, Cylinder, Task, World
+from shared.worlds import Box, Cylinder, Task, World
 
 EXACT = {"noise_std_m": 0.0, "nonrepetitive": False}
 

@@ -9,8 +9,8 @@ import pytest
 
 from services.sim.lidar import LidarConfig
 from services.sim.physics import CONTACT_REACH_M, RobotConfig, SimError, Simulator, se2_integrate, wrap_angle
-from services.sim.world import Box, Cylinder, DynamicObstacle, Task, World
 from shared.footprint import Footprint
+from shared.worlds import Box, Cylinder, DynamicObstacle, Task, World
 
 NO_LAG = RobotConfig(tau_v_s=0.0, tau_w_s=0.0, accel_max=1e6, alpha_max=1e6)
 SMALL_LIDAR = LidarConfig(channels=4, azimuth_samples=90)

@@ -12,8 +12,8 @@ import pytest
 
 from services.sim.route import RouteError, reference_route
 from services.sim.tools import blocking_footprints
-from services.sim.world import Box, Task, World, load_world
 from shared.footprint import Footprint
+from shared.worlds import Box, Task, World, load_world
 
 REPO = Path(__file__).resolve().parents[1]
 FP = Footprint()
@@ -108,5 +108,5 @@ def test_the_route_shares_no_code_with_the_planner() -> None:
             continue
         seen.add(module)
         todo.extend(_imports(module))
-    assert "services.sim.cspace" in seen
+    assert "shared.worlds.cspace" in seen
     assert not [m for m in seen if m.startswith(("services.planner", "services.mapper", "services.mpc"))]

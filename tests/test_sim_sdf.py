@@ -1,4 +1,4 @@
-"""Gazebo SDF importer (services.sim.sdf) against the authors' converted JSON and hand-built files."""
+"""Gazebo SDF importer (shared.worlds.sdf) against the authors' converted JSON and hand-built files."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from services.sim.sdf import SdfError, parse_sdf
-from services.sim.world import WorldError, load_world, reference_dir
+from shared.worlds import WorldError, load_world, reference_dir
+from shared.worlds.sdf import SdfError, parse_sdf
 
 REFERENCE = reference_dir()
 WORLDS = ["navigation_empty", "indoor_office", "warehouse"]

@@ -14,7 +14,7 @@ import pytest
 
 from services.sim.physics import Simulator
 from services.sim.tools import ClearanceMap, clearance_map
-from services.sim.world import SHIPPED_WORLDS, Task, World, load_world
+from shared.worlds import SHIPPED_WORLDS, Task, World, load_world
 
 INFLATION_M = 0.30  # [m]
 START_CLEARANCE_M = 0.25  # [m]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from services.sim.tools import bench_sim, bottleneck_clearance, clearance_map, polygon_distance, world_info, world_show
-from services.sim.world import Box, Cylinder, World
+from shared.worlds import Box, Cylinder, World
 
 
 def test_polygon_distance_against_brute_force() -> None:

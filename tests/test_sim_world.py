@@ -1,4 +1,4 @@
-"""World format, loader and task suites (services.sim.world)."""
+"""World format, loader and task suites (shared.worlds)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from services.sim.world import (
+from shared.worlds import (
     Box,
     Cylinder,
     DynamicObstacle,

@@ -33,7 +33,7 @@ def _variants() -> dict[str, GridParams]:
 def bench_grid(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0) -> dict[str, Any]:
     """Median and p90 [ms] of filter + memory + grid per scan for each variant, and ratios."""
     from services.sim.physics import Simulator
-    from services.sim.world import load_world
+    from shared.worlds import load_world
 
     w = load_world(world)
     task = w.tasks[0] if w.tasks else w.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])

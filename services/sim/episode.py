@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.sim.physics import RobotState
-from services.sim.world import Task, polyline_length
 from shared.footprint import Footprint
+from shared.worlds import Task, polyline_length
 
 GROUND_Z_M = 0.05  # [m] returns at or below are ground (GridParams.ground_z_m default)
 MAX_Z_M = 1.5  # [m] returns above are ignored (GridParams.max_z_m default)

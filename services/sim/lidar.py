@@ -23,7 +23,7 @@ import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.sim.world import Box, Cylinder, Solid
+from shared.worlds import Box, Cylinder, Solid
 
 MAX_BATCH = 16383  # rays per rayTestBatch call (16,384 loses results in pybullet 3.2.x)
 MESH_MAX_VERTICES = 65536  # per mesh body; pybullet refuses meshes of ~131k vertices

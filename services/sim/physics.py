@@ -35,9 +35,9 @@ import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
-from services.sim.world import DynamicObstacle, Task, World
 from shared.footprint import Footprint
 from shared.geometry import wrap_angle
+from shared.worlds import DynamicObstacle, Task, World
 
 PARKED_Z = -1000.0  # [m] where a dynamic obstacle waits before it appears
 CONTACT_REACH_M = 1.0  # [m] solids farther than this from the body are not measured (min_clearance cap)

@@ -22,7 +22,7 @@ import numpy as np
 from services.sim.lidar import LidarConfig
 from services.sim.physics import RobotConfig
 from services.sim.route import Route, reference_route
-from services.sim.world import DynamicObstacle, Task, World
+from shared.worlds import DynamicObstacle, Task, World
 
 PEDESTRIAN_RADIUS_M = 0.25  # [m] a person seen from above
 PEDESTRIAN_HEIGHT_M = 1.75  # [m]

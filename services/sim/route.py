@@ -5,12 +5,12 @@ robot that knew the whole world could drive. It is the sim's yardstick (the rout
 ``navstack eval``'s trajectory figures; where the perturbed plant's pedestrian crosses, in
 :mod:`services.sim.plant`), so it shares no code with the planner it judges: a plain grid
 search over the configuration space of the true rectangle footprint (x, y and yaw,
-:mod:`services.sim.cspace`, scipy's Dijkstra) on a raster of the true solids.
+:mod:`shared.worlds.cspace`, scipy's Dijkstra) on a raster of the true solids.
 
 Raster: cells of RESOLUTION_M over the world bounds; a cell is solid when a blocking footprint
 (:func:`services.sim.tools.blocking_footprints`, the solids below the robot's height) comes
 within half a cell diagonal of its centre, so every solid point lies in a solid cell. The route
-is collision-free all along its motion (the proof of :mod:`services.sim.cspace` with zero
+is collision-free all along its motion (the proof of :mod:`shared.worlds.cspace` with zero
 clearance). Each leg (start to goal 1, goal 1 to goal 2, ...) is searched separately, from the
 pose the previous one ended at (the goal's cell centre); a start or goal whose pose is blocked
 moves to the nearest free pose within SNAP_M. The polyline runs from the exact start to the
@@ -25,10 +25,10 @@ from functools import cached_property
 
 import numpy as np
 
-from services.sim.cspace import Cspace, Lattice, cell_solids
 from services.sim.tools import ClearanceMap, blocking_footprints, clearance_map, polygon_distance
-from services.sim.world import Task, World
 from shared.footprint import Footprint
+from shared.worlds import Task, World
+from shared.worlds.cspace import Cspace, Lattice, cell_solids
 
 RESOLUTION_M = 0.1  # [m] raster and lattice of the search
 HEADINGS = 9  # yaws over a half turn (20 degrees apart)

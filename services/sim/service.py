@@ -53,7 +53,6 @@ from services.sim.bridge_io import BridgeIO
 from services.sim.episode import EpisodeTracker, clutter_metric, scan_min_distance
 from services.sim.physics import RobotState, Simulator
 from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
-from services.sim.world import Task, World, WorldError, load_world
 from shared.digest import series_digest
 from shared.footprint import Footprint
 from shared.geometry import parse_pose
@@ -79,6 +78,7 @@ from shared.schemas import (
     encode,
 )
 from shared.schemas.keys import STACK_SERVICES
+from shared.worlds import Task, World, WorldError, load_world
 
 READY_TIMEOUT_S = 20.0
 LIVE_WORLD = "E2"  # the live world when none is named

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from services.sim.world import Task, World, load_world
+from shared.worlds import Task, World, load_world
 
 ROBOT_HEIGHT_M = 0.40  # [m] solids whose bottom is above this do not block the robot
 ROBOT_RADIUS_M = 0.30  # [m] disc standing in for the robot in the free-space summaries

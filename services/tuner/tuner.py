@@ -116,8 +116,8 @@ class Scenario:
 
 def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
     """The scenarios of ``suite`` (``world`` None: the tuning worlds E1 and E2)."""
-    from services.sim.clutter import is_evaluation_world
-    from services.sim.world import WorldError, select_tasks
+    from shared.worlds import WorldError, select_tasks
+    from shared.worlds.clutter import is_evaluation_world
 
     try:
         pairs = select_tasks(world, suite)

@@ -139,7 +139,7 @@ def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float)
 
 @lru_cache(maxsize=64)
 def _time_budget_s(world: str, task: str) -> float:
-    from services.sim.world import load_world
+    from shared.worlds import load_world
 
     return float(load_world(world).task(task).time_budget_s)
 

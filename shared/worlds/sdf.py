@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.sim.world import Box, Cylinder, Solid, rotation_rpy
+from shared.worlds.model import Box, Cylinder, Solid, rotation_rpy
 
 STOCK_SKIPPED_MODELS = frozenset({"ground_plane", "ground plane", "sun"})  # non-obstacle stock includes
 MODEL_PATH_ENV = ("GZ_SIM_RESOURCE_PATH", "IGN_GAZEBO_RESOURCE_PATH", "GAZEBO_MODEL_PATH")

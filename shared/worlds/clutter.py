@@ -11,7 +11,7 @@ gaps the footprint still passes: the density of seed N is spread evenly over
 The generator proves that the footprint (the rectangle, at every yaw, not a disc; the default
 ``[robot]`` body, 0.70 x 0.31 m, so that a world is the same whoever loads it) can drive from
 the start to the goal keeping at least ``CLEARANCE_M`` (0.10 m) from every solid on each side
-(:mod:`services.sim.cspace`, on an exact raster of the posts, boxes and walls); a layout without
+(:mod:`shared.worlds.cspace`, on an exact raster of the posts, boxes and walls); a layout without
 such a route is rejected and regenerated with the next attempt of the seed's random stream. The
 world carries the proven route's length (the task's ``reference_route_m``): T_opt of the clutter
 metric is that length over v_max. It is the length of the lattice route (8-connected at 0.05 m,
@@ -19,7 +19,7 @@ so up to 8% longer than an any-angle route through the same gaps).
 
 Named suites: ``clutter`` (seeds 0-99: evaluation only, never tuning) and ``clutter-train``
 (seeds 100-199). :func:`clutter_world_data` returns the world in the TOML layout of
-``services/sim/worlds/README.md``, so ``navstack world generate clutter --out F`` writes a file
+``shared/worlds/README.md``, so ``navstack world generate clutter --out F`` writes a file
 that loads like any other world.
 """
 
@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from services.sim.cspace import Cspace, Lattice, PoseRoute, Solids
 from shared.footprint import Footprint
+from shared.worlds.cspace import Cspace, Lattice, PoseRoute, Solids
 
 FAMILY = "clutter"  # ``--world clutter``: one generated world per seed of the suite
 SUITES: dict[str, range] = {"clutter": range(0, 100), "clutter-train": range(100, 200)}
