@@ -6,7 +6,7 @@ import argparse
 import json
 
 from navstack.errors import UsageError
-from shared.worlds import WorldError
+from shared.worlds import WorldError, load_world
 
 
 def bench(args: argparse.Namespace) -> int:
@@ -19,11 +19,13 @@ def bench(args: argparse.Namespace) -> int:
             raise UsageError(str(error)) from None
     elif args.bench == "grid":
         from services.mapper.bench import bench_grid
+        from services.sim.tools import scripted_scans
 
         try:
-            figures = bench_grid(world=args.world)
+            world = load_world(args.world)
         except WorldError as error:
             raise UsageError(str(error)) from None
+        figures = bench_grid(world.name, scripted_scans(world))
     elif args.bench == "foxglove":
         from navstack.foxglove_bench import bench_foxglove
 

@@ -6,10 +6,12 @@ import subprocess
 import sys
 
 from services.mapper.bench import bench_grid
+from services.sim.tools import scripted_scans
+from shared.worlds import load_world
 
 
 def test_bench_grid_reports_each_variant_against_scan_only() -> None:
-    figures = bench_grid("E2", seconds=0.5)
+    figures = bench_grid("E2", scripted_scans(load_world("E2"), seconds=0.5))
     assert figures["world"] == "E2" and figures["scans"] == 5
     variants = figures["variants"]
     assert list(variants) == ["scan_only", "bearing_bridging", "default"]

@@ -1,7 +1,8 @@
 """``navstack bench grid``: the occupancy grid's cost per scan, its variants side by side.
 
 The same scans (the sim's LiDAR on a world's first task, the robot driving a scripted arc, a scan
-every 0.1 s) go through three mappings: ``scan_only`` (each scan alone, returns joined by
+every 0.1 s: ``services.sim.tools.scripted_scans``, which ``navstack bench grid`` passes in) go
+through three mappings: ``scan_only`` (each scan alone, returns joined by
 distance only: the grid as the paper builds it, plus our thin-wall fix), ``bearing_bridging``
 (far grazing returns joined by bearing too) and ``default`` (also the remembered returns of the
 last ``memory_s``). Figures are wall-clock milliseconds per scan, filter included, with each
@@ -11,7 +12,7 @@ variant's ratio to ``scan_only``; the machine's load moves them, so compare with
 from __future__ import annotations
 
 import time
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,8 @@ import numpy as np
 from services.mapper.grid import RecentReturns, build_grid
 from shared.grid import filter_cloud
 from shared.params import GridParams
+
+Scan = tuple[float, tuple[float, float], np.ndarray]
 
 
 def _variants() -> dict[str, GridParams]:
@@ -30,22 +33,13 @@ def _variants() -> dict[str, GridParams]:
     }
 
 
-def bench_grid(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0) -> dict[str, Any]:
-    """Median and p90 [ms] of filter + memory + grid per scan for each variant, and ratios."""
-    from services.sim.physics import Simulator
-    from shared.worlds import load_world
+def bench_grid(world: str, scans: Sequence[Scan]) -> dict[str, Any]:
+    """Median and p90 [ms] of filter + memory + grid per scan for each variant, and ratios.
 
-    w = load_world(world)
-    task = w.tasks[0] if w.tasks else w.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
-    scans: list[tuple[float, tuple[float, float], np.ndarray]] = []
-    with Simulator(w, seed=seed) as sim:
-        sim.reset(task)
-        dt = 0.1
-        for k in range(int(round(seconds / dt))):
-            if sim.step((0.4, 0.0, 0.25), dt):
-                sim.reset(task)
-            scans.append((k * dt, (sim.state.x, sim.state.y), sim.scan()))
-    figures: dict[str, Any] = {"world": w.name, "scans": len(scans), "variants": {}}
+    ``scans``: (stamp [s], robot xy [m], world-frame cloud (N, 3)) in time order, as
+    ``services.sim.tools.scripted_scans`` records them on ``world``.
+    """
+    figures: dict[str, Any] = {"world": world, "scans": len(scans), "variants": {}}
     for name, params in _variants().items():
         memory = RecentReturns.from_params(params)
         times, returns = [], []

@@ -253,6 +253,28 @@ def _percentile_ms(samples: list[float], q: float) -> float:
     return round(float(np.percentile(np.asarray(samples) * 1e3, q)), 3)
 
 
+def scripted_scans(
+    world: World, seconds: float = 10.0, seed: int = 0
+) -> list[tuple[float, tuple[float, float], np.ndarray]]:
+    """The scans of ``navstack bench grid``: (stamp [s], robot xy [m], world-frame cloud (N, 3)).
+
+    The robot starts at the world's first task (an ad-hoc task at the origin without one) and
+    drives a slow arc, reset on collision, with a LiDAR scan every 0.1 s for ``seconds``.
+    """
+    from services.sim.physics import Simulator  # pybullet: heavy, and world info/show never need it
+
+    task = world.tasks[0] if world.tasks else world.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
+    scans: list[tuple[float, tuple[float, float], np.ndarray]] = []
+    with Simulator(world, seed=seed) as sim:
+        sim.reset(task)
+        dt = 0.1
+        for k in range(int(round(seconds / dt))):
+            if sim.step((0.4, 0.0, 0.25), dt):
+                sim.reset(task)
+            scans.append((k * dt, (sim.state.x, sim.state.y), sim.scan()))
+    return scans
+
+
 def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt: float = 0.02) -> dict[str, Any]:
     """Time LiDAR scans and sim stepping on a world's first task (no stack, a scripted command).
 
