@@ -12,7 +12,7 @@ its services with it; a normal stop sends SIGTERM, waits, then SIGKILLs what is 
 
 A frozen process keeps its pid and, for a while, its Zenoh liveliness; its heartbeat (the
 ``Health.heartbeat`` counter, fed to a :class:`HeartbeatWatch` by whoever holds a Zenoh session:
-``navstack.stack.HealthWatch``) stands still instead. Such a service is killed (:meth:`Supervisor.kill`)
+``deploy.stack.HealthWatch``) stands still instead. Such a service is killed (:meth:`Supervisor.kill`)
 and restarted like a crashed one.
 """
 

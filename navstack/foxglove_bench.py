@@ -20,10 +20,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from deploy.stack import AliveWatcher, connect_endpoint, launch_variables, make_supervisor
 from navstack.errors import UsageError
 from navstack.foxglove_bridge import FoxgloveBridge
 from navstack.mission import episode_timeout_s, params_toml, request_episode
-from navstack.stack import AliveWatcher, client_session, connect_endpoint, launch_variables, make_supervisor
+from navstack.stack import client_session
 from shared.params import load_params
 from shared.schemas import EpisodeRequest, StackKeys
 from shared.schemas.keys import SERVICES

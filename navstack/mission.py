@@ -27,9 +27,7 @@ import numpy as np
 import tomli_w
 import zenoh
 
-from deploy.supervisor import LaunchError, Supervisor
-from navstack.errors import NoStackError, UsageError
-from navstack.stack import (
+from deploy.stack import (
     AliveWatcher,
     HealthWatch,
     check_endpoint_free,
@@ -37,10 +35,12 @@ from navstack.stack import (
     free_loopback_endpoint,
     launch_variables,
     make_supervisor,
-    monitor_session,
     run_log_dir,
     wait_for_queryable,
 )
+from deploy.supervisor import LaunchError, Supervisor
+from navstack.errors import NoStackError, UsageError
+from navstack.stack import monitor_session
 from services.tuner.score import episode_metrics, scenario_score
 from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import Clock, EpisodeRequest, EpisodeResult, MessageError, StackKeys, decode, encode

@@ -16,8 +16,9 @@ from typing import Any
 
 import zenoh
 
+from deploy.stack import SUPERVISOR, AliveWatcher
 from navstack.errors import NoStackError, UsageError
-from navstack.stack import SUPERVISOR, AliveWatcher, client_session
+from navstack.stack import client_session
 from shared.schemas import Health, MessageError, StackKeys, SupervisorStatus, decode
 
 SUPERVISOR_TIMEOUT_S = 1.0

@@ -1,7 +1,7 @@
 """``navstack up``: run a launch profile in the foreground until Ctrl-C (or ``--duration``).
 
 The supervisor restarts services that die and, through their heartbeats, kills and restarts
-services that hang (:class:`navstack.stack.HealthWatch`).
+services that hang (:class:`deploy.stack.HealthWatch`).
 """
 
 from __future__ import annotations
@@ -13,9 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from deploy.supervisor import LaunchError, load_launch
-from navstack.errors import NoStackError, UsageError
-from navstack.stack import (
+from deploy.stack import (
     AliveWatcher,
     HealthWatch,
     SupervisorAnnouncer,
@@ -23,9 +21,11 @@ from navstack.stack import (
     connect_endpoint,
     launch_variables,
     make_supervisor,
-    monitor_session,
     run_log_dir,
 )
+from deploy.supervisor import LaunchError, load_launch
+from navstack.errors import NoStackError, UsageError
+from navstack.stack import monitor_session
 from shared.params import ParamsError, load_params
 from shared.schemas import StackKeys
 

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 import zenoh
 
+from deploy.stack import SUPERVISOR, AliveWatcher, HealthWatch, launch_variables, make_supervisor
 from deploy.supervisor import HUNG_AFTER_S, Supervisor
 from navstack.mission import params_toml, request_episode
-from navstack.stack import SUPERVISOR, AliveWatcher, HealthWatch, launch_variables, make_supervisor
 from services.monitor.service import CHAIN
 from shared.params import StackParams
 from shared.runtime.clock import TICK_S

@@ -140,8 +140,8 @@ def test_malformed_cdr_is_counted_in_health_and_the_stack_serves_on(stack: Go2St
 
 
 def test_profile_uses_the_go2_params_unless_told_otherwise() -> None:
+    from deploy.stack import launch_variables
     from deploy.supervisor import Supervisor, load_launch
-    from navstack.stack import launch_variables
 
     launch = load_launch("go2")
     default = Supervisor(launch, launch_variables("nav", "tcp/0.0.0.0:7447", None, False), Path("/nonexistent"))

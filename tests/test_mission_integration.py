@@ -15,8 +15,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from deploy.stack import AliveWatcher, launch_variables, make_supervisor
 from navstack.mission import params_toml, request_episode
-from navstack.stack import AliveWatcher, launch_variables, make_supervisor
 from shared.digest import series_digest
 from shared.params import StackParams
 from shared.schemas import EpisodeRequest, Health, StackKeys, decode

@@ -12,8 +12,8 @@ import threading
 import pytest
 import zenoh
 
+from deploy.stack import wait_for_queryable
 from navstack.mission import params_toml, request_episode
-from navstack.stack import wait_for_queryable
 from shared.params import StackParams
 from shared.schemas import (
     Clock,

@@ -60,8 +60,8 @@ import tomli_w
 import zenoh
 from optuna.trial import TrialState
 
+from deploy.stack import connect_endpoint
 from deploy.supervisor import LaunchFile, ProcessSpec, Supervisor
-from navstack.stack import connect_endpoint
 from services.tuner.farm import (
     MAX_ATTEMPTS,
     Assignment,

@@ -46,8 +46,8 @@ from pathlib import Path
 import tomli_w
 import zenoh
 
+from deploy.stack import AliveWatcher, launch_variables
 from deploy.supervisor import LaunchError, Supervisor, load_launch
-from navstack.stack import AliveWatcher, launch_variables
 from services.tuner.farm import (
     EPISODE_GRACE_S,
     FarmError,
