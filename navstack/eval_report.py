@@ -22,17 +22,15 @@ import argparse
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from navstack.eval_plan import Outcome, ParamsSet
 from navstack.pictures import draw_world
 from shared.worlds import Task, World
-
-if TYPE_CHECKING:
-    from navstack.evaluate import Outcome, ParamsSet
 
 PERTURBED_COLUMN = "E4* (perturbed)"
 LOWER_IS_BETTER = {"path_length_m": True, "mpc_solve_ms_mean": True, "time_to_goal_s": True, "success_rate": False}

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from navstack.errors import UsageError
-from navstack.evaluate import load_worlds, parse_params_sets, plan_episodes
+from navstack.eval_plan import load_worlds, parse_params_sets, plan_episodes
 
 BASELINE = Path(__file__).resolve().parents[1] / "params" / "baseline.toml"
 
