@@ -9,7 +9,7 @@ Figures (matplotlib ``Figure`` with the Agg canvas, no pyplot state):
 * ``mpc_cost_<world>.png``: the MPC objective of every accepted plan over the episode's time, on
   a log scale, one panel per task of the trajectory world (E3 when evaluated), one line per set;
 * ``trajectories_<world>.png``: per task, the ground-truth route of the footprint on the known
-  map (:mod:`services.sim.route`), each set's executed path and the LiDAR returns of the static
+  map (:func:`services.sim.api.ground_truth_route`), each set's executed path and the LiDAR returns of the static
   world re-cast along the last set's path;
 * ``trajectories_<world>_perturbed.png``: the same under the perturbed plant, with the
   pedestrian's walk;
@@ -28,8 +28,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from navstack.eval_plan import Outcome, ParamsSet
+from navstack.eval_plan import PERTURBED, Outcome, ParamsSet
 from navstack.pictures import draw_world
+from services.sim.api import ground_truth_route, pedestrian_walk, plant_description, static_returns
+from services.tuner.api import ReportError, baseline_trial, load_study, trial_jobs, write_study_report
 from shared.worlds import Task, World
 
 PERTURBED_COLUMN = "E4* (perturbed)"
@@ -292,25 +294,14 @@ def plot_mpc_cost(
     return _save(figure, path)
 
 
-def _lidar_returns(world: World, task: Task, trajectory: np.ndarray, lidar: Any) -> np.ndarray:
+def _lidar_returns(world: World, task: Task, trajectory: np.ndarray, plant: str) -> np.ndarray:
     """LiDAR returns of the static world (x, y) re-cast at poses every SCAN_SPACING_M of the path."""
-    from services.sim.episode import GROUND_Z_M, MAX_Z_M
-    from services.sim.physics import Simulator
-
     if len(trajectory) == 0:
         return np.zeros((0, 2))
     steps = np.linalg.norm(np.diff(trajectory[:, 1:3], axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(steps)])
     picks = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1] + 1e-9, SCAN_SPACING_M)).clip(0, len(arc) - 1))
-    with Simulator(world, lidar=lidar) as sim:
-        sim.reset(task.model_copy(update={"dynamic": []}), seed=0)
-        clouds = []
-        for i in picks:
-            _, x, y, yaw = trajectory[i]
-            sim.teleport(float(x), float(y), float(yaw))
-            points = sim.scan()
-            clouds.append(points[(points[:, 2] > GROUND_Z_M) & (points[:, 2] <= MAX_Z_M), :2])
-    points = np.vstack(clouds)
+    points = static_returns(world, task, trajectory[picks, 1:4], plant)
     return points[:: max(1, len(points) // MAX_LIDAR_POINTS)]
 
 
@@ -324,24 +315,15 @@ def plot_trajectories(
     path: Path,
 ) -> str:
     """Per task: the ground-truth route on the known map, each set's path, LiDAR returns along the last set's."""
-    from services.sim.plant import crossing_pedestrian, plant_profile
-    from services.sim.route import RouteError, reference_route
-
-    profile = plant_profile(plant)
-    lidar = profile.lidar.model_copy(update={"ground": False, "nonrepetitive": False})
     figure, axes = _grid(len(tasks), (5.0, 5.0 * _aspect(world)))
     for ax, task in zip(axes, tasks, strict=True):
         draw_world(ax, world, task)
-        try:
-            route = reference_route(world, task)
+        route = ground_truth_route(world, task)
+        if route is not None:
             ax.plot(route.points[:, 0], route.points[:, 1], ":", color="0.15", lw=1.3, label="ground-truth route")
-        except RouteError:
-            route = None
-        if profile.pedestrian:
-            walker = crossing_pedestrian(world, task, route)
-            if walker is not None:
-                line = np.asarray(walker.waypoints)
-                ax.plot(line[:, 0], line[:, 1], "-", color="tab:purple", lw=4, alpha=0.5, label="pedestrian walk")
+        line = pedestrian_walk(world, task, plant, route)
+        if line is not None:
+            ax.plot(line[:, 0], line[:, 1], "-", color="tab:purple", lw=4, alpha=0.5, label="pedestrian walk")
         last: np.ndarray | None = None
         extent = [np.asarray([task.start[:2], *task.goals], dtype=float)]
         if route is not None:
@@ -358,7 +340,7 @@ def plot_trajectories(
                     last = trajectory
                     extent.append(trajectory[:, 1:3])
         if last is not None:
-            points = _lidar_returns(world, task, last, lidar)
+            points = _lidar_returns(world, task, last, plant)
             if len(points):
                 ax.scatter(points[:, 0], points[:, 1], s=0.5, color="goldenrod", zorder=1, label="LiDAR returns")
         _zoom(ax, world, np.vstack(extent))
@@ -390,13 +372,7 @@ def _aspect(world: World) -> float:
 
 
 def _study_section(out: Path, args: argparse.Namespace, base: ParamsSet) -> list[str]:
-    import optuna
-
-    from services.tuner.report import ReportError, write_study_report
-    from services.tuner.tuner import open_storage
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.load_study(study_name=args.study, storage=open_storage(args.storage))
+    study = load_study(args.study, args.storage)
     try:
         summary = write_study_report(study, out / "study", base.params)
     except ReportError as error:
@@ -427,10 +403,7 @@ def score_terms(study: Any) -> list[str]:
     """The eq. 19 terms of the baseline trial and the best trial, averaged over the study's
     scenarios: what the tuning could see. A term at 1.0 for both carries no signal (a saturated
     time term cannot reward a faster robot)."""
-    from services.tuner.space import BASELINE_ATTR
-    from services.tuner.tuner import JOB_ATTR_PREFIX
-
-    baseline = next((t for t in study.trials if t.user_attrs.get(BASELINE_ATTR) and t.value is not None), None)
+    baseline = baseline_trial(study)
     if baseline is None:
         return []
     rows = []
@@ -438,7 +411,7 @@ def score_terms(study: Any) -> list[str]:
         (f"baseline (trial {baseline.number})", baseline),
         (f"best (trial {study.best_trial.number})", study.best_trial),
     ):
-        jobs = [v for k, v in trial.user_attrs.items() if k.startswith(JOB_ATTR_PREFIX)]
+        jobs = trial_jobs(trial)
         rows.append((label, {term: float(np.mean([job[term] for job in jobs])) for term in (*SCORE_TERMS, "score")}))
     (_, first), (_, best) = rows
     lines = [
@@ -476,8 +449,6 @@ def write_report(
 
     ``worlds``: the single-world columns by name (a family of generated worlds has no figures).
     """
-    from services.sim.plant import PLANTS, crossing_pedestrian
-
     config = results["config"]
     names = [s.name for s in sets]
     seed = config["seeds"][0]
@@ -523,11 +494,11 @@ def write_report(
     if perturbed is not None:
         world = perturbed
         tasks = world.suite(config["suite"])
-        bare = [t.name for t in tasks if crossing_pedestrian(world, t) is None]
+        bare = [t.name for t in tasks if pedestrian_walk(world, t, PERTURBED) is None]
         lines += [
             "",
             f"{PERTURBED_COLUMN}: successes of the {world.name} tasks under the perturbed plant "
-            f"({PLANTS['perturbed'].description})" + (f"; no pedestrian fits on {', '.join(bare)}." if bare else "."),
+            f"({plant_description(PERTURBED)})" + (f"; no pedestrian fits on {', '.join(bare)}." if bare else "."),
         ]
         figures.append(
             (

@@ -38,7 +38,6 @@ import json
 import math
 import shlex
 import signal
-import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -48,6 +47,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from deploy.stack import free_loopback_endpoint
 from navstack.errors import UsageError
 from navstack.eval_plan import (
     NOMINAL,
@@ -61,9 +61,11 @@ from navstack.eval_plan import (
 )
 from navstack.eval_report import write_report
 from navstack.mission import result_figures, safety_summary
-from services.tuner.farm import Assignment, Dispatcher, Job, JobKey
+from services.tuner.api import study_names
+from services.tuner.farm import Assignment, Dispatcher, FarmError, Job, JobKey
 from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
+from services.tuner.tuner import format_duration, local_workers, open_farm_session_at
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
 
@@ -138,8 +140,6 @@ class FarmRun(FarmClient):
         )
 
     def _status(self, started: float) -> str:
-        from services.tuner.tuner import format_duration
-
         done, total = len(self.outcomes), len(self.episodes)
         elapsed = time.monotonic() - started
         eta = elapsed / done * (total - done) if done else math.inf
@@ -279,18 +279,9 @@ def build_results(
 # --- the command ---------------------------------------------------------------------------------
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
-
-
 def _check_study(study: str, storage: str) -> None:
-    from services.tuner.farm import FarmError
-    from services.tuner.tuner import open_storage
-
     try:
-        names = {s.study_name for s in open_storage(storage).get_all_studies()}
+        names = study_names(storage)
     except FarmError as error:
         raise UsageError(str(error)) from None
     if study not in names:
@@ -299,9 +290,6 @@ def _check_study(study: str, storage: str) -> None:
 
 def eval_command(args: argparse.Namespace) -> int:
     """``navstack eval``: run the episodes, write results.json, report.md and the figures."""
-    from services.tuner.farm import FarmError
-    from services.tuner.tuner import local_workers, open_farm_session_at
-
     sets = parse_params_sets(args.params)
     worlds = load_worlds(args.worlds, args.suite)
     perturbed = load_worlds(args.perturbed, args.suite)[0] if args.perturbed else None
@@ -317,7 +305,7 @@ def eval_command(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
-    endpoint = args.connect or _free_endpoint()
+    endpoint = args.connect or free_loopback_endpoint()
     try:
         session = open_farm_session_at(endpoint, serve=not args.connect, config_file=args.zenoh_config)
     except FarmError as error:
