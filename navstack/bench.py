@@ -6,33 +6,28 @@ import argparse
 import json
 
 from navstack.errors import UsageError
+from navstack.foxglove_bench import bench_foxglove
+from services.mapper.bench import bench_grid
+from services.mpc.bench import bench_mpc
+from services.sim.bench import bench_sim, scripted_scans
 from shared.worlds import WorldError, load_world
 
 
 def bench(args: argparse.Namespace) -> int:
     if args.bench == "sim":
-        from services.sim.tools import bench_sim
-
         try:
             figures = bench_sim(world=args.world)
         except WorldError as error:
             raise UsageError(str(error)) from None
     elif args.bench == "grid":
-        from services.mapper.bench import bench_grid
-        from services.sim.tools import scripted_scans
-
         try:
             world = load_world(args.world)
         except WorldError as error:
             raise UsageError(str(error)) from None
         figures = bench_grid(world.name, scripted_scans(world))
     elif args.bench == "foxglove":
-        from navstack.foxglove_bench import bench_foxglove
-
         figures = bench_foxglove(args.world, args.task, args.rounds)
     else:
-        from services.mpc.bench import bench_mpc
-
         figures = bench_mpc(json_out=None)
     print(json.dumps(figures, indent=2))
     if args.json:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from navstack.errors import NoStackError, UsageError
+from services.tuner.farm import FarmError
 from shared.geometry import parse_pose
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
 
@@ -413,7 +414,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _farm(handler: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """The farm's own error type (one line) as a usage error."""
-    from services.tuner.farm import FarmError
 
     def run(args: argparse.Namespace) -> int:
         try:
@@ -425,6 +425,9 @@ def _farm(handler: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 def _handler(args: argparse.Namespace) -> Callable[[argparse.Namespace], int]:
+    # Each subcommand's module is imported only when it runs: between them they load heavy
+    # dependencies (optuna, matplotlib, casadi, pybullet, the Foxglove SDK) that a quick
+    # ``navstack status``, ``goal`` or ``--help`` should not wait for.
     if args.command == "up":
         from navstack.up import up
 

@@ -69,6 +69,7 @@ from foxglove.messages import (
     Vector3,
 )
 
+from navstack.stack import client_session
 from navstack.topics import model_of, topic_models
 from shared.footprint import Footprint
 from shared.schemas import (
@@ -475,8 +476,6 @@ def open_bridge(args: Any, keys: StackKeys, footprint: Footprint, connect: str) 
     record: Path | None = getattr(args, "record", None)
     if record is None and args.foxglove is None:
         return None
-    from navstack.stack import client_session
-
     secrets: Path | None = getattr(args, "secrets", None)  # navstack up/run --secrets: log in as foxglove
     config = args.foxglove_zenoh_config or (secrets / "stack" / "foxglove.json5" if secrets else None)
     bridge = FoxgloveBridge(client_session(connect, config), keys, footprint)

@@ -329,12 +329,12 @@ def run(args: argparse.Namespace) -> int:
             )
             return 1
         if args.record or args.foxglove is not None:
-            from navstack.foxglove_bridge import open_bridge
+            from navstack.foxglove_bridge import open_bridge  # the Foxglove SDK, only with --record/--foxglove
 
             recorder = open_bridge(args, keys, params.robot.footprint(), connect_endpoint(zenoh_listen))
         snapshots = None
         if args.png:
-            from navstack.pictures import Snapshots
+            from navstack.pictures import Snapshots  # matplotlib, only with --png
 
             snapshots = Snapshots(session, keys)
         progress = Progress(session, keys, sys.stderr.isatty())
@@ -389,7 +389,7 @@ def run(args: argparse.Namespace) -> int:
                 final=True,
             )
             if snapshots is not None:
-                from navstack.pictures import draw_task
+                from navstack.pictures import draw_task  # matplotlib, only with --png
 
                 args.png.mkdir(parents=True, exist_ok=True)
                 draw_task(world, task, result, snapshots, args.png / f"{world.name}_{task.name}.png")

@@ -28,6 +28,7 @@ from navstack.errors import NoStackError, UsageError
 from navstack.stack import monitor_session
 from shared.params import ParamsError, load_params
 from shared.schemas import StackKeys
+from shared.worlds import WorldError, load_world
 
 STATUS_PERIOD_S = 5.0
 
@@ -41,8 +42,6 @@ def up(args: argparse.Namespace) -> int:
             args.namespace, args.zenoh_listen, args.params, args.realtime, args.world, live_start, secrets=args.secrets
         )
         if args.world:
-            from shared.worlds import WorldError, load_world
-
             try:
                 load_world(args.world)
             except WorldError as error:
@@ -67,7 +66,7 @@ def up(args: argparse.Namespace) -> int:
         keys = StackKeys(args.namespace)
         bridge = None
         if args.foxglove is not None:
-            from navstack.foxglove_bridge import open_bridge
+            from navstack.foxglove_bridge import open_bridge  # the Foxglove SDK, only with --foxglove
 
             bridge = open_bridge(args, keys, footprint, connect_endpoint(args.zenoh_listen))
         guard = HealthWatch(session, keys, supervisor)

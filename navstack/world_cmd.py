@@ -10,6 +10,7 @@ from typing import Any
 import tomli_w
 
 from navstack.errors import UsageError
+from services.sim.tools import world_info, world_show
 from shared.worlds import WorldError, clutter, parse_world
 
 
@@ -70,8 +71,6 @@ def generate(args: argparse.Namespace) -> int:
 
 
 def world(args: argparse.Namespace) -> int:
-    from services.sim.tools import world_info, world_show
-
     if args.world_command == "generate":
         return generate(args)
     try:

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 from services.mapper.bench import bench_grid
-from services.sim.tools import scripted_scans
+from services.sim.bench import scripted_scans
 from shared.worlds import load_world
 
 

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.sim.tools import bench_sim, bottleneck_clearance, clearance_map, polygon_distance, world_info, world_show
+from services.sim.bench import bench_sim
+from services.sim.tools import bottleneck_clearance, clearance_map, polygon_distance, world_info, world_show
 from shared.worlds import Box, Cylinder, World
 
 

@@ -1,7 +1,7 @@
 """``navstack bench grid``: the occupancy grid's cost per scan, its variants side by side.
 
 The same scans (the sim's LiDAR on a world's first task, the robot driving a scripted arc, a scan
-every 0.1 s: ``services.sim.tools.scripted_scans``, which ``navstack bench grid`` passes in) go
+every 0.1 s: ``services.sim.bench.scripted_scans``, which ``navstack bench grid`` passes in) go
 through three mappings: ``scan_only`` (each scan alone, returns joined by
 distance only: the grid as the paper builds it, plus our thin-wall fix), ``bearing_bridging``
 (far grazing returns joined by bearing too) and ``default`` (also the remembered returns of the
@@ -37,7 +37,7 @@ def bench_grid(world: str, scans: Sequence[Scan]) -> dict[str, Any]:
     """Median and p90 [ms] of filter + memory + grid per scan for each variant, and ratios.
 
     ``scans``: (stamp [s], robot xy [m], world-frame cloud (N, 3)) in time order, as
-    ``services.sim.tools.scripted_scans`` records them on ``world``.
+    ``services.sim.bench.scripted_scans`` records them on ``world``.
     """
     figures: dict[str, Any] = {"world": world, "scans": len(scans), "variants": {}}
     for name, params in _variants().items():

@@ -1,4 +1,4 @@
-"""World inspection and simulator benchmarks behind ``navstack world info|show`` and ``bench sim``.
+"""World inspection behind ``navstack world info|show`` (the benchmarks are in :mod:`services.sim.bench`).
 
 Free space is summarised on a clearance map: for every cell centre of a regular grid over the
 world bounds, the exact ground-plane distance to the nearest obstacle footprint (the convex hull
@@ -11,8 +11,6 @@ width of the narrowest opening the route must pass.
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,7 +185,7 @@ def world_info(ref: str | Path | World) -> dict[str, Any]:
 
 def world_show(ref: str | Path | World, png: Path, suite: str = "all") -> Path:
     """Top-down drawing of the world: obstacles by height, dynamic paths, spawns, starts, goal order."""
-    import matplotlib
+    import matplotlib  # heavy, and only ``world show`` draws: ``world info`` never loads it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -237,7 +235,7 @@ def world_show(ref: str | Path | World, png: Path, suite: str = "all") -> Path:
 
 
 def _draw_dynamic(ax: Any, d: Any, color: Any) -> None:
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Polygon  # loaded by world_show, the only caller (see there)
 
     pts = np.asarray(d.waypoints)
     solid = d.solid_at(d.waypoints[0])
@@ -247,110 +245,3 @@ def _draw_dynamic(ax: Any, d: Any, color: Any) -> None:
     ax.annotate(
         f"t>={d.t_appear:g}s", tuple(pts[0]), fontsize=6, color=color, xytext=(4, 4), textcoords="offset points"
     )
-
-
-def _percentile_ms(samples: list[float], q: float) -> float:
-    return round(float(np.percentile(np.asarray(samples) * 1e3, q)), 3)
-
-
-def scripted_scans(
-    world: World, seconds: float = 10.0, seed: int = 0
-) -> list[tuple[float, tuple[float, float], np.ndarray]]:
-    """The scans of ``navstack bench grid``: (stamp [s], robot xy [m], world-frame cloud (N, 3)).
-
-    The robot starts at the world's first task (an ad-hoc task at the origin without one) and
-    drives a slow arc, reset on collision, with a LiDAR scan every 0.1 s for ``seconds``.
-    """
-    from services.sim.physics import Simulator  # pybullet: heavy, and world info/show never need it
-
-    task = world.tasks[0] if world.tasks else world.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
-    scans: list[tuple[float, tuple[float, float], np.ndarray]] = []
-    with Simulator(world, seed=seed) as sim:
-        sim.reset(task)
-        dt = 0.1
-        for k in range(int(round(seconds / dt))):
-            if sim.step((0.4, 0.0, 0.25), dt):
-                sim.reset(task)
-            scans.append((k * dt, (sim.state.x, sim.state.y), sim.scan()))
-    return scans
-
-
-def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt: float = 0.02) -> dict[str, Any]:
-    """Time LiDAR scans and sim stepping on a world's first task (no stack, a scripted command).
-
-    The robot drives a slow arc (reset on collision) for ``seconds`` of sim time at ``dt`` with a
-    scan every 0.1 s (10 Hz): ``real_time_factor`` is sim time over wall time of that loop. The
-    same pattern is then cast from the start pose against the merged mesh and against the solids
-    as separate primitive bodies (a client of their own, no mask), with 0 (all cores) and 1 threads.
-    """
-    import pybullet as p
-
-    from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
-    from services.sim.physics import RobotConfig, Simulator
-
-    w = load_world(world)
-    task = w.tasks[0] if w.tasks else w.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
-    lidar = LidarConfig()
-    with Simulator(w, RobotConfig(), lidar, seed=seed) as sim:
-        sim.reset(task)
-        scan_times: list[float] = []
-        step_times: list[float] = []
-        points: list[int] = []
-        steps = int(round(seconds / dt))
-        per_scan = max(1, int(round(0.1 / dt)))
-        wall0 = time.perf_counter()
-        for k in range(steps):
-            t0 = time.perf_counter()
-            if sim.step((0.4, 0.0, 0.25), dt):
-                sim.reset(task)
-            step_times.append(time.perf_counter() - t0)
-            if k % per_scan == 0:
-                t0 = time.perf_counter()
-                points.append(len(sim.scan()))
-                scan_times.append(time.perf_counter() - t0)
-        wall = time.perf_counter() - wall0
-        clearance_times = []
-        for _ in range(50):
-            t0 = time.perf_counter()
-            sim.clearance()
-            clearance_times.append(time.perf_counter() - t0)
-        triangles = sim.mesh_triangles
-    variants: dict[str, dict[str, float]] = {}
-    for scene in ("merged_mesh", "separate_bodies"):
-        client = p.connect(p.DIRECT)
-        try:
-            if scene == "merged_mesh":
-                add_merged_mesh(client, w.solids())
-            else:
-                for solid in w.solids():
-                    primitive_body(client, solid)
-            caster = Lidar(lidar, client, np.random.default_rng(seed))
-            for threads in (0, 1):
-                samples = []
-                for _ in range(20):
-                    t0 = time.perf_counter()
-                    caster.scan(*task.start, num_threads=threads)
-                    samples.append(time.perf_counter() - t0)
-                variants[f"{scene}_threads{threads}"] = {
-                    "median_ms": _percentile_ms(samples, 50),
-                    "p90_ms": _percentile_ms(samples, 90),
-                }
-        finally:
-            p.disconnect(physicsClientId=client)
-    return {
-        "world": w.name,
-        "task": task.name,
-        "lidar_rays": lidar.n_rays,
-        "static_solids": len(w.solids()),
-        "mesh_triangles": triangles,
-        "dt_s": dt,
-        "scan_ms_median": _percentile_ms(scan_times, 50),
-        "scan_ms_p90": _percentile_ms(scan_times, 90),
-        "points_per_scan_median": statistics.median(points),
-        "step_ms_median": _percentile_ms(step_times, 50),
-        "clearance_ms_median": _percentile_ms(clearance_times, 50),
-        "sim_seconds": round(steps * dt, 6),
-        "wall_seconds": round(wall, 3),
-        "real_time_factor": round(steps * dt / wall, 2),
-        "scan_variants": variants,
-    }

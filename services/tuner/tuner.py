@@ -93,6 +93,8 @@ from shared.params import TUNABLE_NAMES, ParamsError, StackParams, load_params
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
+from shared.worlds import WorldError, select_tasks
+from shared.worlds.clutter import is_evaluation_world
 
 JOB_ATTR_PREFIX = "job:"  # user attribute of one scored scenario: "job:<world>/<task>"
 RERUN_OF_ATTR = "rerun_of"  # user attribute of a trial re-queued from one left RUNNING
@@ -116,9 +118,6 @@ class Scenario:
 
 def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
     """The scenarios of ``suite`` (``world`` None: the tuning worlds E1 and E2)."""
-    from shared.worlds import WorldError, select_tasks
-    from shared.worlds.clutter import is_evaluation_world
-
     try:
         pairs = select_tasks(world, suite)
     except WorldError as error:

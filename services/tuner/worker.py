@@ -61,6 +61,7 @@ from shared.params import ParamsError, StackParams, parse_params
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeRequest, EpisodeResult, JobResult, MessageError, StackKeys, decode, encode
 from shared.schemas.messages import TuningJob
+from shared.worlds import load_world
 
 log = logging.getLogger("navstack.worker")
 READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted ...
@@ -139,8 +140,6 @@ def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float)
 
 @lru_cache(maxsize=64)
 def _time_budget_s(world: str, task: str) -> float:
-    from shared.worlds import load_world
-
     return float(load_world(world).task(task).time_budget_s)
 
 
