@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from shared.footprint import Footprint
 
-# Search bounds of the 11 tunable parameters (REFERENCE_NOTES section 1, the authors' bounds).
+# Search bounds of the 11 tunable parameters: the ones the paper's authors used or documented.
 # log=True marks ranges that span more than a decade: the tuner samples those in log space.
 TUNABLE_BOUNDS: dict[str, tuple[float, float, bool]] = {
     "Q_x": (50.0, 500.0, False),

@@ -15,7 +15,6 @@ from services.planner.astar import (
     local_target,
     nearest_free,
     path_blocked,
-    path_cost,
     resample_and_smooth,
 )
 from shared.grid import OccupancyGrid
@@ -53,6 +52,15 @@ def reference_costs(grid: OccupancyGrid, start: tuple[int, int]) -> np.ndarray:
     return dijkstra(graph, directed=True, indices=start[1] * nx + start[0]).reshape(ny, nx)
 
 
+def path_cost(grid: OccupancyGrid, path: list[tuple[int, int]]) -> float:
+    """The eq. 8 cost of a cell path, summed over its moves as reference_costs weighs them."""
+    total = 0.0
+    for (x0, y0), (x1, y1) in zip(path, path[1:], strict=False):
+        c_move = math.sqrt(2) if x0 != x1 and y0 != y1 else 1.0
+        total += c_move * grid.resolution * (1 + W_OBS * float(grid.prob[y1, x1]))
+    return total
+
+
 def check_path(grid: OccupancyGrid, path: list[tuple[int, int]], start, goal) -> None:
     assert path[0] == start and path[-1] == goal
     for (x0, y0), (x1, y1) in zip(path, path[1:], strict=False):
@@ -77,7 +85,7 @@ def test_astar_cost_equals_scipy_dijkstra_on_random_grids() -> None:
             else:
                 assert path is not None
                 check_path(grid, path, start, goal)
-                assert path_cost(grid, path, W_OBS) == pytest.approx(costs[gy, gx], rel=1e-9)
+                assert path_cost(grid, path) == pytest.approx(costs[gy, gx], rel=1e-9)
                 reachable += 1
     assert reachable > 50 and unreachable > 20  # both branches really exercised
 

@@ -205,14 +205,6 @@ def astar(
     return path
 
 
-def path_cost(grid: OccupancyGrid, path: list[Cell], w_obs: float) -> float:
-    """The eq. 8 cost of a cell path (sum over its moves)."""
-    total = 0.0
-    for (x0, y0), (x1, y1) in zip(path, path[1:], strict=False):
-        total += step_cost(grid.resolution, w_obs, float(grid.prob[y1, x1]), x0 != x1 and y0 != y1)
-    return total
-
-
 def _resample(points: NDArray[np.float64], ds: float) -> NDArray[np.float64]:
     """Points at uniform arc-length spacing <= ds along the polyline, endpoints kept."""
     keep = np.ones(len(points), dtype=bool)

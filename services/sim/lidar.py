@@ -7,10 +7,10 @@ an azimuth step each scan, so successive scans fill the gaps as the L1's non-rep
 does. Returns get Gaussian range noise and random dropout; rays that hit nothing are dropped.
 The ground (z = 0) is intersected analytically, not as a body.
 
-Speed (REFERENCE_NOTES section 6 and ``bench_sim``): rays against one merged concave triangle
-mesh are much cheaper than rays against many primitive bodies, and a ``collisionFilterMask``
-roughly doubles the cost of a batch, so the LiDAR gets a pybullet client of its own that holds
-only the merged mesh of the static solids (:func:`add_merged_mesh`) and the few dynamic bodies,
+Speed (measured with ``navstack bench sim``, :func:`services.sim.bench.bench_sim`): rays against
+one merged concave triangle mesh are much cheaper than rays against many primitive bodies, and a
+``collisionFilterMask`` roughly doubles the cost of a batch, so the LiDAR gets a pybullet client
+of its own that holds only the merged mesh of the static solids (:func:`add_merged_mesh`) and the few dynamic bodies,
 and casts without a mask. Batches are capped at 16,383 rays because a batch of exactly 16,384
 silently loses results.
 """

@@ -135,10 +135,6 @@ class StackKeys:
 FARM_WORKERS = "farm/workers"
 
 
-def farm_worker(worker_id: str) -> str:
-    return f"{FARM_WORKERS}/{check_namespace(worker_id)}"
-
-
 def farm_slot_jobs(worker_id: str, slot: int) -> str:
     """Queryable of one worker slot: a TuningJob in, a JobResult out."""
     return f"farm/jobs/{check_namespace(worker_id)}/{slot}"
