@@ -274,7 +274,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune = sub.add_parser("tune", help="Bayesian tuning of the MPC weights over a farm of sim+stack workers")
     _add_study(tune, required=False)  # required by the tuning run, checked there (report has its own)
     tune.add_argument("--trials", type=_positive_int, help="finish when the study holds this many COMPLETE trials")
-    tune.add_argument("--suite", default="train", help="task suite of the worlds (default train: E1+E2)")
+    tune.add_argument(
+        "--suite",
+        default="train",
+        help="task suite of the worlds (default train: E1+E2), or a train set (train+clutter: E1+E2 train "
+        "and clutter-train seeds 100-107); the clutter evaluation seeds and E3 are refused",
+    )
     tune.add_argument("--world", help="one world instead of the tuning worlds (default: E1+E2)")
     tune.add_argument("--seed", type=_positive_int, default=0, help="sampler and episode seed (default 0)")
     tune.add_argument(

@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 from navstack.eval_plan import PERTURBED, Outcome, ParamsSet
 from navstack.pictures import draw_world
 from services.sim.api import ground_truth_route, pedestrian_walk, plant_description, static_returns
-from services.tuner.api import ReportError, baseline_trial, load_study, trial_jobs, write_study_report
+from services.tuner.api import ReportError, load_study, write_study_report
 from shared.worlds import Task, World
 
 PERTURBED_COLUMN = "E4* (perturbed)"
@@ -389,51 +389,104 @@ def _study_section(out: Path, args: argparse.Namespace, base: ParamsSet) -> list
     ]
     sensitivity = summary["sensitivity"]
     if sensitivity["status"] == "ok":
-        lines.append(f"![GP sensitivity](study/{sensitivity['figure']})")
+        gp, fanova = sensitivity["gp_inverse_length_scale"], sensitivity["fanova_importance"]
+        ranked = sorted(gp, key=lambda name: -gp[name])
+        lines += [
+            f"![GP sensitivity](study/{sensitivity['figure']})",
+            "",
+            f"Sensitivity over {sensitivity['n_points']} complete trials, each a share summing to 1: the GP's "
+            "normalised inverse length scale (eq. 22, ARD Matern 5/2) and Optuna's fANOVA importance.",
+            "",
+            "| parameter | GP | fANOVA |",
+            "|---|---|---|",
+            *(f"| {name} | {gp[name]:.3f} | {fanova.get(name, 0.0):.3f} |" for name in ranked),
+        ]
     else:
         lines.append(f"No sensitivity chart: {sensitivity['reason']}.")
-    return lines + score_terms(study)
+    return lines + score_terms(summary.get("score_terms"))
 
 
 SCORE_TERMS = ("eta", "smoothness", "obstacle", "tau")  # eq. 19's terms of a successful episode
 TERM_MEANING = {"eta": "path efficiency", "smoothness": "command smoothness", "obstacle": "clearance", "tau": "time"}
+T_REF_MEANING = {
+    "paper": "the paper's T_ref = d0 / 0.5 m/s (eq. 19 as published)",
+    "route": "T_ref = the ground-truth route length / v_max (the clutter metric's T_opt)",
+}
 
 
-def score_terms(study: Any) -> list[str]:
-    """The eq. 19 terms of the baseline trial and the best trial, averaged over the study's
-    scenarios: what the tuning could see. A term at 1.0 for both carries no signal (a saturated
-    time term cannot reward a faster robot)."""
-    baseline = baseline_trial(study)
-    if baseline is None:
+def _share(value: float | None) -> str:
+    return "-" if value is None else f"{100.0 * value:.0f}%"
+
+
+def score_terms(terms: dict[str, Any] | None) -> list[str]:
+    """What the tuning could see, from the study report's ``score_terms``
+    (:func:`services.tuner.terms.terms_summary`): eq. 19's terms of the baseline and the best
+    trial with the share of reached scenarios at each term's bound, the terms' saturation over the
+    whole study, and theta_0's gap to the best achievable score, split by term and by part of the
+    train set. A term at its bound everywhere carries no signal (a saturated time term cannot
+    reward a faster robot)."""
+    if terms is None:
         return []
-    rows = []
-    for label, trial in (
-        (f"baseline (trial {baseline.number})", baseline),
-        (f"best (trial {study.best_trial.number})", study.best_trial),
-    ):
-        jobs = trial_jobs(trial)
-        rows.append((label, {term: float(np.mean([job[term] for job in jobs])) for term in (*SCORE_TERMS, "score")}))
-    (_, first), (_, best) = rows
+    rows = [("baseline", terms["baseline"]), ("best", terms["best"])]
+    header = " | ".join(f"{t} ({TERM_MEANING[t]})" for t in SCORE_TERMS)
     lines = [
         "",
-        "Score terms (eq. 19) on the tuning scenarios, mean over the scenarios:",
+        f"Score terms (eq. 19) on the tuning scenarios; tau with {T_REF_MEANING.get(terms['t_ref'], terms['t_ref'])}. "
+        "Mean over the reached scenarios, with the share of them where the term is at its bound 1:",
         "",
-        "| Trial | " + " | ".join(f"{t} ({TERM_MEANING[t]})" for t in SCORE_TERMS) + " | J_s |",
-        "|---|" + "---|" * (len(SCORE_TERMS) + 1),
-        *(f"| {label} | " + " | ".join(f"{v[t]:.4f}" for t in (*SCORE_TERMS, "score")) + " |" for label, v in rows),
-        "",
+        f"| Trial | J | reached | {header} | tau with the paper's T_ref at 1 |",
+        "|---|" + "---|" * (len(SCORE_TERMS) + 3),
     ]
-    saturated = [t for t in SCORE_TERMS if first[t] == 1.0 and best[t] == 1.0]
-    moves = sorted(((best[t] - first[t], t) for t in SCORE_TERMS if t not in saturated), reverse=True)
-    sentence = "The best trial gains on " + ", ".join(f"{t} ({d:+.4f})" for d, t in moves if d > 0) if moves else ""
-    if any(d < 0 for d, _ in moves):
-        sentence += "; it gives up " + ", ".join(f"{t} ({d:+.4f})" for d, t in moves if d < 0)
-    if saturated:
-        sentence += (
-            f"{'; ' if sentence else ''}{', '.join(f'{t} ({TERM_MEANING[t]})' for t in saturated)} is 1.0 for "
-            "both on every scenario, so the score could not tell the two apart on it"
+    for label, row in rows:
+        means, bound = row["mean_reached"], row["at_bound"]
+        cells = [f"{_num(means[t], 4)} ({_share(bound[t])} at 1)" for t in SCORE_TERMS]
+        lines.append(
+            f"| {label} (trial {row['number']}) | {_num(row['value'], 4)} | {row['reached']}/{row['scenarios']} | "
+            + " | ".join(cells)
+            + f" | {_share(bound['tau_paper'])} |"
         )
-    return lines + ([sentence[0].upper() + sentence[1:] + "."] if sentence else [])
+    study = terms["study_at_bound"]
+    saturated = [t for t in SCORE_TERMS if study[t] is not None and study[t] >= 0.95]
+    lines += [
+        "",
+        f"Over all {terms['study_scenarios']} scored scenarios of the study's complete trials "
+        f"({terms['study_reached']} reached), the share at the bound: "
+        + ", ".join(f"{t} {_share(study[t])}" for t in SCORE_TERMS)
+        + (f"; tau with the paper's T_ref {_share(study['tau_paper'])}" if study["tau_paper"] is not None else "")
+        + ". "
+        + (
+            f"{', '.join(saturated)} {'is' if len(saturated) == 1 else 'are'} at the bound on at least 95% of them: "
+            "the score can hardly tell trials apart on it."
+            if saturated
+            else "No term is at its bound on 95% of them or more: every term can tell trials apart."
+        ),
+    ]
+    base = terms["baseline"]
+    room = base["headroom"]
+    if room["score"] is not None:
+        split = room["split"]
+        groups = base["groups"].items()
+        parts = ", ".join(f"{n} {_num(g['score'], 4)} ({g['reached']}/{g['scenarios']} reached)" for n, g in groups)
+        lines += [
+            "",
+            f"Headroom of theta_0 (trial {base['number']}): J = {room['score']:.4f} against the best achievable 1.0 "
+            "(every scenario reached with every term at 1; tau = 1 is the route driven at v_max), a gap of "
+            f"{room['gap']:.4f} = failures {split['failures']:.4f} + "
+            + " + ".join(f"{t} {split[t]:.4f}" for t in SCORE_TERMS)
+            + f" (weights: {terms['weights']}). By part of the train set: {parts}.",
+        ]
+    first, best = base["mean_reached"], terms["best"]["mean_reached"]
+    moves = sorted(
+        ((best[t] - first[t], t) for t in SCORE_TERMS if first[t] is not None and best[t] is not None), reverse=True
+    )
+    gains = [f"{t} ({d:+.4f})" for d, t in moves if d > 0]
+    losses = [f"{t} ({d:+.4f})" for d, t in moves if d < 0]
+    if gains or losses:
+        sentence = "On the reached scenarios the best trial "
+        sentence += f"gains on {', '.join(gains)}" if gains else "gains nothing"
+        sentence += f"; it gives up {', '.join(losses)}." if losses else "."
+        lines += ["", sentence]
+    return lines
 
 
 def write_report(

@@ -227,8 +227,29 @@ class MonitorParams(_Section):
     )
 
 
+TimeReference = Literal["paper", "route"]
+
+
+class ScoreParams(_Section):
+    """How the offline tuner scores an episode (``services/tuner/score.py``); no service reads it.
+
+    ``t_ref`` is the reference time of the time term tau = min(1, T_ref / T) of eq. 19:
+
+    * ``paper``: the paper's T_ref = d0 / 0.5 m/s. The robot drives faster than 0.5 m/s wherever
+      it can, so tau is 1 on every tuning task and the score cannot reward speed.
+    * ``route``: the sim's ground-truth route length over ``limits.vx_max``, the T_opt of the
+      clutter metric (the task's ``reference_route_m`` on generated worlds, else the route of
+      ``services/sim/route.py``): only a robot driving that route at full speed all the way gets
+      tau near 1, so tau measures how close the robot comes to it.
+    """
+
+    t_ref: TimeReference = Field(
+        "paper", description="reference time of tau: paper (d0 / 0.5 m/s) or route (route length / vx_max)"
+    )
+
+
 class StackParams(_Section):
-    """Everything a stack instance reads from its params file."""
+    """Everything a stack instance reads from its params file (``[score]``: only the tuner)."""
 
     mpc: MpcParams = MpcParams()
     grid: GridParams = GridParams()
@@ -238,6 +259,7 @@ class StackParams(_Section):
     limits: RobotLimits = RobotLimits()
     robot: RobotParams = RobotParams()
     monitor: MonitorParams = MonitorParams()
+    score: ScoreParams = ScoreParams()
 
     @model_validator(mode="before")
     @classmethod

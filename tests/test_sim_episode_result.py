@@ -1,6 +1,7 @@
 """The sim process's episode result on a clutter world: clearance, clutter metric and the recoveries
-it counts. The test drives a real sim process over Zenoh as a scripted stack would: Ready for every
-service, a plan every MPC tick, a straight command every tick, and RecoveryEvents along the way."""
+it counts, and the ground-truth route length it reports on a clutter and a shipped world. The
+test drives a real sim process over Zenoh as a scripted stack would: Ready for every service, a
+plan every MPC tick, a straight command every tick, and RecoveryEvents along the way."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import zenoh
 
 from deploy.stack import wait_for_queryable
 from navstack.mission import params_toml, request_episode
+from services.sim.api import ground_truth_route
 from shared.params import StackParams
 from shared.schemas import (
     Clock,
@@ -29,6 +31,7 @@ from shared.schemas import (
     encode,
 )
 from shared.schemas.keys import STACK_SERVICES
+from shared.worlds import load_world
 from tests.conftest import REPO, peer
 
 RECOVERY_TICKS = (10, 20, 30)
@@ -100,6 +103,9 @@ def test_clutter_episode_reports_clearance_metric_and_the_episodes_recoveries(en
         assert wait_for_queryable(session, keys.episode_run, 90.0), "the sim's episode queryable never appeared"
         request = EpisodeRequest(world="clutter-0", task="cross", params_toml=params_toml(StackParams()))
         result = request_episode(session, keys, request, 240.0)
+        # a shipped world has no proven route: the sim reports its own ground-truth route
+        request = EpisodeRequest(world="E1", task="e1_straight", params_toml=params_toml(StackParams()))
+        shipped = request_episode(session, keys, request, 240.0)
     finally:
         stack.stop.set()
         session.close()
@@ -113,3 +119,8 @@ def test_clutter_episode_reports_clearance_metric_and_the_episodes_recoveries(en
     assert result.time_to_goal_s is not None and result.time_to_goal_s < 20.0
     # the straight line passes its posts with the proof's room or more, and nothing touches
     assert result.min_clearance_m is not None and 0.05 < result.min_clearance_m < 1.0
+    # the tuner's route time reference: the proven route's length here, the footprint route on E1
+    assert result.route_m == load_world("clutter-0").task("cross").reference_route_m == pytest.approx(10.0)
+    world = load_world("E1")
+    route = ground_truth_route(world, world.task("e1_straight"))
+    assert route is not None and shipped.route_m == pytest.approx(route.length) and shipped.route_m >= 10.0

@@ -15,6 +15,7 @@ from services.tuner.score import (
     aggregate,
     mean_jerk,
     obstacle_score,
+    route_reference_time,
     scenario_score,
 )
 
@@ -64,6 +65,20 @@ def test_reached_branch_hand_computed() -> None:
     assert b.obstacle == pytest.approx(O_SCANS)
     assert b.score == pytest.approx(0.35 + 0.2 * 0.8 + 0.15 * S_COMMANDS + 0.2 * O_SCANS + 0.1 * 0.8)
     assert b.score == pytest.approx(0.7771978701)
+
+
+def test_route_time_reference_replaces_the_papers() -> None:
+    # the same run as above, T_ref = 12.5 s (a 12.5 m route at 1 m/s) instead of 10 m / 0.5 m/s = 20 s
+    b = scenario_score(metrics(t_ref_s=route_reference_time(12.5, 1.0)))
+    assert b.tau == pytest.approx(12.5 / 25.0)
+    assert b.score == pytest.approx(0.35 + 0.2 * 0.8 + 0.15 * S_COMMANDS + 0.2 * O_SCANS + 0.1 * 0.5)
+    assert route_reference_time(12.5, 0.5) == pytest.approx(25.0)
+    # where the paper's T_ref saturates tau (a robot faster than 0.5 m/s), the route's does not
+    fast = {"path_length": 10.5, "elapsed_s": 16.0}
+    assert scenario_score(metrics(**fast)).tau == 1.0
+    assert scenario_score(metrics(**fast, t_ref_s=10.2)).tau == pytest.approx(10.2 / 16.0)
+    with pytest.raises(ScoreInputError, match="route reference time"):
+        route_reference_time(0.0, 1.0)
 
 
 def test_reached_branch_caps_at_one() -> None:
@@ -146,6 +161,8 @@ def test_degenerate_inputs() -> None:
         ("commands", np.full((5, 3), np.nan)),
         ("scan_min_distances", [1.0, math.nan]),
         ("scan_min_distances", [-0.1]),
+        ("t_ref_s", 0.0),
+        ("t_ref_s", math.inf),
     ],
 )
 def test_bad_metrics_raise(field: str, value: object) -> None:

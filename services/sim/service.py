@@ -29,8 +29,10 @@ EpisodeStart, Ready or clock (``services.sim.bridge_io``).
 The robot's body is the footprint of the episode's params (``[robot]``), so the stack keeps clear
 exactly what collides. Besides the tuner's metrics, the result reports ``min_clearance_m`` (the
 body's least distance to any solid, true geometry), ``clutter_metric`` on worlds whose task
-carries a proven route (``reference_route_m``; v_max is the params' ``limits.vx_max``) and
-``recoveries`` (the stack's RecoveryEvents on ``<ns>/plan/recovery`` during the episode).
+carries a proven route (``reference_route_m``; v_max is the params' ``limits.vx_max``),
+``recoveries`` (the stack's RecoveryEvents on ``<ns>/plan/recovery`` during the episode) and
+``route_m``, the length of the task's ground-truth route (the proven one, or that of
+:mod:`services.sim.route`; the tuner's ``[score] t_ref = "route"`` divides it by v_max).
 
 The queues for commands, readiness, plans and recoveries are fed straight from Zenoh callbacks,
 because an episode runs on the main thread from start to end.
@@ -53,6 +55,7 @@ from services.sim.bridge_io import BridgeIO
 from services.sim.episode import EpisodeTracker, clutter_metric, scan_min_distance
 from services.sim.physics import RobotState, Simulator
 from services.sim.plant import PlantError, PlantProfile, plant_profile, plant_task
+from services.sim.route import RouteError, reference_route
 from shared.digest import series_digest
 from shared.footprint import Footprint
 from shared.geometry import parse_pose
@@ -121,6 +124,7 @@ class SimNode:
         self._sim: Simulator | None = None
         self._sim_key: tuple[str, str, Footprint] | None = None
         self._plant_tasks: dict[tuple[str, str, str], Task] = {}
+        self._routes: dict[tuple[str, str], float | None] = {}
         self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._ready: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._plans: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -194,6 +198,23 @@ class SimNode:
         if key not in self._plant_tasks:
             self._plant_tasks[key] = plant_task(world, task, plant)
         return self._plant_tasks[key]
+
+    def _route_m(self, world: World, task: Task, adhoc: bool) -> float | None:
+        """Length of the task's ground-truth route [m]: its proven route on a generated world
+        (``reference_route_m``), else the footprint route of :mod:`services.sim.route` on the known
+        world (cached per task; None when there is none, or the world has no bounds)."""
+        if task.reference_route_m is not None:
+            return task.reference_route_m
+        key = (world.source or world.name, task.name)
+        if adhoc or key not in self._routes:
+            try:
+                length = reference_route(world, task).length if world.bounds is not None else None
+            except RouteError:
+                length = None
+            if adhoc:
+                return length
+            self._routes[key] = length
+        return self._routes[key]
 
     # --- protocol ---------------------------------------------------------------------------------
 
@@ -325,6 +346,7 @@ class SimNode:
         else:
             task = world.task(request.task)
         task = self._plant_task(world, task, plant, adhoc=bool(request.goals))
+        route_m = self._route_m(world, task, adhoc=bool(request.goals))
         self.episode += 1
         self.interventions = 0
         episode = self.episode
@@ -402,6 +424,7 @@ class SimNode:
             if route is None
             else clutter_metric(success, time_to_goal, route, params.limits.vx_max),
             recoveries=self._count_recoveries(episode),
+            route_m=route_m,
         )
 
     # --- live ---------------------------------------------------------------------------------------

@@ -8,7 +8,9 @@
   (skipped, with the reason in the summary, while the study has too few complete trials);
 * ``best_params.toml``: ``base_params`` with the best trial's theta, loadable by ``load_params``;
 * ``summary.json``: trial counts, best score and theta, the study's seed (``user_attrs["seed"]``
-  when the tuner stored one) and the sensitivity numbers.
+  when the tuner stored one), the sensitivity numbers and ``score_terms``: eq. 19's terms of
+  the baseline and best trials, which sit at their bound, and theta_0's gap to the best
+  achievable score (:func:`services.tuner.terms.terms_summary`; None without a baseline trial).
 
 Figures are drawn on matplotlib ``Figure`` objects with the Agg canvas, never through pyplot, so
 the report works headless and leaves no global figure state behind.
@@ -31,6 +33,7 @@ from services.tuner.sensitivity import (
     gp_sensitivity,
     study_observations,
 )
+from services.tuner.terms import terms_summary
 from shared.params import TUNABLE_NAMES, StackParams, dump_params
 
 CONVERGENCE_PNG = "convergence.png"
@@ -139,6 +142,7 @@ def write_study_report(study: optuna.Study, out_dir: Path, base_params: StackPar
         "best_params_file": BEST_PARAMS_TOML,
         "convergence_figure": CONVERGENCE_PNG,
         "sensitivity": _sensitivity_section(study, seed if isinstance(seed, int) else 0, out_dir / SENSITIVITY_PNG),
+        "score_terms": terms_summary(study),
     }
     (out_dir / SUMMARY_JSON).write_text(json.dumps(summary, indent=2) + "\n")
     return summary

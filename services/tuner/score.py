@@ -13,7 +13,15 @@ The metrics follow the paper:
 * obstacle avoidance ``O = 0.5 (1 - f_danger) + 0.3 (1 - f_warning) + 0.2 min(dbar / 2, 1)``
   (eq. 18), danger ``d < 0.3 m``, warning ``0.3 <= d < 0.6 m``, ``dbar`` the mean per-scan
   clearance with each distance capped at 2 m;
-* time efficiency ``tau = min(1, T_ref / T_elapsed)``, ``T_ref = d0 / 0.5 m/s``.
+* time efficiency ``tau = min(1, T_ref / T_elapsed)``, ``T_ref = d0 / 0.5 m/s`` (the paper's,
+  ``[score] t_ref = "paper"``), or ``T_ref`` = the ground-truth route length the sim reports
+  (``EpisodeResult.route_m``) / v_max (``t_ref = "route"``, :func:`time_reference`;
+  ``ScenarioMetrics.t_ref_s``).
+
+The paper's T_ref assumes a robot slower than 0.5 m/s: ours drives faster wherever it can, so
+with it tau is 1 on every tuning task and the score cannot tell a faster set from a slower one.
+The route reference is the clutter metric's T_opt, a time only a robot driving the shortest
+collision-free route at full speed comes near.
 
 Where the equations are undefined or reward doing nothing, this module decides as follows (the
 authors' implementation scored a robot that never moved at 0.25, with ``eta = 1`` for zero path
@@ -45,6 +53,7 @@ from typing import Literal
 
 import numpy as np
 
+from shared.params import TimeReference
 from shared.schemas.messages import EpisodeResult
 
 DANGER_M = 0.3  # [m] clearance below which a scan is in the danger zone
@@ -86,6 +95,7 @@ class ScenarioMetrics:
     commands: np.ndarray = field(repr=False)  # (K, 3) body-frame commands (vx, vy, omega)
     scan_min_distances: np.ndarray = field(repr=False)  # (S,) per-scan minimum LiDAR distance [m]
     elapsed_s: float  # [s] run time until the end of the scenario
+    t_ref_s: float | None = None  # [s] T_ref of tau; None: the paper's d0 / TAU_REF_SPEED
 
     def __post_init__(self) -> None:
         d0 = _finite_nonnegative("d0", self.d0)
@@ -95,6 +105,11 @@ class ScenarioMetrics:
         object.__setattr__(self, "d_final", _finite_nonnegative("d_final", self.d_final))
         object.__setattr__(self, "path_length", _finite_nonnegative("path_length", self.path_length))
         object.__setattr__(self, "elapsed_s", _finite_nonnegative("elapsed_s", self.elapsed_s))
+        if self.t_ref_s is not None:
+            t_ref = _finite_nonnegative("t_ref_s", self.t_ref_s)
+            if t_ref <= 0.0:
+                raise ScoreInputError(f"t_ref_s must be > 0, got {t_ref!r}")
+            object.__setattr__(self, "t_ref_s", t_ref)
         object.__setattr__(self, "reached", bool(self.reached))
         object.__setattr__(self, "collision", bool(self.collision))
 
@@ -127,6 +142,28 @@ class ScoreBreakdown:
     branch: Branch
 
 
+def route_reference_time(route_m: float, v_max: float) -> float:
+    """``T_ref`` of ``t_ref = "route"``: the ground-truth route length [m] over v_max [m/s], the
+    clutter metric's T_opt (:func:`services.sim.episode.clutter_metric`)."""
+    route_m, v_max = float(route_m), float(v_max)
+    if not (math.isfinite(route_m) and route_m > 0.0 and math.isfinite(v_max) and v_max > 0.0):
+        raise ScoreInputError(f"route reference time needs a route > 0 m and v_max > 0 m/s, got {route_m!r}, {v_max!r}")
+    return route_m / v_max
+
+
+def time_reference(result: EpisodeResult, t_ref: TimeReference, v_max: float) -> float | None:
+    """``ScenarioMetrics.t_ref_s`` of an episode under ``[score] t_ref``: None for ``paper``; for
+    ``route`` the length of the task's ground-truth route that the sim reports (``route_m``) over
+    ``v_max``. A sim that knows no route for the task leaves it unscoreable (:class:`ScoreInputError`)."""
+    if t_ref == "paper":
+        return None
+    if result.route_m is None:
+        raise ScoreInputError(
+            f"t_ref = 'route': the sim reports no ground-truth route for {result.world}/{result.task}"
+        )
+    return route_reference_time(result.route_m, v_max)
+
+
 def mean_jerk(commands: np.ndarray) -> float:
     """``jbar`` of eq. 17: mean L1 norm of the second difference of a (K, 3) command sequence, K >= 3."""
     second = np.diff(commands, n=2, axis=0)
@@ -156,7 +193,7 @@ def scenario_score(m: ScenarioMetrics) -> ScoreBreakdown:
     obstacle = obstacle_score(m.scan_min_distances)
 
     if reached:
-        t_ref = m.d0 / TAU_REF_SPEED
+        t_ref = m.d0 / TAU_REF_SPEED if m.t_ref_s is None else m.t_ref_s
         tau = 1.0 if m.elapsed_s < MIN_ELAPSED_S else min(1.0, t_ref / m.elapsed_s)
         score = 0.35 + 0.2 * eta + 0.15 * smoothness + 0.2 * obstacle + 0.1 * tau
     else:
@@ -189,9 +226,10 @@ def aggregate(scores: Sequence[float], weights: Sequence[float]) -> float:
     return float(np.dot(w / total, s))
 
 
-def episode_metrics(result: EpisodeResult) -> ScenarioMetrics:
+def episode_metrics(result: EpisodeResult, t_ref_s: float | None = None) -> ScenarioMetrics:
     """The score inputs of one simulated episode (a stack failure counts as not reached); a reached
-    goal counts the time to the goal, else all of the episode."""
+    goal counts the time to the goal, else all of the episode. ``t_ref_s``: tau's reference time
+    (None: the paper's)."""
     elapsed = result.time_to_goal_s if result.success and result.time_to_goal_s is not None else result.elapsed_s
     return ScenarioMetrics(
         reached=result.success,
@@ -202,4 +240,5 @@ def episode_metrics(result: EpisodeResult) -> ScenarioMetrics:
         commands=np.asarray(result.commands, dtype=float).reshape(-1, 3),
         scan_min_distances=np.asarray(result.scan_min_distances, dtype=float),
         elapsed_s=elapsed,
+        t_ref_s=t_ref_s,
     )

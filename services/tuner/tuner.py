@@ -62,6 +62,7 @@ from optuna.trial import TrialState
 
 from deploy.stack import connect_endpoint
 from deploy.supervisor import LaunchFile, ProcessSpec, Supervisor
+from services.tuner.attrs import JOB_ATTR_PREFIX, T_REF_ATTR, WEIGHTS_ATTR
 from services.tuner.farm import (
     MAX_ATTEMPTS,
     Assignment,
@@ -69,12 +70,11 @@ from services.tuner.farm import (
     FarmError,
     Job,
     JobKey,
-    suite_weights,
 )
 from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.outbox import DEFAULT_STORAGE_RETRY_S, STORAGE_ERRORS, Outbox, error_line
 from services.tuner.report import ReportError, write_study_report
-from services.tuner.score import ScoreInputError, aggregate, episode_metrics, scenario_score
+from services.tuner.score import ScoreInputError, aggregate, episode_metrics, scenario_score, time_reference
 from services.tuner.space import (
     BASELINE_ATTR,
     STUDY_DIRECTION,
@@ -82,6 +82,7 @@ from services.tuner.space import (
     enqueue_baseline,
     suggest_theta,
 )
+from services.tuner.trainset import training_pairs
 from services.tuner.verify import (
     DEFAULT_SCORE_TOLERANCE,
     DEFAULT_VERIFY_FRACTION,
@@ -89,14 +90,11 @@ from services.tuner.verify import (
     fingerprint,
     judge,
 )
-from shared.params import TUNABLE_NAMES, ParamsError, StackParams, load_params
+from shared.params import TUNABLE_NAMES, ParamsError, StackParams, TimeReference, load_params
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
-from shared.worlds import WorldError, select_tasks
-from shared.worlds.clutter import is_evaluation_world
 
-JOB_ATTR_PREFIX = "job:"  # user attribute of one scored scenario: "job:<world>/<task>"
 RERUN_OF_ATTR = "rerun_of"  # user attribute of a trial re-queued from one left RUNNING
 FAIL_REASON_ATTR = "fail_reason"
 FLAGGED_ATTR = "flagged_workers"  # study attribute: {worker id: why it was caught}
@@ -117,17 +115,9 @@ class Scenario:
 
 
 def suite_scenarios(world: str | None, suite: str) -> list[Scenario]:
-    """The scenarios of ``suite`` (``world`` None: the tuning worlds E1 and E2)."""
-    try:
-        pairs = select_tasks(world, suite)
-    except WorldError as error:
-        raise FarmError(str(error)) from None
-    if not pairs:
-        raise FarmError(f"suite '{suite}' has no tasks")
-    held_out = [w.name for w, _ in pairs if is_evaluation_world(w.name)]
-    if held_out:
-        raise FarmError(f"{held_out[0]}: the clutter evaluation seeds are never tuned on (use clutter-train)")
-    weights = suite_weights([task.weight for _, task in pairs])
+    """The scenarios of ``suite`` or train set (``world`` None: the tuning worlds E1 and E2), with
+    their eq. 16 weights; the held-out worlds and seeds refused (:mod:`services.tuner.trainset`)."""
+    pairs, weights = training_pairs(world, suite)
     return [
         Scenario(w.name, t.name, weight, float(t.time_budget_s)) for (w, t), weight in zip(pairs, weights, strict=True)
     ]
@@ -217,8 +207,10 @@ def prepare_study(
     world: str | None,
     scenarios: list[Scenario],
     baseline: dict[str, float],
+    t_ref: TimeReference = "paper",
 ) -> optuna.Study:
-    """Create or load the study; check it was made for this suite and seed; recover running trials."""
+    """Create or load the study; check it was made for this suite, seed and time reference (a
+    study older than the choice used the paper's); store the scenarios and their reference times."""
     study = optuna.create_study(
         study_name=name, storage=storage, sampler=build_sampler(seed), direction=STUDY_DIRECTION, load_if_exists=True
     )
@@ -227,14 +219,17 @@ def prepare_study(
         study.sampler = build_sampler(seed + n_trials)  # a fresh seed: do not replay the start-up points
     if study.direction != optuna.study.StudyDirection.MAXIMIZE:
         raise FarmError(f"study {name!r} minimises; the farm maximises the composite score")
-    wanted = {"seed": seed, "suite": suite, "world": world or "tuning"}
+    wanted = {"seed": seed, "suite": suite, "world": world or "tuning", T_REF_ATTR: t_ref}
     held = {k: study.user_attrs[k] for k in wanted if k in study.user_attrs}
+    if held:
+        held.setdefault(T_REF_ATTR, "paper")
     if held and held != wanted:
         raise FarmError(f"study {name!r} was made with {held}, not {wanted}; use those or another --study")
     if not held:
         for key, value in wanted.items():
             study.set_user_attr(key, value)
         study.set_user_attr("scenarios", [s.name for s in scenarios])
+        study.set_user_attr(WEIGHTS_ATTR, {s.name: s.weight for s in scenarios})
     if n_trials == 0:
         enqueue_baseline(study, baseline)
     return study
@@ -368,6 +363,8 @@ class TuneConfig:
     verify_fraction: float = DEFAULT_VERIFY_FRACTION
     score_tolerance: float = DEFAULT_SCORE_TOLERANCE
     storage_retry_s: float = DEFAULT_STORAGE_RETRY_S
+    t_ref: TimeReference = "paper"  # [score] t_ref of the base params: tau's reference time
+    v_max: float = 1.0  # [m/s] limits.vx_max of the base params (T_ref = route / v_max)
 
 
 class FarmTuner(FarmClient):
@@ -429,7 +426,9 @@ class FarmTuner(FarmClient):
         scenario = job.key.scenario
         open_trial.out[scenario] -= 1
         try:
-            breakdown = scenario_score(episode_metrics(result))
+            t_ref_s = time_reference(result, self.config.t_ref, self.config.v_max)
+            breakdown = scenario_score(episode_metrics(result, t_ref_s))
+            tau_paper = breakdown.tau if t_ref_s is None else scenario_score(episode_metrics(result)).tau
         except ScoreInputError as bad:
             self._fail_trial(open_trial, f"{scenario}: cannot score the episode: {bad}")
             return
@@ -441,6 +440,8 @@ class FarmTuner(FarmClient):
             "smoothness": breakdown.smoothness,
             "obstacle": breakdown.obstacle,
             "tau": breakdown.tau,
+            "tau_paper": tau_paper,  # tau with the paper's T_ref, whatever the study scores with
+            "t_ref_s": t_ref_s,  # tau's T_ref [s]; None: the paper's d0 / 0.5 m/s
             "elapsed_s": result.elapsed_s,
             "wall_s": result.wall_s,
             "attempts": job.attempts,
@@ -751,7 +752,9 @@ def _run_study(args: argparse.Namespace) -> int:
     base = _base_params(args.base_params)
     scenarios = suite_scenarios(args.world, args.suite)
     storage = open_storage(args.storage)
-    study = prepare_study(storage, args.study, args.seed, args.suite, args.world, scenarios, base.mpc.theta())
+    study = prepare_study(
+        storage, args.study, args.seed, args.suite, args.world, scenarios, base.mpc.theta(), base.score.t_ref
+    )
     progress = Progress()
     n_complete = len(counted_trials(study))
     if n_complete >= args.trials:
@@ -775,6 +778,8 @@ def _run_study(args: argparse.Namespace) -> int:
         verify_fraction=args.verify_fraction,
         score_tolerance=args.verify_tolerance,
         storage_retry_s=args.storage_retry,
+        t_ref=base.score.t_ref,
+        v_max=base.limits.vx_max,
     )
     tuner = FarmTuner(study, session, config, progress, poll=workers.poll if workers else lambda: None)
     signal.signal(signal.SIGTERM, lambda *_: tuner.stop.set())

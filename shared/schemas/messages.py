@@ -312,6 +312,9 @@ class EpisodeResult(Message):
         None, ge=0.0, le=0.5, description="success * T_opt / clip(T, 2 T_opt, 8 T_opt) on a world with a proven route"
     )
     recoveries: int = Field(0, ge=0, description="recovery behaviours the stack started (RecoveryEvent) this episode")
+    route_m: float | None = Field(
+        None, gt=0.0, description="length of the task's ground-truth route for the default body [m]; None without one"
+    )
 
     @property
     def solve_ms_mean(self) -> float:
