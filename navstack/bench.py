@@ -1,12 +1,14 @@
-"""``navstack bench sim|mpc|grid|foxglove``: benchmarks that print figures (and write JSON when asked)."""
+"""``navstack bench sim|mpc|grid|stack|foxglove``: benchmarks that print figures (and write JSON when asked)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from navstack.errors import UsageError
 from navstack.foxglove_bench import bench_foxglove
+from navstack.stack_bench import bench_stack, print_summary
 from services.mapper.bench import bench_grid
 from services.mpc.bench import bench_mpc
 from services.sim.bench import bench_sim, scripted_scans
@@ -25,6 +27,9 @@ def bench(args: argparse.Namespace) -> int:
         except WorldError as error:
             raise UsageError(str(error)) from None
         figures = bench_grid(world.name, scripted_scans(world))
+    elif args.bench == "stack":
+        figures = bench_stack(args.world, args.suite, args.solver, args.params)
+        print(print_summary(figures), file=sys.stderr)
     elif args.bench == "foxglove":
         figures = bench_foxglove(args.world, args.task, args.rounds)
     else:

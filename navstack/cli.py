@@ -393,6 +393,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench_grid = bench_sub.add_parser("grid", help="occupancy grid per scan: scan only, bridging, memory")
     bench_grid.add_argument("--world", default="E2", help="world whose scans are mapped")
     bench_grid.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    bench_stack = bench_sub.add_parser(
+        "stack", help="a lock-step suite through the real processes: real-time factor, CPU per process, tick split"
+    )
+    bench_stack.add_argument("--world", default="E2", help="world of the suite")
+    bench_stack.add_argument("--suite", default="all", help="task suite of the world")
+    bench_stack.add_argument("--solver", choices=("ipopt", "rti"), help="MPC solver (default: the params file's)")
+    bench_stack.add_argument("--params", type=_existing_file, help="stack params TOML (default params/baseline.toml)")
+    bench_stack.add_argument("--json", type=Path, help="also write the figures as JSON here")
     bench_fox = bench_sub.add_parser(
         "foxglove", help="a lock-step episode without, with a client-less server, recording"
     )

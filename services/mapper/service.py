@@ -9,6 +9,7 @@ which the planner uses when the grid alone cannot reach the goal.
 from __future__ import annotations
 
 import sys
+import time
 from typing import Any
 
 from services.mapper.grid import RecentReturns, build_grid
@@ -76,6 +77,7 @@ class MapperNode:
             self.publish_graph(robot, grid, header, inputs.get("goal"))
 
     def publish_graph(self, robot: tuple[float, float], grid: OccupancyGrid, header: Header, goal: Goal | None) -> None:
+        started = time.monotonic()  # the graph's own work, apart from the grid's
         self.graph.update(robot, grid)
         route = self.graph.route(robot, (goal.x, goal.y), grid) if goal is not None and not goal.cancel else None
         snapshot = self.graph.snapshot()
@@ -87,6 +89,7 @@ class MapperNode:
                 edges=[GraphEdge(u=u, v=v, cost=c) for u, v, c in snapshot.edges],
                 route=route or [],
             ),
+            started,
         )
 
 

@@ -483,6 +483,8 @@ class SimNode:
         if bridge is not None:
             bridge.start(wall0)
         tick = 0
+        started = time.monotonic()  # this tick's work began (the previous tick's command arrived)
+        step_ms = 0.0
         while not tracker.done:
             if self.shell.stopping:
                 raise StackFailure("sim shutting down")
@@ -506,30 +508,47 @@ class SimNode:
                             y=gy,
                             tolerance_m=tracker.task.tolerance_m,
                         ),
+                        started,
                     )
             odom = sim.odometry()
+            odom_sent = cloud_sent = scan_ms = 0.0
             if bridge is not None:
                 bridge.publish_odometry(odom, t)
             else:
-                self.shell.publish(
+                odom_sent = self.shell.publish(
                     keys.odom_raw,
                     Pose2D(header=header, x=odom.x, y=odom.y, psi=odom.yaw, vx=odom.vx, vy=odom.vy, omega=odom.omega),
+                    started,
                 )
             scan_min: float | None = None
             if tick % cloud_every == 0:
+                scan_started = time.monotonic()
                 points = sim.scan()
+                scan_ms = (time.monotonic() - scan_started) * 1e3
                 scan_min = scan_min_distance(points, sim.state, sim.footprint)
                 if bridge is not None:
                     bridge.publish_cloud(points, sim.state, t)
                 else:
-                    self.shell.publish(
+                    cloud_sent = self.shell.publish(
                         keys.cloud,
                         PointCloud.from_points(
                             header.model_copy(update={"frame_id": "map"}), seen_from_odometry(points, sim.state, odom)
                         ),
+                        started,
                     )
             if bridge is None:
-                self.shell.publish(keys.clock, Clock(tick=tick, t=t, episode=episode))
+                clock = Clock(
+                    tick=tick,
+                    t=t,
+                    episode=episode,
+                    started_s=started,
+                    step_ms=step_ms,
+                    scan_ms=scan_ms,
+                    odom_sent_s=odom_sent,
+                    cloud_sent_s=cloud_sent,
+                    sent_s=time.monotonic(),
+                )
+                self.shell.publish(keys.clock, clock)
             self.shell.beat()
             if lockstep:
                 command = self._await_command(tick, episode)
@@ -542,8 +561,10 @@ class SimNode:
                 command = self._newest_command(command)
                 if not self._watchdog.fresh(time.monotonic()):
                     command = None
+            started = time.monotonic()
             cmd = (command.vx, command.vy, command.omega) if command is not None else (0.0, 0.0, 0.0)
             collided = sim.step(cmd, TICK_S)
+            step_ms = (time.monotonic() - started) * 1e3
             tracker.update(t + TICK_S, sim.state, cmd, collided, scan_min)
             if tick % 40 == 0:
                 collect_plans()

@@ -176,6 +176,7 @@ class ServiceShell:
         self.heartbeat = 0
         self._loop_counts: Counter[str] = Counter()
         self._started = time.monotonic()
+        self._work_started = self._started  # when the running loop step or inbox handler began
         self._refusal_logged = -math.inf
         self._rates: dict[str, RateMeter] = {}
         self._inbox: queue.SimpleQueue[tuple[str, bytes, Callable[[bytes, str], None]]] = queue.SimpleQueue()
@@ -243,7 +244,7 @@ class ServiceShell:
         name: str,
         key: str,
         model: type[M],
-        on_message: Callable[[M], None] | None = None,
+        on_message: Callable[[M], object] | None = None,
         latched: bool = False,
     ) -> None:
         """Declare a named loop input fed from ``key`` (kept by tick in lock-step).
@@ -288,11 +289,17 @@ class ServiceShell:
             self.queryable(own, answer)
             self._latched[name] = restore
 
-    def publish(self, key: str, message: Message) -> None:
+    def publish(self, key: str, message: Message, started: float | None = None) -> float:
+        """Publish ``message`` on ``key``, its header stamped with when it was sent and how long it
+        took (since ``started``, a ``time.monotonic()``; default: since the running loop step or
+        handler began). Returns the time it was sent (``time.monotonic()``)."""
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self._publishers[key] = self.session.declare_publisher(key)
-        publisher.put(encode(message))
+        now = time.monotonic()
+        begun = self._work_started if started is None else started
+        publisher.put(encode(message, (now, max(0.0, (now - begun) * 1e3))))
+        return now
 
     def add_loop(self, loop: Loop) -> None:
         self._loops.append(loop)
@@ -402,6 +409,7 @@ class ServiceShell:
                 progressed = True
 
     def _step(self, loop: Loop, tick: int, inputs: dict[str, Any]) -> None:
+        self._work_started = time.monotonic()
         try:
             loop.step(tick, inputs)
         except Exception as error:  # a failing step must not take the service down
@@ -439,6 +447,7 @@ class ServiceShell:
             key, payload, dispatch = self._inbox.get(timeout=timeout_s)
         except queue.Empty:
             return False
+        self._work_started = time.monotonic()
         try:
             dispatch(payload, key)
         except MessageError as error:

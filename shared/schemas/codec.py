@@ -26,9 +26,17 @@ class MessageError(ValueError):
         self.reason = reason
 
 
-def encode(message: Message) -> bytes:
-    """msgpack bytes of a message (bytes fields stay binary)."""
-    return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+def encode(message: Message, sent: tuple[float, float] | None = None) -> bytes:
+    """msgpack bytes of a message (bytes fields stay binary).
+
+    ``sent`` = (sent_s, work_ms) stamps the header, if the message has one, on the wire only
+    (``Header.sent_s``, ``Header.work_ms``: benchmarks); the message object is left as it is.
+    """
+    data = message.model_dump(mode="python")
+    header = data.get("header")
+    if sent is not None and isinstance(header, dict):
+        header["sent_s"], header["work_ms"] = sent
+    return msgpack.packb(data, use_bin_type=True)
 
 
 def _first_error(error: ValidationError) -> str:

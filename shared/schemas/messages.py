@@ -37,6 +37,10 @@ class Header(BaseModel):
     tick: int = Field(-1, ge=-1, description="lock-step tick, -1 on the wall clock")
     episode: int = Field(0, ge=0, description="episode counter, 0 outside episodes")
     frame_id: str = "map"
+    sent_s: float = Field(
+        0.0, description="host monotonic clock when the message was published [s]; 0: not stamped (benchmarks)"
+    )
+    work_ms: float = Field(0.0, ge=0.0, description="wall time its producer spent computing it [ms] (benchmarks)")
 
 
 def _array_bytes(data: bytes, rows: int, cols: int, what: str, finite: bool = True) -> np.ndarray:
@@ -230,11 +234,22 @@ class SupervisorStatus(Message):
 
 
 class Clock(Message):
-    """Lock-step simulation clock: tick k at time t = k * dt."""
+    """Lock-step simulation clock: tick k at time t = k * dt.
+
+    The sim's own wall-clock account of the tick rides along for ``navstack bench stack``: times
+    are the host's monotonic clock [s], 0 when not measured. They describe the run, never the
+    episode (nothing reads them to compute).
+    """
 
     tick: int = Field(ge=0)
     t: FiniteFloat
     episode: int = Field(ge=0)
+    started_s: float = Field(0.0, description="when the sim began this tick: the previous tick's cmd_vel arrived [s]")
+    step_ms: float = Field(0.0, ge=0.0, description="physics step from the previous tick to this one [ms]")
+    scan_ms: float = Field(0.0, ge=0.0, description="this tick's LiDAR scan, 0 without one [ms]")
+    odom_sent_s: float = Field(0.0, description="when this tick's odometry was published [s]")
+    cloud_sent_s: float = Field(0.0, description="when this tick's cloud was published, 0 without one [s]")
+    sent_s: float = Field(0.0, description="when this clock message was published [s]")
 
 
 class EpisodeStart(Message):
