@@ -423,6 +423,13 @@ def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> N
         ipopt.set_weights({"Q_x": MpcParams().Q_x, "r_obs": MpcParams().r_obs})
 
 
+def test_infinite_limits_or_penalty_are_refused_at_build() -> None:
+    with pytest.raises(MpcInputError, match=r"limits.vx_max = inf"):
+        MpcController(MpcParams(horizon=N), RobotLimits(vx_max=math.inf))
+    with pytest.raises(MpcInputError, match=r"mpc.clearance_penalty = inf"):
+        MpcController(MpcParams(horizon=N, clearance_penalty=math.inf), LIMITS)
+
+
 def test_bad_input_raises_mpc_input_error(ipopt: MpcController) -> None:
     with pytest.raises(MpcInputError, match="x0"):
         ipopt.solve((0.0, 0.0), STRAIGHT, np.empty((0, 2)))

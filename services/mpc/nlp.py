@@ -219,6 +219,14 @@ class MpcController:
     """
 
     def __init__(self, params: MpcParams, limits: RobotLimits, footprint: Footprint | None = None) -> None:
+        # Numbers the validation of params lets through as inf but the NLP cannot take: an infinite
+        # penalty makes every solve fail (Invalid_Number_Detected), an infinite box edge gives the
+        # clearance-scaled box a NaN bound where the clearance is tight (inf * 0).
+        numbers = {"mpc.clearance_penalty": params.clearance_penalty}
+        numbers |= {f"limits.{name}": float(value) for name, value in limits.model_dump().items()}
+        infinite = [f"{name} = {value!r}" for name, value in numbers.items() if not math.isfinite(value)]
+        if infinite:
+            raise MpcInputError(f"the MPC needs finite numbers, got {', '.join(infinite)}")
         self.params = params
         self.limits = limits
         self.footprint = footprint or Footprint()

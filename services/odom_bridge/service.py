@@ -36,9 +36,7 @@ def build(shell: ServiceShell) -> None:
         try:
             frame = decode_odometry(sample_payload)
         except CdrError as error:
-            shell.bad_messages += 1
-            shell.count("bad_messages")
-            shell.report_error(f"{key_expr}: {error}")
+            shell.bad_message(key_expr, error)
             return
         pose = Pose2D(
             header=Header(stamp=frame.stamp_s, frame_id="odom"),

@@ -144,18 +144,13 @@ class Ros2Adapter:
             key, priority=zenoh.Priority.REAL_TIME, express=True, congestion_control=zenoh.CongestionControl.DROP
         )
 
-    def _bad(self, key: str, error: CdrError) -> None:
-        self.shell.bad_messages += 1
-        self.shell.count("bad_messages")
-        self.shell.report_error(f"{key}: {error}")
-
     # --- robot -> stack ---------------------------------------------------------------------
 
     def on_odometry(self, payload: bytes, key: str) -> None:
         try:
             odom = decode_odometry(payload)
         except CdrError as error:
-            self._bad(key, error)
+            self.shell.bad_message(key, error)
             return
         if not self.history.push(odom.stamp_s, odom.x, odom.y, odom.yaw):
             self.shell.count("odom_out_of_order")
@@ -171,7 +166,7 @@ class Ros2Adapter:
         try:
             cloud = decode_pointcloud2(payload)
         except CdrError as error:
-            self._bad(key, error)
+            self.shell.bad_message(key, error)
             return
         self.shell.count("in_cloud")
         if self.newest_odom_s < cloud.stamp_s <= self.newest_odom_s + ODOM_MAX_GAP_S:
@@ -199,7 +194,7 @@ class Ros2Adapter:
         try:
             goal = decode_pose_stamped(payload)
         except CdrError as error:
-            self._bad(key, error)
+            self.shell.bad_message(key, error)
             return
         if self.odom_frame and goal.frame_id not in ("", self.odom_frame):
             # No TF here: a goal is taken in the odometry frame whatever it says.

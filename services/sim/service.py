@@ -185,8 +185,7 @@ class SimNode:
             except queue.Empty:
                 return count
             except MessageError as error:
-                self.shell.bad_messages += 1
-                self.shell.report_error(str(error))
+                self.shell.bad_message(error.key, error.reason)
                 continue
             count += event.header.episode == episode
 
@@ -227,8 +226,11 @@ class SimNode:
         try:
             request = decode(query.payload.to_bytes() if query.payload else b"", EpisodeRequest, key)
             result = self.run_episode(request)
-        except (MessageError, WorldError, PlantError, ParamsError) as error:
-            self.shell.bad_messages += isinstance(error, MessageError)
+        except MessageError as error:
+            self.shell.bad_message(error.key, error.reason)
+            query.reply_err(str(error).encode())
+            return
+        except (WorldError, PlantError, ParamsError) as error:
             self.shell.report_error(str(error))
             query.reply_err(str(error).encode())
             return
@@ -249,13 +251,15 @@ class SimNode:
         while waiting:
             self.shell.beat()
             try:
-                ready = decode(self._ready.get(timeout=max(0.0, deadline - time.monotonic())), Ready)
+                payload = self._ready.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 raise StackFailure(
                     f"no Ready from {', '.join(sorted(waiting))} within {READY_TIMEOUT_S:.0f} s"
                 ) from None
+            try:
+                ready = decode(payload, Ready, self.shell.keys.ready_all)
             except MessageError as error:
-                self.shell.report_error(str(error))
+                self.shell.bad_message(error.key, error.reason)
                 continue
             if ready.episode != episode:
                 continue
@@ -276,8 +280,7 @@ class SimNode:
             try:
                 command = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
             except MessageError as error:
-                self.shell.bad_messages += 1
-                self.shell.report_error(str(error))
+                self.shell.bad_message(error.key, error.reason)
                 continue
             if command.header.episode == episode and command.header.tick == tick:
                 return command
@@ -297,8 +300,7 @@ class SimNode:
                     self.interventions += bool(current.intervention)
                 self._watchdog.feed(time.monotonic())
             except MessageError as error:
-                self.shell.bad_messages += 1
-                self.shell.report_error(str(error))
+                self.shell.bad_message(error.key, error.reason)
 
     def _collect_plans(
         self, episode: int, solve_ms: list[float], costs: list[tuple[float, float]], last_tick: int | None = None
@@ -308,10 +310,13 @@ class SimNode:
         call or an earlier one (-1: none)."""
         while True:
             try:
-                plan = decode(self._plans.get_nowait(), MpcPlan)
+                payload = self._plans.get_nowait()
             except queue.Empty:
                 return self._plan_tick
-            except MessageError:
+            try:
+                plan = decode(payload, MpcPlan, self.shell.keys.plan)
+            except MessageError as error:
+                self.shell.bad_message(error.key, error.reason)
                 continue
             if plan.header.episode != episode or (last_tick is not None and plan.header.tick > last_tick):
                 continue

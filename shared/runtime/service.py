@@ -5,13 +5,21 @@ everything that is not the algorithm:
 
 - Zenoh callbacks never block or decode: they hand raw payloads to one FIFO that the main thread
   drains, so handlers and loops run on a single thread and need no locks.
-- Bad payloads are decoded to ``MessageError``, counted in health and logged; the service goes on.
+- Bad input has one way through, ``bad_message(key, reason)``: counted in health (``bad_messages``),
+  kept as ``last_error`` and logged at most once per ``REPORT_EVERY_S`` and key (the next line says
+  how many went unlogged). Payloads that fail to decode take it by themselves; handlers that decode
+  their own (CDR) call it. Every handler is guarded: an exception in a subscriber's, queryable's
+  or input's handler is counted (``handler_errors``; a queryable is answered with the error) and
+  the service goes on, as it does when a loop step fails (``error_<loop>``).
 - Loops run either on the wall clock (``period_s``) with the newest inputs, or in lock-step: a loop
   with period p ticks runs for tick k (k % p == 0) once every input it needs is there for that tick
   (the producer's message stamped ``k - k % producer_period``), so its output depends only on the
   inputs of that tick, never on timing.
 - ``EpisodeStart`` from the sim resets loops and inputs, applies the episode's params, and is
   answered with ``Ready`` so the sim starts tick 0 only when every service has dropped its state.
+  Params that do not load, or an episode handler that raises (an MPC that cannot be rebuilt), are
+  answered with ``Ready(error=...)`` (counted as ``episode_errors``), which fails that episode
+  in the sim; the service keeps serving and takes the next EpisodeStart afresh.
   On a robot (``--robot``, set by the launch profile) there is no sim: an ``EpisodeStart`` from the
   bus is refused and counted, so no message can switch on lock-step or replace the params read
   from the ``--params`` file at start.
@@ -28,6 +36,7 @@ everything that is not the algorithm:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
@@ -61,6 +70,7 @@ from shared.schemas.keys import DEFAULT_NAMESPACE
 
 M = TypeVar("M", bound=Message)
 HEALTH_PERIOD_S = 1.0
+REPORT_EVERY_S = 10.0  # a recurring report (bad input on one key, a failing handler) is logged this often at most
 TICK_HISTORY = 64  # ticks of each input kept for lock-step lookups
 
 
@@ -177,7 +187,7 @@ class ServiceShell:
         self._loop_counts: Counter[str] = Counter()
         self._started = time.monotonic()
         self._work_started = self._started  # when the running loop step or inbox handler began
-        self._refusal_logged = -math.inf
+        self._reported: dict[str, tuple[float, int]] = {}  # what -> (last logged, reports not logged since)
         self._rates: dict[str, RateMeter] = {}
         self._inbox: queue.SimpleQueue[tuple[str, bytes, Callable[[bytes, str], None]]] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -235,7 +245,15 @@ class ServiceShell:
         """Call ``handler(query)`` on the main thread; it may reply whenever it is done."""
 
         def callback(query: zenoh.Query) -> None:
-            self._inbox.put((str(query.key_expr), b"", lambda _payload, _key: handler(query)))
+            def dispatch(_payload: bytes, _key: str) -> None:
+                try:
+                    handler(query)
+                except Exception as error:  # answer the query with it; process_one counts and logs it
+                    with contextlib.suppress(zenoh.ZError):
+                        query.reply_err(f"{type(error).__name__}: {error}".encode())
+                    raise
+
+            self._inbox.put((str(query.key_expr), b"", dispatch))
 
         self._subscribers.append(self.session.declare_queryable(key, callback))
 
@@ -337,6 +355,27 @@ class ServiceShell:
         self.last_error = what
         self.log.warning(what)
 
+    def bad_message(self, key: str, reason: object) -> None:
+        """One payload on ``key`` that cannot be used (it does not decode, or holds nonsense):
+        counted in health (``bad_messages``), kept as ``last_error``, logged at most once per
+        ``REPORT_EVERY_S`` for this key. The caller drops the payload and goes on."""
+        self.bad_messages += 1
+        self.count("bad_messages")
+        self._report_throttled(f"bad:{key}", f"{key}: {reason}")
+
+    def _report_throttled(self, what: str, text: str, exc_info: bool = False) -> None:
+        """``report_error`` for reports that recur: ``last_error`` always, the log only if ``what``
+        was not logged in the last ``REPORT_EVERY_S`` (then with how many were not logged since)."""
+        self.last_error = text
+        now = time.monotonic()
+        logged_at, unlogged = self._reported.get(what, (-math.inf, 0))
+        if now - logged_at < REPORT_EVERY_S:
+            self._reported[what] = (logged_at, unlogged + 1)
+            return
+        self._reported[what] = (now, 0)
+        more = f" ({unlogged} more since {now - logged_at:.0f} s ago, not logged)" if unlogged else ""
+        self.log.warning("%s%s", text, more, exc_info=exc_info)
+
     def health(self) -> Health:
         return Health(
             service=self.name,
@@ -356,13 +395,12 @@ class ServiceShell:
     def _on_episode_start(self, start: EpisodeStart) -> None:
         if self.options.robot:
             self.count("refused_episode_start")
-            if time.monotonic() - self._refusal_logged > 10.0:  # logged at most every 10 s
-                self._refusal_logged = time.monotonic()
-                self.report_error(
-                    f"refused EpisodeStart (episode {start.episode}) on {self.keys.episode_start}: "
-                    f"a robot takes no episodes, lock-step or params from the bus "
-                    f"({self.counts['refused_episode_start']} so far)"
-                )
+            self._report_throttled(
+                "refused_episode_start",
+                f"refused EpisodeStart (episode {start.episode}) on {self.keys.episode_start}: "
+                f"a robot takes no episodes, lock-step or params from the bus "
+                f"({self.counts['refused_episode_start']} so far)",
+            )
             return
         error = ""
         if start.params_toml:
@@ -381,7 +419,14 @@ class ServiceShell:
             loop.next_wall = 0.0
         if not error:
             for handler in self._episode_handlers:
-                handler(start)
+                try:
+                    handler(start)
+                except Exception as exc:  # e.g. an MPC that cannot be rebuilt: refuse the episode, keep serving
+                    error = f"episode {start.episode}: {type(exc).__name__}: {exc}"
+                    self.count("episode_errors")
+                    self.report_error(error)
+                    self.log.exception("episode handler failed")
+                    break
         self.publish(self.keys.ready(self.name), Ready(service=self.name, episode=start.episode, error=error))
 
     def _inputs_for(self, loop: Loop, tick: int) -> dict[str, Any] | None:
@@ -414,8 +459,7 @@ class ServiceShell:
             loop.step(tick, inputs)
         except Exception as error:  # a failing step must not take the service down
             self.count(f"error_{loop.name}")
-            self.report_error(f"{loop.name}: {type(error).__name__}: {error}")
-            self.log.exception("loop %s failed", loop.name)
+            self._report_throttled(f"loop:{loop.name}", f"{loop.name}: {type(error).__name__}: {error}", exc_info=True)
         self.mark(loop.name)
 
     def _run_due_wall_loops(self) -> float:
@@ -451,9 +495,10 @@ class ServiceShell:
         try:
             dispatch(payload, key)
         except MessageError as error:
-            self.bad_messages += 1
-            self.count("bad_messages")
-            self.report_error(str(error))
+            self.bad_message(error.key, error.reason)
+        except Exception as error:  # a failing handler must not take the service down
+            self.count("handler_errors")
+            self._report_throttled(f"handler:{key}", f"{key}: handler failed: {type(error).__name__}: {error}", True)
         return True
 
     def _queue_replies(self, handler: Callable[[bytes, str], None]) -> Callable[[zenoh.Reply], None]:

@@ -1,0 +1,110 @@
+"""The service shell's one way with bad input, on a real mpc process through a real Zenoh router:
+malformed payloads are counted in health and logged once per stretch, an episode whose handler
+fails (params the MPC cannot be built with) is answered ``Ready(error=...)``, and the process
+keeps serving the next episode."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import tomli_w
+import zenoh
+
+from shared.params import StackParams
+from shared.schemas import EpisodeStart, Health, Ready, StackKeys, decode, encode
+from tests.conftest import REPO, peer
+from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
+
+pytestmark = pytest.mark.integration
+
+KEYS = StackKeys("shelltest")
+
+
+@dataclass
+class MpcRig:
+    session: zenoh.Session
+    health: Collector
+    ready: Collector
+    process: subprocess.Popen[bytes]
+    log: Path
+
+
+@pytest.fixture
+def mpc(endpoint: str, router: zenoh.Session, tmp_path: Path) -> Iterator[MpcRig]:
+    log = tmp_path / "mpc.log"
+    argv = [sys.executable, "-m", "services.mpc", "--namespace", KEYS.namespace, "--connect", endpoint]
+    with log.open("wb") as out:
+        process = subprocess.Popen(argv, cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+    session = peer(endpoint)
+    try:
+        ready = listen(session, KEYS.ready("mpc"))
+        health = wait_healthy(session, KEYS, ["mpc"], 60.0)["mpc"]
+        yield MpcRig(session, health, ready, process, log)
+    finally:
+        stop_process(process)
+        session.close()
+
+
+def episode_start(episode: int, params: StackParams | None = None) -> bytes:
+    toml = tomli_w.dumps(params.model_dump()) if params is not None else ""
+    start = EpisodeStart(
+        episode=episode, world="E1", task="e1_smoke", seed=0, lockstep=True, dt=0.05, start=(0.0, 0.0, 0.0),
+        goals=[(1.0, 0.0)], params_toml=toml,
+    )  # fmt: skip
+    return encode(start)
+
+
+def answer(rig: MpcRig, episode: int) -> Ready:
+    def answered(payloads: list[bytes]) -> bool:
+        return any(decode(p, Ready).episode == episode for p in payloads)
+
+    replies = [decode(p, Ready) for p in rig.ready.wait(answered, 30.0)]
+    mine = [r for r in replies if r.episode == episode]
+    assert mine, f"no Ready for episode {episode}"
+    return mine[0]
+
+
+def newest_health(rig: MpcRig, accept: Callable[[Health], bool] | None = None) -> Health:
+    def good(payloads: list[bytes]) -> bool:
+        return bool(payloads) and (accept is None or accept(decode(payloads[-1], Health)))
+
+    payloads = rig.health.wait(good, 10.0)
+    assert payloads, "no health"
+    return decode(payloads[-1], Health)
+
+
+def test_malformed_input_is_counted_and_logged_once_per_stretch(mpc: MpcRig) -> None:
+    before = newest_health(mpc)
+    for _ in range(5):
+        mpc.session.put(KEYS.pose, b"\x00\xffnot msgpack at all")
+    mpc.session.put(KEYS.path, encode(Health(service="x", pid=1, stamp=0.0, uptime_s=0.0)))  # a valid, wrong model
+    after = newest_health(mpc, lambda h: h.bad_messages >= before.bad_messages + 6)
+    assert after.bad_messages == before.bad_messages + 6
+    assert after.counts["bad_messages"] == after.bad_messages
+    assert "PathMsg" in after.last_error and KEYS.path in after.last_error
+    text = mpc.log.read_text(errors="replace")
+    assert text.count(f"{KEYS.pose}: not msgpack") == 1  # five in one stretch: one line
+    assert text.count(f"{KEYS.path}: PathMsg") == 1
+    assert mpc.process.poll() is None
+
+
+def test_a_failing_episode_handler_answers_ready_with_the_error_and_the_service_goes_on(mpc: MpcRig) -> None:
+    params = StackParams()
+    unbuildable = params.model_copy(update={"limits": params.limits.model_copy(update={"vx_max": float("inf")})})
+    mpc.session.put(KEYS.episode_start, episode_start(1, unbuildable))  # a new box: the MPC is rebuilt, and refuses
+    refused = answer(mpc, 1)
+    assert refused.service == "mpc" and "MpcInputError" in refused.error and "limits.vx_max = inf" in refused.error
+    health = newest_health(mpc, lambda h: h.counts.get("episode_errors", 0) >= 1)
+    assert health.counts["episode_errors"] == 1 and "vx_max" in health.last_error
+    assert mpc.process.poll() is None
+    mpc.session.put(KEYS.episode_start, episode_start(2, params))  # back to the built problem
+    assert answer(mpc, 2).error == ""
+    mpc.session.put(KEYS.episode_start, episode_start(3))  # same params again (none given)
+    assert answer(mpc, 3).error == ""
+    assert newest_health(mpc).counts["episode_errors"] == 1
+    assert mpc.process.poll() is None
