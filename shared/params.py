@@ -285,11 +285,15 @@ class StackParams(_Section):
         return {**data, "grid": {**derived, **grid}}
 
     def with_theta(self, theta: dict[str, float]) -> StackParams:
-        """A copy with the tunable MPC values replaced (validated against the bounds)."""
+        """A copy with the tunable MPC values replaced; ``ParamsError`` for unknown names or values
+        outside their bounds."""
         unknown = set(theta) - set(TUNABLE_NAMES)
         if unknown:
             raise ParamsError(f"unknown tunable parameter(s): {', '.join(sorted(unknown))}")
-        mpc = MpcParams.model_validate({**self.mpc.model_dump(), **theta})
+        try:
+            mpc = MpcParams.model_validate({**self.mpc.model_dump(), **theta})
+        except ValidationError as error:
+            raise ParamsError(f"theta: {_describe(error)}") from None
         return self.model_copy(update={"mpc": mpc})
 
 

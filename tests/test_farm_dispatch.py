@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import optuna
 import pytest
@@ -28,13 +29,16 @@ from services.tuner.tuner import (
     RERUN_OF_ATTR,
     Scenario,
     format_duration,
+    open_storage,
     prepare_study,
     progress_line,
     recover_running_trials,
     storage_url,
 )
+from services.tuner.worker import episode_request, login_of, task_time_budget_s
 from shared.digest import series_digest
 from shared.params import StackParams
+from shared.schemas.messages import TuningJob
 from tests.conftest import successful_result
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -261,3 +265,24 @@ def test_a_job_no_present_worker_may_run_is_homeless_and_can_be_withdrawn() -> N
     assert d.runnable_now == 0 and d.idle_slots == 0
     d.withdraw(check)
     assert d.queued == 0 and d.homeless() == []
+
+
+def test_what_makes_a_job_or_a_setting_bad_is_a_farm_error(tmp_path: Path) -> None:
+    """The errors the farm means (a bad world or task, params, Zenoh file or storage URL) are one-line
+    FarmErrors; nothing broader is caught on their way."""
+    with pytest.raises(FarmError, match="no task 'no_such_task'"):
+        task_time_budget_s("E1", "no_such_task")
+    with pytest.raises(FarmError, match="no_such_world"):
+        task_time_budget_s("no_such_world", "e1_smoke")
+    assert task_time_budget_s("E1", "e1_smoke") > 0.0
+    job = TuningJob(job_id="j", study="s", trial=0, world="E1", task="e1_smoke", seed=0, theta={"Q_x": 1e6})
+    with pytest.raises(FarmError, match="job j: .*Q_x"):
+        episode_request(job)
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ not json5 ::: ")
+    for config in (bad, tmp_path / "missing.json5"):
+        with pytest.raises(FarmError, match="cannot load Zenoh config"):
+            login_of(config)
+    for url in ("not a url", "nosuchdialect://x", f"sqlite:///{tmp_path}/no/such/dir/x.db"):
+        with pytest.raises(FarmError, match="cannot open storage"):
+            open_storage(url)

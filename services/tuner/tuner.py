@@ -56,6 +56,7 @@ from pathlib import Path
 from typing import Any
 
 import optuna
+import sqlalchemy.exc
 import tomli_w
 import zenoh
 from optuna.trial import TrialState
@@ -140,7 +141,7 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
     kwargs: dict[str, Any] = {"connect_args": {"timeout": 30}} if url.startswith("sqlite") else {"pool_pre_ping": True}
     try:
         return optuna.storages.RDBStorage(storage_url(url), engine_kwargs=kwargs)
-    except Exception as error:  # sqlalchemy's ArgumentError / OperationalError, ImportError
+    except (sqlalchemy.exc.SQLAlchemyError, ImportError) as error:  # a bad URL, no server, no driver
         first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise FarmError(f"cannot open storage {url!r}: {first}") from None
 
@@ -727,7 +728,7 @@ def open_farm_session_at(endpoint: str, serve: bool, config_file: Path | None) -
         )
     except ConfigError as error:
         raise FarmError(str(error)) from None
-    except Exception as error:  # ZError: port taken, router unreachable or refused
+    except zenoh.ZError as error:  # port taken, router unreachable or refused
         raise FarmError(f"cannot open the farm session on {endpoint}: {str(error).split(' at ')[0]}") from None
 
 

@@ -61,7 +61,7 @@ from shared.params import ParamsError, StackParams, parse_params
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeRequest, EpisodeResult, JobResult, MessageError, StackKeys, decode, encode
 from shared.schemas.messages import TuningJob
-from shared.worlds import load_world
+from shared.worlds import WorldError, load_world
 
 log = logging.getLogger("navstack.worker")
 READY_TIMEOUT_S = 120.0  # [s] a slot that is not alive after this long is restarted ...
@@ -90,7 +90,7 @@ def login_of(config_file: Path | None) -> str | None:
         return None
     try:
         user = json.loads(zenoh.Config.from_file(str(config_file)).get_json("transport/auth/usrpwd/user"))
-    except Exception as error:  # zenoh's ZError for a bad file
+    except zenoh.ZError as error:  # a bad or missing file
         raise FarmError(f"{config_file}: cannot load Zenoh config: {error}") from None
     return str(user) if user else None
 
@@ -129,7 +129,7 @@ def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float)
             return open_session("client", connect=[endpoint], config_file=config_file)
         except ConfigError as error:
             raise FarmError(str(error)) from None
-        except Exception as error:  # zenoh's ZError: refused, unreachable or not authenticated
+        except zenoh.ZError as error:  # refused, unreachable or not authenticated
             if time.monotonic() >= deadline:
                 raise FarmError(
                     f"cannot join the farm router at {endpoint} within {timeout_s:.0f} s "
@@ -139,8 +139,12 @@ def open_farm_session(endpoint: str, config_file: Path | None, timeout_s: float)
 
 
 @lru_cache(maxsize=64)
-def _time_budget_s(world: str, task: str) -> float:
-    return float(load_world(world).task(task).time_budget_s)
+def task_time_budget_s(world: str, task: str) -> float:
+    """The task's time budget [s]; ``FarmError`` for an unknown world or task (the job is bad)."""
+    try:
+        return float(load_world(world).task(task).time_budget_s)
+    except WorldError as error:
+        raise FarmError(str(error)) from None
 
 
 @lru_cache(maxsize=8)
@@ -231,7 +235,8 @@ class Slot:
                 if self.restart.is_set():
                     self._await_withdrawn()
                 query.reply(slot_jobs_key(self.worker.worker_id, self.index), encode(reply))
-            except Exception as error:  # a session closing under a running job: the tuner reruns it
+            except Exception as error:  # a session closing under a running job (ZError), or a bug: the
+                # slot thread must not die of it; the query ends unanswered and the tuner reruns the job
                 log.warning("slot %s: job abandoned: %s", self.name, error)
             finally:
                 query.drop()  # finalise now: the tuner sees the query end with this reply, not later
@@ -253,8 +258,8 @@ class Slot:
         started = time.monotonic()
         try:
             request = episode_request(job)
-            timeout = _time_budget_s(job.world, job.task) + EPISODE_GRACE_S
-        except Exception as error:  # WorldError, FarmError: the job itself is bad
+            timeout = task_time_budget_s(job.world, job.task) + EPISODE_GRACE_S
+        except FarmError as error:  # the job itself is bad: its params, world or task
             return JobResult(job_id=job.job_id, worker=self.name, error=str(error))
         result = self._episode(request, timeout)
         if isinstance(result, str):

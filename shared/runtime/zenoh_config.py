@@ -47,7 +47,7 @@ def session_config(
     if config_file is not None:
         try:
             config = zenoh.Config.from_file(str(config_file))
-        except Exception as error:  # zenoh raises its own ZError for a bad file
+        except zenoh.ZError as error:  # a bad or missing file
             raise ConfigError(f"{config_file}: cannot load Zenoh config: {error}") from None
     else:
         config = zenoh.Config()
