@@ -373,7 +373,7 @@ class ServiceShell:
             self._reported[what] = (logged_at, unlogged + 1)
             return
         self._reported[what] = (now, 0)
-        more = f" ({unlogged} more since {now - logged_at:.0f} s ago, not logged)" if unlogged else ""
+        more = f" (and {unlogged} more in the {now - logged_at:.0f} s since the last report)" if unlogged else ""
         self.log.warning("%s%s", text, more, exc_info=exc_info)
 
     def health(self) -> Health:
@@ -498,7 +498,8 @@ class ServiceShell:
             self.bad_message(error.key, error.reason)
         except Exception as error:  # a failing handler must not take the service down
             self.count("handler_errors")
-            self._report_throttled(f"handler:{key}", f"{key}: handler failed: {type(error).__name__}: {error}", True)
+            text = f"{key}: handler failed: {type(error).__name__}: {error}"
+            self._report_throttled(f"handler:{key}", text, exc_info=True)
         return True
 
     def _queue_replies(self, handler: Callable[[bytes, str], None]) -> Callable[[zenoh.Reply], None]:
