@@ -82,6 +82,7 @@ def test_malformed_input_is_counted_and_logged_once_per_stretch(mpc: MpcRig) -> 
     before = newest_health(mpc)
     for _ in range(5):
         mpc.session.put(KEYS.pose, b"\x00\xffnot msgpack at all")
+    newest_health(mpc, lambda h: h.bad_messages >= before.bad_messages + 5)
     mpc.session.put(KEYS.path, encode(Health(service="x", pid=1, stamp=0.0, uptime_s=0.0)))  # a valid, wrong model
     after = newest_health(mpc, lambda h: h.bad_messages >= before.bad_messages + 6)
     assert after.bad_messages == before.bad_messages + 6
