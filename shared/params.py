@@ -42,7 +42,9 @@ class ParamsError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=True)
+    # allow_inf_nan=False: a NaN passes every bound (all comparisons are false) and an inf passes
+    # every one-sided bound, so without it ``grid.ground_z_m = nan`` or ``limits.vx_max = inf`` load.
+    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=True, allow_inf_nan=False)
 
 
 class MpcParams(_Section):

@@ -94,12 +94,18 @@ def test_malformed_input_is_counted_and_logged_once_per_stretch(mpc: MpcRig) -> 
     assert mpc.process.poll() is None
 
 
-def test_a_failing_episode_handler_answers_ready_with_the_error_and_the_service_goes_on(mpc: MpcRig) -> None:
+def test_a_failing_episode_answers_ready_with_the_error_and_the_service_goes_on(mpc: MpcRig) -> None:
+    # Params with an inf no longer load (ParamsError naming the key), so the episode is refused
+    # before its handlers run; the guard answers Ready(error=...) and the service keeps serving.
     params = StackParams()
-    unbuildable = params.model_copy(update={"limits": params.limits.model_copy(update={"vx_max": float("inf")})})
-    mpc.session.put(KEYS.episode_start, episode_start(1, unbuildable))  # a new box: the MPC is rebuilt, and refuses
+    bad = tomli_w.dumps(params.model_dump() | {"limits": params.limits.model_dump() | {"vx_max": float("inf")}})
+    start = EpisodeStart(
+        episode=1, world="E1", task="e1_smoke", seed=0, lockstep=True, dt=0.05, start=(0.0, 0.0, 0.0),
+        goals=[(1.0, 0.0)], params_toml=bad,
+    )  # fmt: skip
+    mpc.session.put(KEYS.episode_start, encode(start))
     refused = answer(mpc, 1)
-    assert refused.service == "mpc" and "MpcInputError" in refused.error and "limits.vx_max = inf" in refused.error
+    assert refused.service == "mpc" and "limits.vx_max" in refused.error and "finite" in refused.error
     health = newest_health(mpc, lambda h: h.counts.get("episode_errors", 0) >= 1)
     assert health.counts["episode_errors"] == 1 and "vx_max" in health.last_error
     assert mpc.process.poll() is None

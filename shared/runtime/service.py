@@ -408,6 +408,7 @@ class ServiceShell:
                 self.params = parse_params(tomllib.loads(start.params_toml), f"episode {start.episode} params")
             except (ParamsError, tomllib.TOMLDecodeError) as exc:
                 error = str(exc)
+                self.count("episode_errors")
                 self.report_error(error)
         self.episode = start.episode
         self.lockstep = start.lockstep
