@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -357,3 +357,61 @@ def test_a_death_that_loses_a_lockstep_task_makes_run_exit_1_naming_the_service_
     line = next(line for line in stderr.splitlines() if "mpc (exit -9)" in line)
     assert "lost" in line and str(tmp_path / "losttest") in line and "/mpc.log" in line  # this run's own folder
     assert "no cmd_vel for tick" in stderr
+
+
+def _feed_stamped(
+    session: zenoh.Session,
+    keys: StackKeys,
+    rng: np.random.Generator,
+    seconds: float,
+    commands: Callable[[float], list[tuple[float, float]]],
+    cloud_stamp: Callable[[float], float] = lambda now: now,
+) -> float:
+    """Like ``_feed`` with good scans, but commands (stamp, vx) and clouds stamped by the given
+    functions of the wall clock now (several commands: sent in that order)."""
+    started = time.monotonic()
+    k = 0
+    while time.monotonic() < started + seconds:
+        now = time.time()
+        session.put(keys.pose, encode(Pose2D(header=Header(stamp=now), x=0.0, y=0.0, psi=0.0)))
+        if k % 2 == 0:
+            session.put(keys.cloud, encode(PointCloud.from_points(Header(stamp=cloud_stamp(now)), _scan(rng))))
+        for stamp, vx in commands(now):
+            header = Header(stamp=stamp, frame_id="base_link")
+            session.put(keys.cmd_raw, encode(VelocityCommand(header=header, vx=vx, vy=0.0, omega=0.1)))
+        k += 1
+        time.sleep(0.05)
+    return started
+
+
+def test_stale_future_or_replayed_commands_and_a_frozen_scan_never_pass_as_motion(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]],
+) -> None:
+    session, keys, bus, _, _ = monitor
+    rng = np.random.default_rng(2)
+
+    def passed(since: float, until: float = np.inf) -> set[float]:
+        """The vx of the moving commands the monitor let out from ``since`` on."""
+        seen = bus.arrivals(bus.cmd_vel, since, until)
+        assert seen, "the monitor answered nothing"
+        return {c.vx for c in seen if (c.vx, c.vy, c.omega) != (0.0, 0.0, 0.0)}
+
+    fresh = _feed_stamped(session, keys, rng, 1.5, lambda now: [(now, 0.5)])
+    assert passed(fresh + 0.5) == {0.5}, "fresh commands on a fresh scan pass"
+    for name, commands in (
+        ("replayed old", lambda now: [(now - 5.0, 0.3)]),
+        ("future", lambda now: [(now + 5.0, 0.3)]),
+        ("stamped 0", lambda now: [(0.0, 0.3)]),
+        ("replayed just after a fresh one", lambda now: [(now, 0.5), (now - 0.2, 0.3)]),
+    ):
+        start = _feed_stamped(session, keys, rng, 1.5, commands)
+        assert 0.3 not in passed(start + 0.1, start + 1.5), name
+    frozen_at = time.time()
+    frozen = _feed_stamped(session, keys, rng, 2.0, lambda now: [(now, 0.5)], cloud_stamp=lambda now: frozen_at)
+    assert passed(frozen + 1.0, frozen + 2.0) == set(), "a scan whose stamp stands still goes stale"
+    assert _wait(lambda: bus.health.get("monitor") is not None, 3.0)
+    time.sleep(1.2)
+    counts = bus.health["monitor"].counts
+    assert counts["stale_commands"] >= 20 and counts["unordered_cmd_raw"] >= 5 and counts["stale_stops"] >= 5
+    back = _feed_stamped(session, keys, rng, 1.5, lambda now: [(now, 0.5)])
+    assert passed(back + 0.5) == {0.5}, "fresh input again: commands pass again"

@@ -7,7 +7,9 @@ Each command is checked against the newest raw scan (``services.monitor.core``),
 the MPC's model, and marked with what was done to it (``VelocityCommand.intervention``), which
 the sim counts per episode.
 
-Zero is commanded when the scan is blind (no usable returns, or far fewer than usual: logged once
+A command is zeroed when its stamp is older than ``tracker.stale_after_s``, or ahead of the clock
+(``COMMAND_FUTURE_SLACK_S``), or older than the command before it (a replay). Zero is also
+commanded when the scan is blind (no usable returns, or far fewer than usual: logged once
 per stretch of blindness, at most every ``BLIND_LOG_EVERY_S``) or when the pose or scan is older
 than ``tracker.stale_after_s``. In real time it also commands zero while any service of the chain
 that produced the command (``CHAIN``) has lost its liveliness token, at once when one goes: a dead
@@ -31,6 +33,7 @@ from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, Comman
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
 from shared.schemas.keys import STACK_SERVICES
 
+COMMAND_FUTURE_SLACK_S = 0.05  # a command stamped further ahead of this host's clock is refused [s]
 BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
 CHAIN = tuple(s for s in STACK_SERVICES if s != "monitor")  # the services a command is computed from
 
@@ -95,8 +98,10 @@ class MonitorNode:
         if tick >= 0:
             now = tick_time(tick)
             pose_age, cloud_age = now - pose.header.stamp, now - cloud.header.stamp
-        else:
+            command_age, order_age = now - raw.header.stamp, 0.0
+        else:  # the tracker stamps on this host's clock; pose and scan come on the robot's
             pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
+            command_age, order_age = time.time() - raw.header.stamp, self.shell.age_s("cmd_raw")
         if self._blind(cloud, pose):
             return stop, "monitor: blind scan"
         if not self.shell.lockstep and (missing := self.chain_missing()):
@@ -105,6 +110,10 @@ class MonitorNode:
         if max(pose_age, cloud_age) > params.tracker.stale_after_s:
             self.shell.count("stale_stops")
             return stop, "monitor: stale pose or scan"
+        stale = params.tracker.stale_after_s
+        if moving and not (-COMMAND_FUTURE_SLACK_S <= command_age <= stale and order_age <= stale):
+            self.shell.count("stale_commands")  # a replayed, delayed or future-stamped command
+            return stop, "monitor: stale command"
         if not moving:
             return stop, raw.reason
         footprint = params.robot.footprint()

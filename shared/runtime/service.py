@@ -281,8 +281,14 @@ class ServiceShell:
                 ticks[header.tick] = message
                 if len(ticks) > TICK_HISTORY:
                     del ticks[min(ticks)]
+            held = self._latest.get(name)
+            if held is None or _stamp(message) > _stamp(held):
+                self._arrival[name] = time.monotonic()  # a new measurement
+            elif _stamp(message) < _stamp(held):
+                self.count(f"unordered_{name}")  # a replayed or older message: no fresh input
+                self._arrival[name] = -math.inf
+            # an equal stamp (a repeat) leaves the age growing from the first arrival
             self._latest[name] = message
-            self._arrival[name] = time.monotonic()
             self.count(f"in_{name}")
             if on_message is not None:
                 on_message(message)
@@ -334,7 +340,12 @@ class ServiceShell:
         return self._latest.get(name)
 
     def age_s(self, name: str) -> float:
-        """Wall-clock seconds since input ``name`` last arrived (inf if never)."""
+        """Wall-clock seconds since input ``name`` last brought a new stamp (inf if never).
+
+        Freshness follows the producer's stamps, whichever clock they are on: a message that
+        repeats the stamp before it (a frozen sensor, a republished frame) does not renew the
+        age, and one stamped earlier than the message before it (a replay, a clock stepped back)
+        is no fresh input at all (inf) until a message with a later stamp arrives."""
         arrived = self._arrival.get(name)
         return float("inf") if arrived is None else time.monotonic() - arrived
 
