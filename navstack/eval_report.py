@@ -64,14 +64,27 @@ def _sr(value: float | None) -> str:
 # --- Table I -------------------------------------------------------------------------------------
 
 
+def families(results: dict[str, Any]) -> list[str]:
+    """The family columns (generated worlds, e.g. ``clutter``) of the evaluation."""
+    return list(results.get("config", {}).get("families", []))
+
+
 def table_columns(results: dict[str, Any]) -> list[tuple[str, str, str]]:
-    """(column title, results key, metric) of Table I, in the paper's order."""
+    """(column title, results key, metric) of Table I's single worlds and averages, in the paper's
+    order (a family has columns of its own: :func:`family_cells`)."""
     first = next(iter(results["params_sets"].values()))
-    worlds = [w for w in first if w != "overall"]
+    worlds = [w for w in first if w != "overall" and w not in families(results)]
     columns = [(f"{w} {LABELS[m]}", w, m) for w in worlds for m in ("path_length_m", "mpc_solve_ms_mean")]
     columns += [(f"avg {LABELS[m]}", "overall", m) for m in ("path_length_m", "mpc_solve_ms_mean", "time_to_goal_s")]
     columns.append(("avg SR", "overall", "success_rate"))
     return columns
+
+
+def family_cells(results: dict[str, Any], name: str, family: str) -> tuple[float | None, float | None, int]:
+    """A family's Table I cells for one set: success rate, mean clutter metric, collisions."""
+    row = results["params_sets"][name][family]
+    metric = results.get("safety", {}).get(name, {}).get(family, {}).get("clutter_metric")
+    return row["success_rate"], metric, row["collisions"]
 
 
 def table_one(results: dict[str, Any]) -> str:
@@ -79,11 +92,16 @@ def table_one(results: dict[str, Any]) -> str:
     sets = list(results["params_sets"])
     columns = table_columns(results)
     perturbed = results.get("perturbed")
-    titles = [c[0] for c in columns] + ([f"{PERTURBED_COLUMN} SR"] if perturbed else [])
+    fams = families(results)
+    titles = [c[0] for c in columns] + [f"{f} {what}" for f in fams for what in ("SR", "metric", "collisions")]
+    titles += [f"{PERTURBED_COLUMN} SR"] if perturbed else []
     lines = ["| Method | " + " | ".join(titles) + " |", "|---" * (len(titles) + 1) + "|"]
     for name in sets:
         row = results["params_sets"][name]
         cells = [_sr(row[k][m]) if m == "success_rate" else _num(row[k][m]) for _, k, m in columns]
+        for f in fams:
+            sr, metric, collisions = family_cells(results, name, f)
+            cells += [_sr(sr), _num(metric, 3), str(collisions)]
         if perturbed:
             p = perturbed["params_sets"][name]
             cells.append(f"{p['successes']}/{p['episodes']}")
@@ -91,10 +109,14 @@ def table_one(results: dict[str, Any]) -> str:
     if len(sets) >= 2:
         a, b = (results["params_sets"][n] for n in sets[:2])
         cells = [_pct(percent_change(a[k][m], b[k][m])) for _, k, m in columns]
+        for f in fams:
+            (sr_a, m_a, c_a), (sr_b, m_b, c_b) = (family_cells(results, n, f) for n in sets[:2])
+            cells += [_pct(percent_change(sr_a, sr_b)), _pct(percent_change(m_a, m_b)), f"{c_b - c_a:+d}"]
         if perturbed:
             pa, pb = (perturbed["params_sets"][n] for n in sets[:2])
             cells.append(_pct(percent_change(pa["success_rate"], pb["success_rate"])))
-        lines.append(f"| change {sets[1]} vs {sets[0]} (%) | " + " | ".join(cells) + " |")
+        unit = "%; collisions: count" if fams else "%"
+        lines.append(f"| change {sets[1]} vs {sets[0]} ({unit}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -249,6 +271,123 @@ def targets(results: dict[str, Any]) -> list[str]:
             x, y = a["E3"][metric], b["E3"][metric]
             lines.append(f"- E3 {LABELS[metric]} of {second} below {first} ({_num(y)} vs {_num(x)}): {mark(lt(y, x))}")
     return lines
+
+
+# --- intervals and the paper's claims --------------------------------------------------------------
+
+
+def _signed_cell(d: dict[str, Any] | None) -> str:
+    """``mean [low, high] (pairs)`` of a paired difference; '-' without pairs."""
+    if d is None or not d["pairs"]:
+        return "-"
+    scale, digits = (100.0, 1) if d["metric"] == "success" else (1.0, 3 if d["metric"] == "clutter_metric" else 2)
+    low, high = d["interval"]
+    mark = {"held": " **better**", "contradicted": " **worse**"}.get(d["verdict"], "")
+    return (
+        f"{scale * d['mean_difference']:+.{digits}f} [{scale * low:+.{digits}f}, {scale * high:+.{digits}f}] "
+        f"({d['pairs']}){mark}"
+    )
+
+
+def interval_tables(results: dict[str, Any]) -> list[str]:
+    """Success rates with Wilson intervals per set and column, and the second set's paired
+    differences against the first with bootstrap intervals (:mod:`navstack.eval_stats`)."""
+    stats = results.get("statistics")
+    if not stats:
+        return []
+    pct = int(round(100 * stats["confidence"]))
+    success = stats["success"]
+    columns = list(next(iter(success.values())))
+    lines = [
+        f"Success rates, k/n with the {pct}% Wilson interval:",
+        "",
+        "| Set | " + " | ".join(columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    for name, row in success.items():
+        cells = [
+            "-"
+            if c is None
+            else f"{c['successes']}/{c['episodes']} ({100 * c['rate']:.1f}%, "
+            f"[{100 * c['wilson'][0]:.1f}, {100 * c['wilson'][1]:.1f}])"
+            for c in (row[col] for col in columns)
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    diffs = stats["differences"]
+    if diffs:
+        sets = list(results["params_sets"])
+        metrics = [m for m in ("success", "time_to_goal_s", "path_length_m", "mpc_solve_ms_mean", "clutter_metric")]
+        metrics = [m for m in metrics if any(m in d for d in diffs.values())]
+        titles = {
+            "success": "SR [pp]",
+            "time_to_goal_s": "TTG [s]",
+            "path_length_m": "PL [m]",
+            "mpc_solve_ms_mean": "TSM [ms]",
+            "clutter_metric": "clutter metric",
+        }
+        boot = stats["bootstrap"]
+        lines += [
+            "",
+            f"Differences {sets[1]} - {sets[0]}, paired by episode (world, task, seed, plant): the mean difference, "
+            f"its {pct}% bootstrap interval ({boot['method']}, {boot['resamples']} resamples, seed {boot['seed']}) "
+            "and the number of pairs; SR and the clutter metric over every episode, TTG and PL over the episodes both "
+            "sets finished, TSM over those both ran. avg: the mean over the single worlds of each world's mean "
+            "difference (E_avg), resampled within each world. **better** / **worse**: the interval excludes 0.",
+            "",
+            "| Column | " + " | ".join(titles[m] for m in metrics) + " |",
+            "|---" * (len(metrics) + 1) + "|",
+        ]
+        for column, row in diffs.items():
+            lines.append(f"| {column} | " + " | ".join(_signed_cell(row.get(m)) for m in metrics) + " |")
+    return lines
+
+
+def claim_lines(results: dict[str, Any]) -> list[str]:
+    """One sentence per claim of the paper, with its verdict and interval."""
+    stats = results.get("statistics") or {}
+    return [f"- {c['sentence']}" for c in stats.get("claims", [])]
+
+
+def clutter_targets(results: dict[str, Any]) -> list[str]:
+    """The targets of the Table I study for the second set against the first, met or
+    missed: success at or above on every world and family, no collision on them, and better with
+    the interval excluding 0 on at least two of the family's success and metric, avg TTG and TSM."""
+    sets = list(results["params_sets"])
+    stats = results.get("statistics") or {}
+    diffs = stats.get("differences", {})
+    if len(sets) < 2 or not diffs or not families(results):
+        return []
+    first, second = sets[:2]
+    columns = list(results["config"]["worlds"])
+    rates = {n: {w: results["params_sets"][n][w]["success_rate"] for w in columns} for n in (first, second)}
+    at_or_above = all(
+        rates[second][w] is not None and rates[first][w] is not None and rates[second][w] >= rates[first][w]
+        for w in columns
+    )
+    collisions = {w: results["params_sets"][second][w]["collisions"] for w in columns}
+    family = families(results)[0]
+    candidates = [(family, "success"), (family, "clutter_metric")]
+    candidates += [("avg", "time_to_goal_s"), ("avg", "mpc_solve_ms_mean")]
+    names = {"success": "SR", "clutter_metric": "metric", "time_to_goal_s": "TTG", "mpc_solve_ms_mean": "TSM"}
+    verdicts = [
+        (f"{c} {names[m]}", (diffs.get(c, {}).get(m) or {}).get("verdict", "not evaluated")) for c, m in candidates
+    ]
+    better = [name for name, v in verdicts if v == "held"]
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "MISSED"
+
+    return [
+        f"- SR of {second} >= {first} on every world and family ("
+        + ", ".join(f"{w}: {_sr(rates[second][w])} vs {_sr(rates[first][w])}" for w in columns)
+        + f"): {mark(at_or_above)}",
+        f"- no collision of {second} on {', '.join(columns)} ("
+        + ", ".join(f"{w}: {n}" for w, n in collisions.items())
+        + f"): {mark(not any(collisions.values()))}",
+        f"- {second} better than {first} with the interval excluding 0 on at least two of "
+        + ", ".join(f"{name} ({v})" for name, v in verdicts)
+        + f": {len(better)}, {mark(len(better) >= 2)}",
+    ]
 
 
 # --- figures -------------------------------------------------------------------------------------
@@ -562,12 +701,23 @@ def write_report(
             )
         )
     lines += ["", "## Per world", "", world_table(results), "", "## Safety", "", safety_table(results)]
+    intervals = interval_tables(results)
+    if intervals:
+        lines += ["", "## Confidence intervals", "", *intervals]
+    claims = claim_lines(results)
+    if claims:
+        lines += ["", "## The paper's claims", "", *claims]
     lines += ["", "## Verdict", ""]
     lines += [f"- {sentence}" for sentence in verdict(results)]
     goal_lines = targets(results)
     if goal_lines:
         first, second = list(results["params_sets"])[:2]
         lines += ["", f"Targets of {second} against {first}:", "", *goal_lines]
+    study_targets = clutter_targets(results)
+    if study_targets:
+        first, second = list(results["params_sets"])[:2]
+        title = f"Targets of the Table I study with clutter worlds, {second} against {first}:"
+        lines += ["", title, "", *study_targets]
     not_run = [r for r in results["episodes"] if not r["ran"]]
     if not_run:
         lines += ["", "## Episodes the farm could not run (counted as failures)", ""]

@@ -21,14 +21,19 @@ Metric definitions (per world, over all its episodes of one params set):
 * ``path_length_m``: mean executed path length; ``time_to_goal_s``: mean over the successful
   episodes (None without one); ``mpc_solve_ms_mean``: mean of the episodes' mean solve time
   of the accepted MPC plans; ``collisions``: number of episodes that ended in a collision.
-* ``overall``: the mean over the worlds of each world's value (the paper's E_avg(1,2,3)),
-  collisions summed.
+* ``overall``: the mean over the single worlds of each world's value (the paper's E_avg(1,2,3);
+  a family such as ``clutter`` is a column of its own, outside the mean, unless only families
+  were evaluated), collisions summed.
 * ``safety`` (per set and world, nominal plant): mean ``clutter_metric`` (worlds with a proven
   route), least ``min_clearance_m`` and its 5th percentile over the successes, ``recoveries``.
 
 ``--worlds clutter`` is the family of generated clutter worlds: one column, one episode per seed
 of the suite (``--suite clutter``, its default ``all``, or ``clutter:K`` for the first K), each
 named by its world (``clutter-N``) in the results; it draws no trajectory figures.
+
+``statistics`` (:mod:`navstack.eval_stats`): success counts with Wilson intervals per set and
+column, and the second set's paired differences against the first (per column and over the
+single worlds) with bootstrap intervals from a fixed seed, and the paper's claims judged on them.
 """
 
 from __future__ import annotations
@@ -60,6 +65,7 @@ from navstack.eval_plan import (
     plan_episodes,
 )
 from navstack.eval_report import write_report
+from navstack.eval_stats import statistics
 from navstack.mission import result_figures, safety_summary
 from services.tuner.api import study_names
 from services.tuner.farm import Assignment, Dispatcher, FarmError, Job, JobKey
@@ -241,11 +247,13 @@ def build_results(
 ) -> dict[str, Any]:
     """``results.json``: ``params_sets`` -> set -> world/overall -> metrics, plus perturbed, episodes, config."""
     records = [episode_record(o) for o in outcomes]
+    families = set(config.get("families", []))
+    averaged = [w for w in worlds if w not in families] or list(worlds)  # E_avg: the single worlds
     table: dict[str, dict[str, Any]] = {}
     for params_set in sets:
         mine = [r for r in records if r["params_set"] == params_set.name]
         per_world = {w: world_metrics([r for r in mine if r["world"] == w and r["plant"] == NOMINAL]) for w in worlds}
-        table[params_set.name] = {**per_world, "overall": overall_metrics(list(per_world.values()))}
+        table[params_set.name] = {**per_world, "overall": overall_metrics([per_world[w] for w in averaged])}
     results: dict[str, Any] = {"params_sets": table}
     results["safety"] = {
         params_set.name: {
@@ -273,6 +281,7 @@ def build_results(
         results["perturbed"] = {"world": perturbed_world, "plant": PERTURBED, "params_sets": column}
     results["episodes"] = records
     results["config"] = config
+    results["statistics"] = statistics(results)
     return results
 
 
@@ -327,6 +336,7 @@ def eval_command(args: argparse.Namespace) -> int:
     config = {
         "command": command,
         "worlds": [c.name for c in worlds],
+        "families": [c.name for c in worlds if c.family],
         "suite": args.suite,
         "seeds": seeds,
         "params_files": {s.name: str(s.path) for s in sets},
