@@ -35,6 +35,7 @@ from services.tuner.api import ReportError, load_study, write_study_report
 from shared.worlds import Task, World
 
 PERTURBED_COLUMN = "E4* (perturbed)"
+MIN_PERTURBED_SEEDS = 3  # seeds per task under the random perturbed plant before a difference means much
 LOWER_IS_BETTER = {"path_length_m": True, "mpc_solve_ms_mean": True, "time_to_goal_s": True, "success_rate": False}
 LABELS = {"path_length_m": "PL", "mpc_solve_ms_mean": "TSM", "time_to_goal_s": "TTG", "success_rate": "SR"}
 SCAN_SPACING_M = 1.5  # [m] LiDAR re-cast every this much of the path
@@ -692,6 +693,12 @@ def write_report(
             f"{PERTURBED_COLUMN}: successes of the {world.name} tasks under the perturbed plant "
             f"({plant_description(PERTURBED)})" + (f"; no pedestrian fits on {', '.join(bare)}." if bare else "."),
         ]
+        n_seeds = len(config["seeds"])
+        lines[-1] += f" k/n over {n_seeds} seed{'s' if n_seeds > 1 else ''} per task" + (
+            f" (fewer than {MIN_PERTURBED_SEEDS}: a difference there may be one lucky seed)."
+            if n_seeds < MIN_PERTURBED_SEEDS
+            else "."
+        )
         figures.append(
             (
                 "Trajectories under the perturbed plant",

@@ -31,9 +31,22 @@ from shared.schemas.keys import FARM_WORKERS, farm_slot_jobs
 DEFAULT_FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # the farm router (the tuner), beside the stack's 7447
 FARM_WORKERS_ALL = f"{FARM_WORKERS}/**"  # liveliness of every worker and slot
 MAX_ATTEMPTS = 4  # hand-overs of one job before its trial counts as failed
-EPISODE_GRACE_S = 60.0  # [s] a worker waits this long beyond a task's time budget for the sim
+EPISODE_GRACE_S = 60.0  # [s] a worker waits this long beyond its wall limit for the task's time budget
 DISPATCH_GRACE_S = 90.0  # [s] the tuner waits longer than the worker, so the worker's error comes first
+# [s of wall clock per s of sim time] a lock-step episode runs 2-3x faster than real time on an idle
+# host, but 2-3x slower beside other work (load 15-25 on 2 cores: a 44 s clutter crossing took 100-120 s)
+WALL_PER_SIM_S = 4.0
 _WORKER_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def episode_wall_limit_s(time_budget_s: float) -> float:
+    """How long a worker waits for its sim's episode of sim-time budget ``time_budget_s`` [s].
+
+    Only a sim that neither answers nor dies meets this limit (a stalled stack ends its episode
+    itself after the sim's ``--stall-timeout``), so it can be generous: a loaded host is slow, not
+    hung, and an episode cut short there would fail its trial for nothing.
+    """
+    return WALL_PER_SIM_S * time_budget_s + EPISODE_GRACE_S
 
 
 class FarmError(ValueError):

@@ -23,11 +23,11 @@ import zenoh
 
 from services.tuner.farm import (
     DISPATCH_GRACE_S,
-    EPISODE_GRACE_S,
     FARM_WORKERS_ALL,
     Assignment,
     Dispatcher,
     Job,
+    episode_wall_limit_s,
     parse_farm_token,
     slot_jobs_key,
 )
@@ -127,7 +127,7 @@ class FarmClient:
             zenoh.handlers.Callback(on_reply, lambda: self.events.put(("end", attempt, None, ""))),
             payload=encode(job),
             consolidation=zenoh.ConsolidationMode.NONE,  # hand the reply over at once
-            timeout=time_budget_s + EPISODE_GRACE_S + DISPATCH_GRACE_S,
+            timeout=episode_wall_limit_s(time_budget_s) + DISPATCH_GRACE_S,
             cancellation_token=token,
         )
 

@@ -49,9 +49,9 @@ import zenoh
 from deploy.stack import AliveWatcher, launch_variables
 from deploy.supervisor import LaunchError, Supervisor, load_launch
 from services.tuner.farm import (
-    EPISODE_GRACE_S,
     FarmError,
     check_worker_id,
+    episode_wall_limit_s,
     slot_jobs_key,
     slot_namespace,
     slot_token,
@@ -258,7 +258,7 @@ class Slot:
         started = time.monotonic()
         try:
             request = episode_request(job)
-            timeout = task_time_budget_s(job.world, job.task) + EPISODE_GRACE_S
+            timeout = episode_wall_limit_s(task_time_budget_s(job.world, job.task))
         except FarmError as error:  # the job itself is bad: its params, world or task
             return JobResult(job_id=job.job_id, worker=self.name, error=str(error))
         result = self._episode(request, timeout)
