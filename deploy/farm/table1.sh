@@ -13,14 +13,17 @@
 #      farm's re-run checks (which catch a lying worker) need a second worker and are dropped; on
 #      one host two honest slots' runs of an episode have been seen to differ in the last bits of
 #      the path length and, once, in the commands, which fails the trial (deploy/farm/README.md).
-#   2. navstack tune report: best_params.toml of the study on the IPOPT baseline -> params/tuned.toml.
+#   2. navstack tune report: best_params.toml of the study on the IPOPT baseline -> TUNED.
 #   3. navstack eval: baseline and tuned on E1, E2, E3 (suite all), the clutter evaluation seeds
 #      0-99 and E2 under the perturbed plant, 3 seeds each, with the study's convergence and
 #      sensitivity. Not resumable: it runs all its episodes again (lock-step: the same results).
 #
-# Environment: SLOTS (default 2), WORKERS (evaluation workers, default 2), NICE (default 10), STORAGE (default the study file in
-# reports/table1), OUT (default reports/table1), STUDY (default table1v2), STEPS (default
-# "tune report eval": the steps to run).
+# Environment: SLOTS (default 2), WORKERS (evaluation workers, default 2), NICE (default 10),
+# STORAGE (default the study file in reports/table1), OUT (default reports/table1), TUNED (default
+# params/tuned.toml), STUDY (default table1v2), TRIALS (default 120), WORLDS (default
+# E1,E2,E3,clutter), SUITE (default all), REPEATS (default 3), STEPS (default "tune report eval":
+# the steps to run). A small trial of the whole chain: TRIALS=3 WORLDS=E2,clutter SUITE=smoke with
+# STUDY, STORAGE, OUT and TUNED of its own.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -30,13 +33,18 @@ OUT=${OUT:-reports/table1}
 SLOTS=${SLOTS:-2}
 WORKERS=${WORKERS:-2}
 NICE=${NICE:-10}
+TUNED=${TUNED:-params/tuned.toml}
+TRIALS=${TRIALS:-120}
+WORLDS=${WORLDS:-E1,E2,E3,clutter}
+SUITE=${SUITE:-all}
+REPEATS=${REPEATS:-3}
 STEPS=${STEPS:-tune report eval}
 NAVSTACK=(nice -n "$NICE" python3 -m navstack.cli)
 
 step() { [[ " $STEPS " == *" $1 "* ]]; }
 
 if step tune; then
-    "${NAVSTACK[@]}" tune --study "$STUDY" --storage "$STORAGE" --trials 120 --suite train+clutter --seed 0 \
+    "${NAVSTACK[@]}" tune --study "$STUDY" --storage "$STORAGE" --trials "$TRIALS" --suite train+clutter --seed 0 \
         --workers 1 --slots "$SLOTS" --base-params params/tune_route.toml --log-dir runs/farm-logs
 fi
 
@@ -44,15 +52,15 @@ if step report; then
     "${NAVSTACK[@]}" tune report --study "$STUDY" --storage "$STORAGE" --out "$OUT/study" \
         --base-params params/baseline.toml
     {
-        echo "# BO-tuned theta (study '$STUDY': Optuna TPE, seed 0, 120 complete trials on suite train+clutter ="
+        echo "# BO-tuned theta (study '$STUDY': Optuna TPE, seed 0, $TRIALS complete trials on suite train+clutter ="
         echo "# E1+E2 train + clutter-train seeds 100-107, tau with the route time reference; RTI while tuning,"
         echo "# evaluated with IPOPT like the baseline). Regenerate: deploy/farm/table1.sh"
         cat "$OUT/study/best_params.toml"
-    } > params/tuned.toml
+    } > "$TUNED"
 fi
 
 if step eval; then
-    "${NAVSTACK[@]}" eval --params baseline=params/baseline.toml --params tuned=params/tuned.toml \
-        --worlds E1,E2,E3,clutter --perturbed E2 --repeats 3 --study "$STUDY" --storage "$STORAGE" \
+    "${NAVSTACK[@]}" eval --params baseline=params/baseline.toml --params tuned="$TUNED" \
+        --worlds "$WORLDS" --suite "$SUITE" --perturbed E2 --repeats "$REPEATS" --study "$STUDY" --storage "$STORAGE" \
         --workers "$WORKERS" --out "$OUT" --log-dir runs/eval-logs
 fi
