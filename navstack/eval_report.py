@@ -29,6 +29,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from navstack.eval_plan import PERTURBED, Outcome, ParamsSet
+from navstack.eval_stats import MIN_PAIRS
 from navstack.pictures import draw_world
 from services.sim.api import ground_truth_route, pedestrian_walk, plant_description, static_returns
 from services.tuner.api import ReportError, load_study, write_study_report
@@ -333,7 +334,8 @@ def interval_tables(results: dict[str, Any]) -> list[str]:
             f"its {pct}% bootstrap interval ({boot['method']}, {boot['resamples']} resamples, seed {boot['seed']}) "
             "and the number of pairs; SR and the clutter metric over every episode, TTG and PL over the episodes both "
             "sets finished, TSM over those both ran. avg: the mean over the single worlds of each world's mean "
-            "difference (E_avg), resampled within each world. **better** / **worse**: the interval excludes 0.",
+            "difference (E_avg), resampled within each world. **better** / **worse**: the interval excludes 0 "
+            f"(with at least {MIN_PAIRS} pairs).",
             "",
             "| Column | " + " | ".join(titles[m] for m in metrics) + " |",
             "|---" * (len(metrics) + 1) + "|",

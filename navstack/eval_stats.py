@@ -17,8 +17,8 @@
 for each of the paper's claims (higher success rate, shorter time to goal, shorter path, lower
 MPC solve time, gains that carry over to the worlds never tuned on), whether it held: *held*
 when the difference points the claimed way and its interval excludes 0, *contradicted* when the
-interval excludes 0 the other way, *not shown* otherwise (a held-out column with differences both
-ways is *mixed*).
+interval excludes 0 the other way, *not shown* otherwise, and with fewer than ``MIN_PAIRS`` pairs
+(a held-out column with differences both ways is *mixed*).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from navstack.eval_plan import NOMINAL, PERTURBED
 CONFIDENCE = 0.95
 N_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0  # the same intervals every time the report is made from the same episodes
+MIN_PAIRS = 5  # fewer pairs have too few distinct resamples (3 pairs: 10) for a percentile interval to mean much
 TRAIN_WORLDS = ("E1", "E2")  # the worlds the tuner's train sets draw on; every other column is held out
 # metric -> (label, unit, lower is better, which pairs)
 METRICS: dict[str, tuple[str, str, bool, str]] = {
@@ -127,8 +128,9 @@ class Difference:
 
     @property
     def verdict(self) -> str:
-        """held / contradicted / not shown for the claim that the second set is better."""
-        if self.interval is None:
+        """held / contradicted / not shown for the claim that the second set is better (not shown
+        with fewer than MIN_PAIRS pairs, whatever the interval)."""
+        if self.interval is None or self.n < MIN_PAIRS:
             return "not shown"
         lower_better = METRICS[self.metric][2]
         low, high = self.interval
@@ -145,7 +147,17 @@ class Difference:
             "first_mean": self.first_mean,
             "second_mean": self.second_mean,
             "verdict": self.verdict,
+            "reason": self.reason,
         }
+
+    @property
+    def reason(self) -> str:
+        """Why the verdict is what it is, in a few words."""
+        if self.n == 0:
+            return "no paired episodes"
+        if self.n < MIN_PAIRS:
+            return f"{self.n} pairs, fewer than {MIN_PAIRS}"
+        return "the interval excludes 0" if self.verdict != "not shown" else "the interval includes 0"
 
 
 def paired_difference(
@@ -283,9 +295,9 @@ CLAIMS = (
     ("mpc_solve_ms_mean", "a lower MPC solve time"),
 )
 VERDICT_WORDS = {
-    "held": "held (the interval excludes 0)",
-    "contradicted": "did not hold: the interval excludes 0 the other way",
-    "not shown": "not shown (the interval includes 0)",
+    "held": "held",
+    "contradicted": "did not hold, the other way",
+    "not shown": "not shown",
 }
 
 
@@ -317,7 +329,7 @@ def claims(
                     "metric": metric,
                     "column": main,
                     "verdict": d["verdict"],
-                    "sentence": f"{second} has {words} than {first}: {VERDICT_WORDS[d['verdict']]}. "
+                    "sentence": f"{second} has {words} than {first}: {VERDICT_WORDS[d['verdict']]} ({d['reason']}). "
                     + difference_sentence(d, first, second)
                     + ".",
                 }
@@ -336,7 +348,7 @@ def claims(
             "held": f"held ({better} better with the interval excluding 0, nothing worse)",
             "mixed": f"mixed ({better} better, {worse} worse, each with the interval excluding 0)",
             "contradicted": f"did not hold ({worse} worse with the interval excluding 0, nothing better)",
-            "not shown": "not shown (no difference with an interval that excludes 0)",
+            "not shown": f"not shown (no difference over {MIN_PAIRS} or more pairs with an interval that excludes 0)",
         }[verdict]
         out.append(
             {

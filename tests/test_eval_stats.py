@@ -99,6 +99,11 @@ def test_pairs_are_the_same_episode_and_ttg_pairs_only_successes() -> None:
     assert (sr.n, sr.mean) == (3, pytest.approx(0.0))  # +0, -1, +1
     tsm = paired_difference(records, "a", "b", "mpc_solve_ms_mean", [("E1", "nominal")])
     assert (tsm.n, tsm.mean) == (2, 0.0)  # t/0 and t/1; u/0 did not run for a
+    # one pair 2 s faster: a zero-width interval, but too few pairs for a verdict
+    assert ttg.verdict == "not shown" and ttg.as_dict()["reason"] == "1 pairs, fewer than 5"
+    many = [_episode(n, "E1", "t", seed, time_to_goal_s=20.0 - 2.0 * (n == "b")) for seed in range(5) for n in "ab"]
+    five = paired_difference(many, "a", "b", "time_to_goal_s", [("E1", "nominal")])
+    assert (five.n, five.interval, five.verdict) == (5, (-2.0, -2.0), "held")
 
 
 def _results(gain: float, clutter_gain: float, n: int = 12) -> dict[str, Any]:
