@@ -592,7 +592,16 @@ def main_for(
         print(f"{name}: cannot reach the router at {', '.join(options.connect)}: {error}", file=sys.stderr)
         return 1
     build(shell)
-    shell.run()
+    profile_dir = os.environ.get("NAVSTACK_PROFILE_DIR")
+    if profile_dir:  # development: a cProfile of the whole service, PROFILE_DIR/<name>-<pid>.pstats
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.runcall(shell.run)
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        profiler.dump_stats(str(Path(profile_dir) / f"{name}-{os.getpid()}.pstats"))
+    else:
+        shell.run()
     # The session is closed and the last words sent: skip the interpreter's teardown, where dropping
     # zenoh's objects takes about 2 s more (past the supervisor's grace on a loaded machine).
     logging.shutdown()
