@@ -10,7 +10,9 @@ import pytest
 
 from services.sim.lidar import MAX_BATCH, Lidar, LidarConfig, add_merged_mesh, primitive_body, ray_directions
 from services.sim.physics import Simulator
-from shared.worlds import Box, Cylinder, Task, World
+from services.sim.raycast import PybulletRays
+from services.sim.tools import clearance_map
+from shared.worlds import Box, Cylinder, DynamicObstacle, Task, World, load_world
 
 EXACT = {"noise_std_m": 0.0, "nonrepetitive": False}
 
@@ -153,7 +155,7 @@ def test_merged_mesh_and_primitive_bodies_agree() -> None:
             else:
                 for s in solids:
                     primitive_body(client, s)
-            lidar = Lidar(config, client, np.random.default_rng(0))
+            lidar = Lidar(config, PybulletRays(client), np.random.default_rng(0))
             results.append(lidar.ranges(*lidar.sensor_pose(0.5, 0.2, 0.0))[0])
         finally:
             p.disconnect(physicsClientId=client)
@@ -161,3 +163,68 @@ def test_merged_mesh_and_primitive_bodies_agree() -> None:
     with np.errstate(invalid="ignore"):
         same = (np.isinf(mesh) & np.isinf(prim)) | (np.abs(mesh - prim) < 0.01)
     assert same.mean() > 0.995
+
+
+def _engine_ranges(world: World, task: Task, poses: np.ndarray, engine: str) -> list[np.ndarray]:
+    """Noise-free ranges of one engine from each pose (the dynamic obstacles at their time)."""
+    out = []
+    with Simulator(world, lidar=LidarConfig(engine=engine, **EXACT), seed=0) as sim:
+        sim.reset(task)
+        for x, y, yaw, t in poses:
+            sim.teleport(float(x), float(y), float(yaw))
+            sim._move_dynamic(float(t))
+            sim.place_ray_obstacles()
+            out.append(sim._lidar.ranges(*sim._lidar.sensor_pose(float(x), float(y), float(yaw)))[0])
+    return out
+
+
+@pytest.mark.parametrize("world_name", ["E2", "E3"])
+def test_embree_returns_equal_pybullets(world_name: str) -> None:
+    """The Embree engine on the merged static mesh gives pybullet's rayTestBatch returns: every ray
+    within 1 mm, and (Bullet's own formula, edge tolerance and BVH bounds) bit for bit."""
+    world = load_world(world_name)
+    task = world.tasks[0]
+    free = clearance_map(world)  # poses in free space: inside a solid, rays meet its bottom at the ground's range
+    xs, ys = free.centres()
+    rows, cols = np.nonzero(free.distance >= 0.4)
+    pick = np.random.default_rng(7).choice(len(rows), 25, replace=False)
+    yaws = np.linspace(-math.pi, math.pi, 25, endpoint=False)
+    poses = np.column_stack((xs[cols[pick]], ys[rows[pick]], yaws, np.zeros(25)))
+    embree = np.concatenate(_engine_ranges(world, task, poses, "embree"))
+    bullet = np.concatenate(_engine_ranges(world, task, poses, "pybullet"))
+    assert np.array_equal(np.isfinite(embree), np.isfinite(bullet))
+    finite = np.isfinite(bullet)
+    assert finite.sum() > 0.5 * len(bullet)
+    assert np.abs(embree[finite] - bullet[finite]).max() <= 1e-3
+    assert (embree == bullet).mean() >= 0.9999  # measured: all of them
+
+
+def test_dynamic_obstacles_are_cast_exactly() -> None:
+    """A box turned about z and an upright cylinder, as dynamic obstacles: the Embree engine's
+    returns are the exact analytic ones; pybullet's convex casts agree within a few millimetres
+    away from the silhouettes."""
+    cart = DynamicObstacle(shape="box", size=(0.8, 0.5), height=1.0, yaw=0.4, waypoints=[(2.5, 0.5)])
+    person = DynamicObstacle(shape="cylinder", radius=0.3, height=1.7, waypoints=[(1.5, -1.5)])
+    world = World(name="d", boxes=(Box(center=(30.0, 30.0), size=(0.1, 0.1, 0.1)),))
+    task = Task(name="t", kind="adhoc", start=(0.0, 0.0, 0.0), goals=[(1.0, 0.0)], dynamic=[cart, person])
+    poses = np.array([[0.0, 0.0, 0.0, 1.0]])
+    (embree,) = _engine_ranges(world, task, poses, "embree")
+    (bullet,) = _engine_ranges(world, task, poses, "pybullet")
+    with Simulator(world, lidar=LidarConfig(**EXACT), seed=0) as sim:
+        sim.reset(task)
+        origin, rotation = sim._lidar.sensor_pose(0.0, 0.0, 0.0)
+        dirs = sim._lidar.directions @ rotation.T
+    # the cart in its own frame (turned by -yaw about its centre) is an axis-aligned box
+    c, s = math.cos(0.4), math.sin(0.4)
+    turn = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    local_origin = turn @ (origin - np.array([2.5, 0.5, 0.5]))
+    box = _ray_box(local_origin, dirs @ turn.T, np.array([-0.4, -0.25, -0.5]), np.array([0.4, 0.25, 0.5]))
+    expected = np.minimum(np.minimum(box, _ray_cylinder(origin, dirs, 1.5, -1.5, 0.3, 1.7)), _ground(origin, dirs))
+    expected[expected > 30.0] = np.inf
+    hit = np.isfinite(box) | np.isfinite(_ray_cylinder(origin, dirs, 1.5, -1.5, 0.3, 1.7))
+    assert hit.sum() > 200
+    assert np.array_equal(np.isfinite(embree), np.isfinite(expected))
+    assert np.abs(embree[hit] - expected[hit]).max() < 1e-9
+    with np.errstate(invalid="ignore"):
+        both = hit & np.isfinite(bullet) & (np.abs(bullet - expected) < 0.05)  # away from the silhouettes
+    assert both.mean() > 0.95 * hit.mean() and np.abs(bullet[both] - embree[both]).max() < 0.01

@@ -73,3 +73,7 @@ def test_bench_sim_reports_timings() -> None:
         "separate_bodies_threads1",
     }
     assert result["scan_ms_p90"] >= result["scan_ms_median"] > 0
+    # the default Embree engine and pybullet, side by side on the same scans: the same returns
+    assert result["engine"] == "embree" and set(result["engines"]) == {"embree", "pybullet"}
+    assert result["engines_rays_compared"] >= 5 * result["lidar_rays"]
+    assert result["engines_max_range_diff_m"] <= 1e-3

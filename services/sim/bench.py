@@ -3,6 +3,7 @@ on a world's first task, the robot driving a scripted arc (no stack)."""
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from pathlib import Path
@@ -13,6 +14,7 @@ import pybullet as p
 
 from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
 from services.sim.physics import RobotConfig, Simulator
+from services.sim.raycast import PybulletRays
 from shared.worlds import World, load_world
 
 
@@ -44,37 +46,77 @@ def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt
     """Time LiDAR scans and sim stepping on a world's first task (no stack, a scripted command).
 
     The robot drives a slow arc (reset on collision) for ``seconds`` of sim time at ``dt`` with a
-    scan every 0.1 s (10 Hz): ``real_time_factor`` is sim time over wall time of that loop. The
-    same pattern is then cast from the start pose against the merged mesh and against the solids
-    as separate primitive bodies (a client of their own, no mask), with 0 (all cores) and 1 threads.
+    scan every 0.1 s (10 Hz), once per ray engine (``embree``, the default, and ``pybullet``), the
+    two runs interleaved scan by scan so that the machine's load falls on both alike:
+    ``real_time_factor`` is sim time over wall time of the default engine's loop. Each scan's
+    noise-free ranges of the two engines are compared (``engines_max_range_diff_m``, and how many
+    rays differ at all). The same pattern is then cast from the start pose with pybullet against
+    the merged mesh and against the solids as separate primitive bodies (a client of their own, no
+    mask), with 0 (all cores) and 1 threads.
     """
     w = load_world(world)
     task = w.tasks[0] if w.tasks else w.adhoc_task((0.0, 0.0, 0.0), [(1.0, 0.0)])
     lidar = LidarConfig()
-    with Simulator(w, RobotConfig(), lidar, seed=seed) as sim:
-        sim.reset(task)
-        scan_times: list[float] = []
+    engines = ("embree", "pybullet")
+    sims = {name: Simulator(w, RobotConfig(), lidar.model_copy(update={"engine": name}), seed=seed) for name in engines}
+    try:
+        for sim in sims.values():
+            sim.reset(task)
+        scan_times: dict[str, list[float]] = {name: [] for name in engines}
         step_times: list[float] = []
         points: list[int] = []
+        differing = rays = 0
+        max_diff = 0.0
         steps = int(round(seconds / dt))
         per_scan = max(1, int(round(0.1 / dt)))
-        wall0 = time.perf_counter()
+        wall = 0.0
         for k in range(steps):
-            t0 = time.perf_counter()
-            if sim.step((0.4, 0.0, 0.25), dt):
-                sim.reset(task)
-            step_times.append(time.perf_counter() - t0)
-            if k % per_scan == 0:
+            for name, sim in sims.items():
                 t0 = time.perf_counter()
-                points.append(len(sim.scan()))
-                scan_times.append(time.perf_counter() - t0)
-        wall = time.perf_counter() - wall0
+                if sim.step((0.4, 0.0, 0.25), dt):
+                    sim.reset(task)
+                took = time.perf_counter() - t0
+                if name == engines[0]:
+                    step_times.append(took)
+                    wall += took
+            if k % per_scan == 0:
+                for name, sim in sims.items():
+                    t0 = time.perf_counter()
+                    cloud = sim.scan()
+                    took = time.perf_counter() - t0
+                    scan_times[name].append(took)
+                    if name == engines[0]:
+                        points.append(len(cloud))
+                        wall += took
+                # noise-free ranges of both engines from the same pose and pattern
+                lidars = [sims[name]._lidar for name in engines]
+                origin, rotation = lidars[0].sensor_pose(
+                    sims[engines[0]].state.x, sims[engines[0]].state.y, sims[engines[0]].state.yaw
+                )
+                ranges = []
+                for caster in lidars:
+                    repetitive = caster.config.model_copy(update={"nonrepetitive": False})
+                    ranges.append(
+                        Lidar(repetitive, caster.engine, np.random.default_rng(0)).ranges(origin, rotation)[0]
+                    )
+                a, b = ranges
+                rays += len(a)
+                differing += int(np.count_nonzero(a != b))
+                both = np.isfinite(a) & np.isfinite(b)
+                if np.any(np.isfinite(a) != np.isfinite(b)):
+                    max_diff = math.inf
+                elif both.any():
+                    max_diff = max(max_diff, float(np.max(np.abs(a[both] - b[both]))))
         clearance_times = []
+        sim = sims[engines[0]]
         for _ in range(50):
             t0 = time.perf_counter()
             sim.clearance()
             clearance_times.append(time.perf_counter() - t0)
         triangles = sim.mesh_triangles
+    finally:
+        for sim in sims.values():
+            sim.close()
     variants: dict[str, dict[str, float]] = {}
     for scene in ("merged_mesh", "separate_bodies"):
         client = p.connect(p.DIRECT)
@@ -84,7 +126,7 @@ def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt
             else:
                 for solid in w.solids():
                     primitive_body(client, solid)
-            caster = Lidar(lidar, client, np.random.default_rng(seed))
+            caster = Lidar(lidar, PybulletRays(client), np.random.default_rng(seed))
             for threads in (0, 1):
                 samples = []
                 for _ in range(20):
@@ -104,8 +146,17 @@ def bench_sim(world: str | Path = "E2", seconds: float = 10.0, seed: int = 0, dt
         "static_solids": len(w.solids()),
         "mesh_triangles": triangles,
         "dt_s": dt,
-        "scan_ms_median": _percentile_ms(scan_times, 50),
-        "scan_ms_p90": _percentile_ms(scan_times, 90),
+        "engine": engines[0],
+        "scan_ms_median": _percentile_ms(scan_times[engines[0]], 50),
+        "scan_ms_p90": _percentile_ms(scan_times[engines[0]], 90),
+        "engines": {
+            name: {"scan_ms_median": _percentile_ms(t, 50), "scan_ms_p90": _percentile_ms(t, 90)}
+            for name, t in scan_times.items()
+        },
+        "engine_speedup": round(float(np.median(scan_times["pybullet"]) / np.median(scan_times["embree"])), 2),
+        "engines_rays_compared": rays,
+        "engines_rays_differing": differing,
+        "engines_max_range_diff_m": max_diff,
         "points_per_scan_median": statistics.median(points),
         "step_ms_median": _percentile_ms(step_times, 50),
         "clearance_ms_median": _percentile_ms(clearance_times, 50),

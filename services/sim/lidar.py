@@ -1,4 +1,4 @@
-"""Simulated 3-D LiDAR: a fixed ray pattern cast with pybullet ``rayTestBatch``.
+"""Simulated 3-D LiDAR: a fixed ray pattern cast by a ray engine (:mod:`services.sim.raycast`).
 
 The default pattern resembles the Unitree L1 on the Go2 (360 x 90 degree dome, ~0.3 m above the
 ground at the front of the body): 32 elevation rings from -30 to +60 degrees with 180 azimuth
@@ -7,26 +7,29 @@ an azimuth step each scan, so successive scans fill the gaps as the L1's non-rep
 does. Returns get Gaussian range noise and random dropout; rays that hit nothing are dropped.
 The ground (z = 0) is intersected analytically, not as a body.
 
-Speed (measured with ``navstack bench sim``, :func:`services.sim.bench.bench_sim`): rays against
-one merged concave triangle mesh are much cheaper than rays against many primitive bodies, and a
-``collisionFilterMask`` roughly doubles the cost of a batch, so the LiDAR gets a pybullet client
-of its own that holds only the merged mesh of the static solids (:func:`add_merged_mesh`) and the few dynamic bodies,
-and casts without a mask. Batches are capped at 16,383 rays because a batch of exactly 16,384
-silently loses results.
+Engines (``LidarConfig.engine``, side by side in ``navstack bench sim``): ``embree`` (the default)
+casts against the merged static mesh in an Embree BVH and the dynamic obstacles analytically,
+with pybullet's own hit formula, so its returns equal pybullet's (see
+:mod:`services.sim.raycast`); ``pybullet`` casts with ``rayTestBatch`` in a client of its own
+holding only the merged mesh of the static solids (:func:`add_merged_mesh`: rays against one
+concave mesh are much cheaper than against many primitive bodies, and a
+``collisionFilterMask`` roughly doubles the cost of a batch) and the few dynamic bodies.
+Batches are capped at 16,383 rays because a batch of exactly 16,384 silently loses results.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from services.sim.raycast import MAX_BATCH, PybulletRays, RayEngine, mesh_chunks
 from shared.worlds import Box, Cylinder, Solid
 
-MAX_BATCH = 16383  # rays per rayTestBatch call (16,384 loses results in pybullet 3.2.x)
-MESH_MAX_VERTICES = 65536  # per mesh body; pybullet refuses meshes of ~131k vertices
+__all__ = ["MAX_BATCH", "Lidar", "LidarConfig", "add_merged_mesh", "primitive_body", "ray_directions"]
 
 
 class LidarConfig(BaseModel):
@@ -49,7 +52,10 @@ class LidarConfig(BaseModel):
     mount_pitch_deg: float = Field(0.0, ge=-90.0, le=90.0, description="positive tilts the sensor down [deg]")
     nonrepetitive: bool = Field(True, description="turn the pattern by a random sub-step azimuth each scan")
     ground: bool = Field(True, description="report returns from the ground plane z = 0")
-    num_threads: int = Field(0, ge=0, description="rayTestBatch threads (0: all cores)")
+    num_threads: int = Field(0, ge=0, description="rayTestBatch threads (0: all cores; engine pybullet)")
+    engine: Literal["embree", "pybullet"] = Field(
+        "embree", description="ray engine: an Embree BVH (returns equal to pybullet's) or pybullet rayTestBatch"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> LidarConfig:
@@ -112,22 +118,14 @@ def primitive_body(client: int, solid: Solid) -> int:
 
 
 def add_merged_mesh(client: int, solids: tuple[Solid, ...] | list[Solid]) -> int:
-    """Add all ``solids`` as concave triangle-mesh bodies (as few as the vertex limit allows).
+    """Add all ``solids`` as concave triangle-mesh bodies (as few as the vertex limit allows,
+    :func:`services.sim.raycast.mesh_chunks`).
 
     Cylinders are tessellated (rays against cylinder primitives cost about 2.5 times rays
     against boxes). Returns the number of triangles.
     """
-    meshes = [s.mesh() for s in solids]
     triangles = 0
-    start = 0
-    while start < len(meshes):
-        stop, count = start, 0
-        while stop < len(meshes) and (stop == start or count + len(meshes[stop][0]) <= MESH_MAX_VERTICES):
-            count += len(meshes[stop][0])
-            stop += 1
-        offsets = np.cumsum([0] + [len(v) for v, _ in meshes[start:stop]])
-        vertices = np.vstack([v for v, _ in meshes[start:stop]])
-        indices = np.vstack([t + off for (_, t), off in zip(meshes[start:stop], offsets, strict=False)])
+    for vertices, indices in mesh_chunks(solids):
         shape = p.createCollisionShape(
             p.GEOM_MESH,
             vertices=vertices.tolist(),
@@ -137,16 +135,15 @@ def add_merged_mesh(client: int, solids: tuple[Solid, ...] | list[Solid]) -> int
         )
         p.createMultiBody(0, shape, physicsClientId=client)
         triangles += len(indices)
-        start = stop
     return triangles
 
 
 class Lidar:
-    """Casts the pattern of ``config`` against every body of one pybullet client."""
+    """Casts the pattern of ``config`` with a ray engine (``PybulletRays``, ``EmbreeRays``)."""
 
-    def __init__(self, config: LidarConfig, client: int, rng: np.random.Generator) -> None:
+    def __init__(self, config: LidarConfig, engine: RayEngine, rng: np.random.Generator) -> None:
         self.config = config
-        self.client = client
+        self.engine = engine
         self.rng = rng
         self.directions = ray_directions(config)
 
@@ -164,19 +161,11 @@ class Lidar:
         if cfg.nonrepetitive:
             rotation = rotation @ _rot_z(self.rng.uniform(0.0, cfg.azimuth_step_rad))
         dirs = self.directions @ rotation.T
-        ends = origin + dirs * cfg.range_max_m
-        fractions = np.empty(len(dirs))
-        threads = cfg.num_threads if num_threads is None else num_threads
-        start = origin.tolist()
-        for lo in range(0, len(dirs), MAX_BATCH):
-            chunk = ends[lo : lo + MAX_BATCH]
-            hits = p.rayTestBatch(
-                [start] * len(chunk),
-                chunk.tolist(),
-                numThreads=threads,
-                physicsClientId=self.client,
-            )
-            fractions[lo : lo + len(chunk)] = [h[2] if h[0] >= 0 else math.inf for h in hits]
+        if isinstance(self.engine, PybulletRays):
+            threads = cfg.num_threads if num_threads is None else num_threads
+            fractions = self.engine.fractions(origin, dirs, cfg.range_max_m, threads)
+        else:
+            fractions = self.engine.fractions(origin, dirs, cfg.range_max_m)
         ranges = fractions * cfg.range_max_m
         if cfg.ground and origin[2] > 0.0:
             down = dirs[:, 2] < 0.0

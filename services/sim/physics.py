@@ -13,11 +13,12 @@ zero velocity and ``step`` returns True. The least distance measured since ``res
 ``min_clearance`` (the episode's ``min_clearance_m``, exact primitive geometry, capped at
 ``CONTACT_REACH_M``).
 
-Each Simulator holds two pybullet clients (so several Simulators can live in one process): a
-contact client with the static solids as exact primitive bodies, the dynamic obstacles and the
-robot box, for the contact and clearance queries; and a ray client with the static solids merged
-into one concave triangle mesh plus the dynamic obstacles, for the LiDAR (see
-:mod:`services.sim.lidar` for why). All randomness (odometry errors, LiDAR noise and dropout,
+Each Simulator holds a pybullet contact client of its own (so several Simulators can live in one
+process) with the static solids as exact primitive bodies, the dynamic obstacles and the robot
+box, for the contact and clearance queries. The LiDAR casts with the engine its config names
+(:mod:`services.sim.lidar`): an Embree scene of the static solids merged into one triangle mesh,
+the dynamic obstacles cast analytically where they stand; or a second pybullet client holding
+that mesh plus the dynamic obstacles as bodies. All randomness (odometry errors, LiDAR noise and dropout,
 pattern rotation) comes from ``np.random.default_rng([seed, episode])``, or from
 ``[reset seed, crc32(task name)]`` when ``reset`` is given a seed (an episode that replays exactly).
 """
@@ -35,6 +36,7 @@ import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.sim.lidar import Lidar, LidarConfig, add_merged_mesh, primitive_body
+from services.sim.raycast import EmbreeRays, PybulletRays
 from shared.footprint import Footprint
 from shared.geometry import wrap_angle
 from shared.worlds import DynamicObstacle, Task, World
@@ -120,14 +122,21 @@ class Simulator:
         self.lidar_config = lidar or LidarConfig()
         self.seed = int(seed)
         self.client = p.connect(p.DIRECT)  # contact client
-        self.ray_client = p.connect(p.DIRECT)
         self._episode = 0
         self._rng = np.random.default_rng([self.seed, self._episode])
-        self._lidar = Lidar(self.lidar_config, self.ray_client, self._rng)
         solids = world.solids()
+        self._embree: EmbreeRays | None = None
+        self.ray_client = -1  # the pybullet engine's client
+        if self.lidar_config.engine == "embree":
+            self._embree = EmbreeRays(solids)
+            self._lidar = Lidar(self.lidar_config, self._embree, self._rng)
+            self.mesh_triangles = len(self._embree.triangles)
+        else:
+            self.ray_client = p.connect(p.DIRECT)
+            self._lidar = Lidar(self.lidar_config, PybulletRays(self.ray_client), self._rng)
+            self.mesh_triangles = add_merged_mesh(self.ray_client, solids)
         self._static_bodies = [primitive_body(self.client, s) for s in solids]
         self._static_aabbs = np.array([s.aabb() for s in solids]).reshape(-1, 6)
-        self.mesh_triangles = add_merged_mesh(self.ray_client, solids)
         half = [self.footprint.half_length_m, self.footprint.half_width_m, self.robot.height_m / 2]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
         self._robot_body = p.createMultiBody(0, shape, physicsClientId=self.client)
@@ -139,6 +148,7 @@ class Simulator:
         self._odom_bias = 0.0
         self._robot_xy = (0.0, 0.0)
         self.min_clearance = CONTACT_REACH_M
+        self._dynamic_t = 0.0  # when the dynamic obstacles were last placed [s]
         self._place_robot(0.0, 0.0, 0.0)
 
     # --- episode ----------------------------------------------------------------------------
@@ -148,12 +158,13 @@ class Simulator:
         self._check_open()
         for _, contact_body, ray_body in self._dynamic:
             p.removeBody(contact_body, physicsClientId=self.client)
-            p.removeBody(ray_body, physicsClientId=self.ray_client)
+            if ray_body >= 0:
+                p.removeBody(ray_body, physicsClientId=self.ray_client)
         self._dynamic = []
         for obstacle in (*self.world.dynamic, *task.dynamic):
             solid = obstacle.solid_at(obstacle.waypoints[0])
-            bodies = primitive_body(self.client, solid), primitive_body(self.ray_client, solid)
-            self._dynamic.append((obstacle, *bodies))
+            ray_body = primitive_body(self.ray_client, solid) if self.ray_client >= 0 else -1
+            self._dynamic.append((obstacle, primitive_body(self.client, solid), ray_body))
         # Seeded by (seed, task) when a seed is given: the same episode replays exactly, whatever ran before.
         stream = [self.seed, self._episode] if seed is None else [int(seed), zlib.crc32(task.name.encode())]
         self._rng = np.random.default_rng(stream)
@@ -252,11 +263,13 @@ class Simulator:
         self._robot_xy = (x, y)
 
     def _move_dynamic(self, t: float) -> None:
+        self._dynamic_t = t
         for obstacle, contact_body, ray_body in self._dynamic:
             pos = obstacle.position(t)
             where = [pos[0], pos[1], obstacle.height / 2.0] if pos is not None else [0.0, 0.0, PARKED_Z]
             for client, body in ((self.client, contact_body), (self.ray_client, ray_body)):
-                p.resetBasePositionAndOrientation(body, where, _quat_yaw(obstacle.yaw), physicsClientId=client)
+                if body >= 0:
+                    p.resetBasePositionAndOrientation(body, where, _quat_yaw(obstacle.yaw), physicsClientId=client)
 
     def _nearby_bodies(self, margin: float) -> list[int]:
         """Static bodies whose AABB lies within ``margin`` of the robot's circumscribed disc, plus dynamic."""
@@ -295,7 +308,14 @@ class Simulator:
         if self._task is None:
             raise SimError("call reset(task) before scan()")
         s = self._state
+        self.place_ray_obstacles()
         return self._lidar.scan(s.x, s.y, s.yaw, num_threads)
+
+    def place_ray_obstacles(self) -> None:
+        """Give the Embree engine the dynamic obstacles where the contact client has them now."""
+        if self._embree is not None:
+            standing = [(o, o.position(self._dynamic_t)) for o, _, _ in self._dynamic]
+            self._embree.dynamic = [o.solid_at(pos) for o, pos in standing if pos is not None]
 
     def dynamic_positions(self) -> dict[str, tuple[float, float] | None]:
         """Current ground position of each dynamic obstacle (None before it appears)."""
@@ -319,7 +339,8 @@ class Simulator:
         """Disconnect the pybullet client (idempotent)."""
         if self.client >= 0:
             p.disconnect(physicsClientId=self.client)
-            p.disconnect(physicsClientId=self.ray_client)
+            if self.ray_client >= 0:
+                p.disconnect(physicsClientId=self.ray_client)
             self.client = -1
 
     def __enter__(self) -> Simulator:

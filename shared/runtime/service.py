@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import cProfile
 import logging
 import math
 import os
@@ -594,8 +595,6 @@ def main_for(
     build(shell)
     profile_dir = os.environ.get("NAVSTACK_PROFILE_DIR")
     if profile_dir:  # development: a cProfile of the whole service, PROFILE_DIR/<name>-<pid>.pstats
-        import cProfile
-
         profiler = cProfile.Profile()
         profiler.runcall(shell.run)
         Path(profile_dir).mkdir(parents=True, exist_ok=True)
