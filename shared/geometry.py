@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from numpy.typing import NDArray
+
 
 def wrap_angle(angle: float) -> float:
     """Angle wrapped to (-pi, pi] [rad]."""
@@ -20,3 +23,20 @@ def parse_pose(text: str) -> tuple[float, ...]:
     if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
         raise ValueError(f"expected finite x,y or x,y,yaw, got {text!r}")
     return values
+
+
+def first_per_cell(points_xy: NDArray[np.float64], step: float) -> NDArray[np.intp]:
+    """Indices, in increasing order, of the first point (in input order) in each ``step`` x
+    ``step`` cell that holds any (cell i = floor(p / step)).
+
+    The same indices as ``np.unique(cells, axis=0, return_index=True)`` sorted, from a 1-D sort of
+    one int64 key per cell instead of a sort of rows (about ten times faster on a scan).
+    """
+    cells = np.floor(np.asarray(points_xy, dtype=np.float64) / step).astype(np.int64)
+    if len(cells) == 0:
+        return np.zeros(0, dtype=np.intp)
+    if np.abs(cells).max() >= 1 << 30:  # a key per cell would overflow: sort the rows
+        _, first = np.unique(cells, axis=0, return_index=True)
+        return np.sort(first)
+    _, first = np.unique((cells[:, 0] << 32) + (cells[:, 1] + (1 << 31)), return_index=True)
+    return np.sort(first)

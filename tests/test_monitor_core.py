@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -171,3 +172,28 @@ def test_blindness_is_an_empty_scan_or_far_fewer_returns_than_usual() -> None:
     assert usable_returns(all_nan, (0.0, 0.0, 0.0), 15.0) == 0
     far = np.array([[20.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     assert usable_returns(far, (0.0, 0.0, 0.0), 15.0) == 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    vx=st.floats(-0.5, 1.0),
+    vy=st.floats(-0.5, 0.5),
+    omega=st.floats(-1.5, 1.5),
+    spread=st.floats(0.3, 3.0),
+)
+def test_returns_far_from_the_sweep_change_no_decision(
+    seed: int, vx: float, vy: float, omega: float, spread: float
+) -> None:
+    """check_command measures only the returns near the swept poses (near_sweep); with every return
+    measured the decision is the same, field for field."""
+    import services.monitor.core as core
+
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, spread, (400, 2)) + rng.uniform(-0.5, 1.5, 2)
+    pose = (0.1, -0.2, 0.3)
+    fast = check_command((vx, vy, omega), pose, points, FOOTPRINT, PARAMS)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(core, "near_sweep", lambda poses, pts, footprint: np.ones(len(pts), bool))
+        full = check_command((vx, vy, omega), pose, points, FOOTPRINT, PARAMS)
+    assert fast == full

@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from shared.geometry import first_per_cell
 from shared.grid import (
     FloatArray,
     OccupancyGrid,
@@ -64,8 +65,7 @@ def nearest_return_distance(centers: FloatArray, points_xy: FloatArray, upper_bo
 
 def thin(points_xy: FloatArray, step: float) -> FloatArray:
     """The first point (in input order) of each ``step`` x ``step`` cell that holds any."""
-    _, first = np.unique(np.floor(points_xy / step).astype(np.int64), axis=0, return_index=True)
-    return points_xy[np.sort(first)]
+    return points_xy[first_per_cell(points_xy, step)]
 
 
 def densify(

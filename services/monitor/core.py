@@ -90,7 +90,7 @@ def check_command(
         return Decision((0.0, 0.0, 0.0), "", math.inf, 1.0)
     points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
     poses = sweep_poses(pose, (vx, vy, omega), params.horizon_s, SWEEP_DT_S)
-    distances = footprint.clearance_matrix(poses, points)  # (m, n) [m]
+    distances = footprint.clearance_matrix(poses, points[near_sweep(poses, points, footprint)])  # (m, n) [m]
     distances = distances[:, distances[0] >= 0.0]  # returns inside the body now are its own
     # A contact is min_points returns nearer than the stop distance, or than the body is now when
     # it is already nearer: moving along or away from something close is never held.
@@ -107,6 +107,18 @@ def check_command(
     if scale <= 0.0:
         return Decision((0.0, 0.0, 0.0), "stop", time_to_contact, 0.0)
     return Decision((vx * scale, vy * scale, omega * scale), "slow", time_to_contact, scale)
+
+
+def near_sweep(poses: FloatArray, points: FloatArray, footprint: Footprint) -> NDArray[np.bool_]:
+    """The returns that can matter to ``check_command``: within the circumscribed radius plus the
+    margin (and twice the approach epsilon) of some swept pose's centre. Every other return lies
+    farther than the margin from the body at every pose, so it is never a contact, and the
+    clearance now only counts when it is within the margin plus the epsilon: leaving them out
+    changes no decision, and saves the full (poses x returns) distance matrix."""
+    reach = footprint.circumscribed_radius_m + footprint.margin_m + 2.0 * APPROACH_EPS_M
+    dx = points[None, :, 0] - poses[:, None, 0]
+    dy = points[None, :, 1] - poses[:, None, 1]
+    return np.asarray(((dx * dx + dy * dy) <= reach * reach).any(axis=0))
 
 
 def clearance_of(distances: FloatArray, min_points: int) -> float:

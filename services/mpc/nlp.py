@@ -89,6 +89,7 @@ from services.mpc.cost import (
 from services.mpc.reference import FAR_SENTINEL_M, advancing_start, horizon_obstacles, reference_trajectory
 from services.mpc.tracker import shift_plan
 from shared.footprint import Footprint
+from shared.geometry import first_per_cell
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 FloatArray = NDArray[np.float64]
@@ -478,9 +479,7 @@ class MpcController:
         xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
         reach = float(np.max(np.hypot(*(predicted[: self.kc + 1, :2] - predicted[0, :2]).T)))
         near = xy[np.hypot(*(xy - predicted[0, :2]).T) <= reach + self.footprint.circumscribed_radius_m + 1.0]
-        if len(near):
-            _, first = np.unique(np.floor(near / CLEARANCE_VOXEL_M).astype(np.int64), axis=0, return_index=True)
-            near = near[np.sort(first)]
+        near = near[first_per_cell(near, CLEARANCE_VOXEL_M)]
         states = predicted[1 : self.kc + 1]
         c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
         dx, dy = self.discs[:, 0], self.discs[:, 1]

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from shared.geometry import wrap_angle
+from shared.geometry import first_per_cell, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -159,8 +159,7 @@ def horizon_obstacles(
     out[:, :, 2:] = math.sqrt(0.5)  # sentinel: a plane ~1.4 km away, facing the position
     if len(xy) == 0:
         return out
-    _, keep = np.unique(np.floor(xy / voxel_m).astype(np.int64), axis=0, return_index=True)
-    xy = xy[np.sort(keep)]
+    xy = xy[first_per_cell(xy, voxel_m)]
     k = min(candidates, len(xy))
     dist, index = cKDTree(xy).query(where, k=k, distance_upper_bound=radius)
     dist, index = dist.reshape(len(where), k), index.reshape(len(where), k)
