@@ -163,20 +163,29 @@ def horizon_obstacles(
     k = min(candidates, len(xy))
     dist, index = cKDTree(xy).query(where, k=k, distance_upper_bound=radius)
     dist, index = dist.reshape(len(where), k), index.reshape(len(where), k)
-    alive = np.isfinite(dist)  # (K, C) candidates not yet covered by a plane
+    # (K, C) candidates not yet covered by a plane, nearest first (the tree returns them sorted), so
+    # the nearest one alive is the first alive. Each round works on the positions with candidates
+    # left and the columns up to the last one alive: the same arithmetic on a shrinking block.
+    alive = np.isfinite(dist)
     candidate = xy[np.where(alive, index, 0)]  # (K, C, 2)
-    rows = np.arange(len(where))
+    active = np.arange(len(where))
+    here = where
     for slot in range(M):
-        if not alive.any():
+        left = alive.any(axis=1)
+        if not left.all():
+            active, here, alive, candidate = active[left], here[left], alive[left], candidate[left]
+        if not len(active):
             break
-        nearest = np.argmin(np.where(alive, dist, np.inf), axis=1)
-        has = alive[rows, nearest]
+        width = int(np.nonzero(alive.any(axis=0))[0][-1]) + 1
+        if width < alive.shape[1]:
+            alive, candidate = alive[:, :width], candidate[:, :width]
+        rows = np.arange(len(active))
+        nearest = np.argmax(alive, axis=1)
         point = candidate[rows, nearest]
-        normal = where - point
+        normal = here - point
         normal /= np.maximum(np.hypot(normal[:, 0], normal[:, 1]), 1e-9)[:, None]
-        out[has, slot, :2] = point[has]
-        out[has, slot, 2:] = normal[has]
-        ahead = np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
-        alive &= ahead | ~has[:, None]
+        out[active, slot, :2] = point
+        out[active, slot, 2:] = normal
+        alive &= np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
         alive[rows, nearest] = False
     return out
