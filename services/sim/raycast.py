@@ -195,8 +195,8 @@ class EmbreeRays:
     their plane a little beyond that tolerance, and the nearest grown triangle is put to Bullet's
     own test in double precision. A ray whose candidate fails the test (it passed within the
     growth, not within the tolerance) or whose hit lies near the candidate's edge is tested
-    against every triangle whose grown bounds hold the hit point; a failed one also against the
-    nearest exact triangle. The nearest hit Bullet takes wins.
+    against every triangle whose grown bounds hold the hit point and against the nearest exact
+    triangle. The nearest hit Bullet takes wins.
 
     ``dynamic`` holds the dynamic obstacles where they stand now (boxes and upright cylinders);
     the simulator sets it before each scan.
@@ -223,13 +223,11 @@ class EmbreeRays:
             self._low = corners.min(axis=1) - NEIGHBOUR_REACH_M
             self._high = corners.max(axis=1) + NEIGHBOUR_REACH_M
 
-    def _bullet_test(
-        self, triangle: np.ndarray, origin: np.ndarray, ends: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _bullet_test(self, triangle: np.ndarray, origin: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bullet's hit fraction of each ray on its triangle and whether Bullet takes the hit
-        (``btTriangleRaycastCallback::processTriangle``, the same operations in the same order), the
-        hit point, and how far inside the triangle it lies (the least edge term over |n|^2: Bullet
-        takes down to -EDGE_TOLERANCE)."""
+        (``btTriangleRaycastCallback::processTriangle``, the same operations in the same order:
+        the ray straddles the plane, and the hit lies inside the triangle up to the edge tolerance;
+        and the BVH hands the triangle to the ray at all)."""
         normal, offset = self._normal[triangle], self._offset[triangle]
         dist_a = (normal[:, 0] * origin[0] + normal[:, 1] * origin[1] + normal[:, 2] * origin[2]) - offset
         dist_b = _dot(normal, ends) - offset
@@ -238,49 +236,46 @@ class EmbreeRays:
         point = (1.0 - fraction)[:, None] * origin + fraction[:, None] * ends
         v0p, v1p, v2p = (v[triangle] - point for v in self._v)
         tolerance = -EDGE_TOLERANCE * self._length2[triangle]
-        edges = np.minimum(
-            np.minimum(_dot(_cross(v0p, v1p), normal), _dot(_cross(v1p, v2p), normal)), _dot(_cross(v2p, v0p), normal)
-        )
-        taken = (dist_a * dist_b < 0.0) & (fraction < 1.0) & (edges >= tolerance)
+        taken = (dist_a * dist_b < 0.0) & (fraction < 1.0)
+        for a, b in ((v0p, v1p), (v1p, v2p), (v2p, v0p)):
+            taken &= _dot(_cross(a, b), normal) >= tolerance
         taken &= self._bvh.reaches(triangle, origin, ends)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return fraction, taken, point, edges / self._length2[triangle]
+        return fraction, taken
 
-    def _neighbours(
-        self, rays: np.ndarray, points: np.ndarray, origin: np.ndarray, directions: np.ndarray, range_m: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The hits Bullet takes of ``rays`` on every triangle whose grown bounds hold the ray's point."""
-        found_rays, found = [], []
+    def _neighbours(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row of ``points``, triangle) for every triangle whose grown bounds hold the point."""
+        rows, triangles = [], []
         block = max(1, PAIRS_PER_BLOCK // max(len(self.triangles), 1))
-        for lo in range(0, len(rays), block):
-            near = (points[lo : lo + block, None, :] >= self._low[None]) & (
-                points[lo : lo + block, None, :] <= self._high[None]
-            )
-            r, t = np.nonzero(near.all(axis=2))
-            ray = rays[lo + r]
-            fraction, taken, _, _ = self._bullet_test(t, origin, origin + directions[ray] * range_m)
-            found_rays.append(ray[taken])
-            found.append(fraction[taken])
-        return np.concatenate(found_rays), np.concatenate(found)
+        low, high = self._low.T, self._high.T
+        for lo in range(0, len(points), block):
+            chunk = points[lo : lo + block]
+            inside = (chunk[:, 0, None] >= low[0]) & (chunk[:, 0, None] <= high[0])
+            for axis in (1, 2):
+                inside &= (chunk[:, axis, None] >= low[axis]) & (chunk[:, axis, None] <= high[axis])
+            r, t = np.nonzero(inside)
+            rows.append(r + lo)
+            triangles.append(t)
+        return np.concatenate(rows), np.concatenate(triangles)
 
     def _cast(
-        self, scene: Any, origin: np.ndarray, directions: np.ndarray, index: np.ndarray
+        self, scene: Any, origin: np.ndarray, directions: np.ndarray, index: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Cast rays ``index`` at ``scene``: the rays that hit, the triangle hit and Embree's
-        barycentric (u, v) of the hit on it (float32)."""
-        unit = np.ascontiguousarray(directions[index], dtype=np.float32)
+        """Cast rays ``index`` (None: all) at ``scene``: the rays that hit, the triangle hit and
+        Embree's barycentric (u, v) of the hit on it (float32)."""
+        unit = np.ascontiguousarray(directions if index is None else directions[index], dtype=np.float32)
         starts = np.empty_like(unit)
         starts[:] = origin
         found = scene.run(starts, unit, output=1)
         candidate = np.asarray(found["primID"])
-        hit = candidate >= 0
-        return index[hit], candidate[hit], np.asarray(found["u"])[hit], np.asarray(found["v"])[hit]
+        hit = np.nonzero(candidate >= 0)[0]
+        rays = hit if index is None else index[hit]
+        return rays, candidate[hit], np.asarray(found["u"])[hit], np.asarray(found["v"])[hit]
 
     def static_fractions(self, origin: np.ndarray, directions: np.ndarray, range_m: float) -> np.ndarray:
         out = np.full(len(directions), math.inf)
         if self._grown is None or len(directions) == 0:
             return out
-        index, triangle, u, v = self._cast(self._grown, origin, directions, np.arange(len(directions)))
+        index, triangle, u, v = self._cast(self._grown, origin, directions, None)
         # Bullet's fraction (its operations, its order) on the candidate triangle
         normal, offset = self._normal[triangle], self._offset[triangle]
         ends = origin + directions[index] * range_m  # pybullet's ray ends, to the bit
@@ -290,24 +285,27 @@ class EmbreeRays:
             fraction = dist_a / (dist_a - dist_b)
         # How far inside the exact triangle the hit lies: its barycentrics on the grown triangle
         # mapped back (the growth is a scaling about the incentre), least of the three.
-        scale, incentre = self._scale[triangle, None], self._incentre[triangle]
-        grown_bary = np.column_stack((1.0 - u - v, u, v)).astype(np.float64)
-        inside = (scale * grown_bary + (1.0 - scale) * incentre).min(axis=1)
+        scale, incentre = self._scale[triangle], self._incentre[triangle]
+        u, v = u.astype(np.float64), v.astype(np.float64)
+        shrink = 1.0 - scale
+        inside = np.minimum(
+            np.minimum(scale * (1.0 - u - v) + shrink * incentre[:, 0], scale * u + shrink * incentre[:, 1]),
+            scale * v + shrink * incentre[:, 2],
+        )
         clear = (dist_a * dist_b < 0.0) & (fraction < 1.0) & (inside >= NEAR_EDGE)
         out[index[clear]] = fraction[clear]
         if clear.all():
             return out
-        # Near an edge or outside it: Bullet's own test, its neighbours, and (if it fails) the exact mesh.
-        doubtful, triangle, ends = index[~clear], triangle[~clear], ends[~clear]
-        fraction, taken, point, _ = self._bullet_test(triangle, origin, ends)
-        out[doubtful[taken]] = fraction[taken]
-        rays, fractions = self._neighbours(doubtful, point, origin, directions, range_m)
-        np.minimum.at(out, rays, fractions)
-        failed = doubtful[~taken]
-        if len(failed):
-            index, triangle, _, _ = self._cast(self._exact, origin, directions, failed)
-            fraction, taken, _, _ = self._bullet_test(triangle, origin, origin + directions[index] * range_m)
-            np.minimum.at(out, index[taken], fraction[taken])
+        # Near an edge or outside it: Bullet's own test on the candidate, on every triangle whose
+        # grown bounds hold the hit point, and on the nearest exact triangle; the nearest it takes.
+        doubtful, candidate, ends, fraction = index[~clear], triangle[~clear], ends[~clear], fraction[~clear]
+        point = (1.0 - fraction)[:, None] * origin + fraction[:, None] * ends  # on the candidate's plane
+        rows, near = self._neighbours(point)
+        exact_rays, exact, _, _ = self._cast(self._exact, origin, directions, doubtful)
+        rays = np.concatenate((doubtful, doubtful[rows], exact_rays))
+        tested = np.concatenate((candidate, near, exact))
+        fraction, taken = self._bullet_test(tested, origin, origin + directions[rays] * range_m)
+        np.minimum.at(out, rays[taken], fraction[taken])
         return out
 
     def fractions(self, origin: np.ndarray, directions: np.ndarray, range_m: float) -> np.ndarray:

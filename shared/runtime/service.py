@@ -595,7 +595,7 @@ def main_for(
     build(shell)
     profile_dir = os.environ.get("NAVSTACK_PROFILE_DIR")
     if profile_dir:  # development: a cProfile of the whole service, PROFILE_DIR/<name>-<pid>.pstats
-        profiler = cProfile.Profile()
+        profiler = cProfile.Profile(time.process_time)  # CPU time, not wall
         profiler.runcall(shell.run)
         Path(profile_dir).mkdir(parents=True, exist_ok=True)
         profiler.dump_stats(str(Path(profile_dir) / f"{name}-{os.getpid()}.pstats"))
