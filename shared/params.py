@@ -199,6 +199,19 @@ class RobotLimits(_Section):
     vy_max: float = Field(0.5, ge=0.0, description="|vy| bound [m/s]")
     omega_max: float = Field(1.5, gt=0.0, description="|omega| bound [rad/s]")
 
+    def clip(self, vx: float, vy: float, omega: float) -> tuple[float, float, float]:
+        """Each axis clipped to the box, [m/s] and [rad/s]; a non-finite value is 0 (``max`` and
+        ``min`` would pass a NaN through)."""
+
+        def clip(value: float, low: float, high: float) -> float:
+            return min(max(value, low), high) if math.isfinite(value) else 0.0
+
+        return (
+            clip(vx, self.vx_min, self.vx_max),
+            clip(vy, -self.vy_max, self.vy_max),
+            clip(omega, -self.omega_max, self.omega_max),
+        )
+
 
 class RobotParams(_Section):
     """The body's footprint: one rectangle for the sim's contact check, planner, MPC and monitor."""

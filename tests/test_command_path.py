@@ -253,6 +253,13 @@ def _scan(rng: np.random.Generator) -> np.ndarray:
     return np.vstack([ground, wall])
 
 
+_SCANS = {  # kinds of scan a broken or masked sensor gives, from a good one
+    "good": lambda points: points,
+    "empty": lambda points: np.empty((0, 3)),
+    "left masked": lambda points: points[points[:, 1] < 0.0],  # half the field of view: no returns
+    "all max range": lambda points: 30.0 * points / np.linalg.norm(points, axis=1, keepdims=True).clip(1e-6),
+    "all at the sensor": lambda points: np.tile([0.28, 0.0, 0.3], (len(points), 1)),  # zero-range no-returns
+}
 NAN_CLOUD = PointCloud.model_construct(
     header=Header(stamp=0.0), count=500, data=np.full((500, 3), np.nan, dtype="<f4").tobytes()
 )
@@ -269,7 +276,7 @@ def _feed(session: zenoh.Session, keys: StackKeys, rng: np.random.Generator, sec
             if cloud == "nan":
                 session.put(keys.cloud, encode(NAN_CLOUD))  # refused by the codec: no fresh scan
             else:
-                points = _scan(rng) if cloud == "good" else np.empty((0, 3))
+                points = _SCANS[cloud](_scan(rng))
                 session.put(keys.cloud, encode(PointCloud.from_points(header, points)))
         session.put(keys.cmd_raw, encode(VelocityCommand(header=header, vx=0.5, vy=0.0, omega=0.1)))
         k += 1
@@ -415,3 +422,34 @@ def test_stale_future_or_replayed_commands_and_a_frozen_scan_never_pass_as_motio
     assert counts["stale_commands"] >= 20 and counts["unordered_cmd_raw"] >= 5 and counts["stale_stops"] >= 5
     back = _feed_stamped(session, keys, rng, 1.5, lambda now: [(now, 0.5)])
     assert passed(back + 0.5) == {0.5}, "fresh input again: commands pass again"
+
+
+@pytest.mark.parametrize("kind", ["left masked", "all max range", "all at the sensor"])
+def test_a_partly_masked_or_no_return_scan_is_no_free_space_ahead(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]], kind: str
+) -> None:
+    """Each of these scans kept more than a quarter of the usual returns (or only no-returns that
+    looked like returns), so the whole-scan blindness let the command (forward, turning left) pass."""
+    session, keys, bus, _, _ = monitor
+    rng = np.random.default_rng(3)
+    clear = _feed(session, keys, rng, 1.5, "good")
+    assert (0.5, 0.0, 0.1) in {(c.vx, c.vy, c.omega) for c in bus.arrivals(bus.cmd_vel, clear + 0.5)}
+    masked = _feed(session, keys, rng, 2.0, kind)
+    seen = bus.arrivals(bus.cmd_vel, masked + 0.3, masked + 2.0)
+    assert seen and {(c.vx, c.vy, c.omega) for c in seen} == {(0.0, 0.0, 0.0)}, kind
+    assert {c.reason for c in seen} & {"monitor: blind sector ahead", "monitor: blind scan"}
+    back = _feed(session, keys, rng, 1.5, "good")
+    assert (0.5, 0.0, 0.1) in {(c.vx, c.vy, c.omega) for c in bus.arrivals(bus.cmd_vel, back + 0.5)}
+
+
+def test_a_command_beyond_the_robot_box_is_clipped_before_it_is_checked(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]],
+) -> None:
+    """1e6 m/s swept at 0.05 s steps leaps 5e4 m between poses, over any wall: the monitor let it
+    out unchanged. Clipped to the box (limits.vx_max 1.0), it is checked along the real path."""
+    session, keys, bus, _, _ = monitor
+    start = _feed_stamped(session, keys, np.random.default_rng(4), 1.5, lambda now: [(now, 1e6)])
+    seen = bus.arrivals(bus.cmd_vel, start + 0.5)
+    assert seen and max(c.vx for c in seen) <= StackParams().limits.vx_max
+    assert (1.0, 0.0, 0.1) in {(c.vx, c.vy, c.omega) for c in seen}  # the far wall: the clipped command passes
+    assert {c.intervention for c in seen if c.vx > 0.0} == {"slow"}

@@ -173,8 +173,26 @@ def test_goal_pose_becomes_a_goal_with_a_new_id_each(rig: AdapterRig) -> None:
     assert received[1].header.stamp == 7.0 and received[0].header.stamp > 1e9  # a zero stamp becomes wall time
 
 
-def _command(vx: float, vy: float, omega: float) -> bytes:
-    return encode(VelocityCommand(header=Header(stamp=time.time(), frame_id="base_link"), vx=vx, vy=vy, omega=omega))
+def _command(vx: float, vy: float, omega: float, stamp: float | None = None) -> bytes:
+    header = Header(stamp=time.time() if stamp is None else stamp, frame_id="base_link")
+    return encode(VelocityCommand(header=header, vx=vx, vy=vy, omega=omega))
+
+
+def test_a_stale_future_or_replayed_cmd_vel_goes_out_as_zero_and_stop_move(rig: AdapterRig) -> None:
+    twists = listen(rig.session, f"{ROS_NS}/cmd_vel")
+    sport = listen(rig.session, f"{ROS_NS}/api/sport/request")
+    time.sleep(0.3)
+    now = time.time()
+    sent = [(0.4, now - 5.0), (0.4, now + 5.0), (0.3, now), (0.4, now - 0.1), (0.3, time.time())]
+    for vx, stamp in sent:
+        rig.session.put(KEYS.cmd_vel, _command(vx, 0.0, 0.0, stamp))
+    received = [decode_twist(p) for p in twists.wait(lambda p: len(p) >= 5, 5.0)]
+    assert [t.vx for t in received[:5]] == pytest.approx([0.0, 0.0, 0.3, 0.0, 0.3])  # old, future, replayed: 0
+    requests = [decode_sport_request(p) for p in sport.wait(lambda p: len(p) >= 5, 5.0)]
+    assert [r.api_id for r in requests[:5]] == [SPORT_API_STOP_MOVE] * 2 + [SPORT_API_MOVE, SPORT_API_STOP_MOVE] + [
+        SPORT_API_MOVE
+    ]
+    assert len(twists.wait(lambda p: len(p) >= 6, 5.0)) == 6  # the watchdog's zero, before the next test listens
 
 
 def test_cmd_vel_goes_out_as_a_clipped_twist_and_sport_requests(rig: AdapterRig) -> None:

@@ -15,7 +15,9 @@ contact. A contact on the very next swept pose stops the robot. k is in [0, 1], 
 grows and none changes sign.
 
 Blindness: a scan with no finite returns in range, or with far fewer than the sensor usually
-gives (``BlindCheck``), is no scan at all; the service then commands zero.
+gives (``BlindCheck``), is no scan at all; the service then commands zero. So is a scan with a
+blind sector (``sector_returns``: none, or far fewer than usual, in a 45-degree sector) for any
+command that moves a corner of the body into that sector (``sectors_ahead``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ SWEEP_DT_S = 0.05  # step of the swept poses [s]: a body point at 1.5 m/s moves 
 APPROACH_EPS_M = 1e-3  # a return counts only when the sweep brings the body nearer than this [m]
 BLIND_HISTORY = 20  # scans that make up the sensor's usual count
 BLIND_MIN_HISTORY = 5  # before this many good scans, only an empty scan is blind
+BLIND_SECTORS = 8  # body-frame azimuth sectors judged each on its own (45 deg each)
 BLIND_RECOVERY_SCANS = 3  # after a blind scan, this many good ones in a row before the sensor is trusted
 
 
@@ -128,12 +131,34 @@ def clearance_of(distances: FloatArray, min_points: int) -> float:
     return float(np.partition(distances, min_points - 1)[min_points - 1])
 
 
-def usable_returns(points: ArrayLike, pose: ArrayLike, max_range_m: float) -> int:
-    """Finite returns within ``max_range_m`` [m] of the robot horizontally (the ground included)."""
+def sector_returns(points: ArrayLike, pose: ArrayLike, min_range_m: float, max_range_m: float) -> NDArray[np.int64]:
+    """Usable returns per body-frame azimuth sector (``BLIND_SECTORS``, sector 0 centred ahead,
+    counter-clockwise): finite, farther than ``min_range_m`` (inside the body a "return" is the
+    sensor's own, or a no-return reported as zero range) and nearer than ``max_range_m`` [m] (a
+    no-return reported as the maximum range is no return) horizontally, the ground included."""
     cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
+    x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
     finite = cloud[np.all(np.isfinite(cloud), axis=1)]
-    return int(np.count_nonzero(np.hypot(finite[:, 0] - x, finite[:, 1] - y) <= max_range_m))
+    dx, dy = finite[:, 0] - x, finite[:, 1] - y
+    distance = np.hypot(dx, dy)
+    keep = (distance > min_range_m) & (distance < max_range_m)
+    bearing = np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS
+    sector = np.floor(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / BLIND_SECTORS)).astype(np.int64)
+    return np.bincount(np.minimum(sector, BLIND_SECTORS - 1), minlength=BLIND_SECTORS)
+
+
+def sectors_ahead(command: Command, footprint: Footprint) -> NDArray[np.bool_]:
+    """The sectors some corner of the body moves towards under ``command`` (body frame): where a
+    blind sector stops it. Translation: the half-plane ahead; any turn: more, all in place."""
+    vx, vy, omega = command
+    half_l, half_w = footprint.half_length_m, footprint.half_width_m
+    corners = np.array([[half_l, half_w], [half_l, -half_w], [-half_l, half_w], [-half_l, -half_w]])
+    velocities = np.column_stack([vx - omega * corners[:, 1], vy + omega * corners[:, 0]])  # (4, 2)
+    angles = np.arange(BLIND_SECTORS) * (2.0 * math.pi / BLIND_SECTORS)
+    directions = np.column_stack([np.cos(angles), np.sin(angles)])  # (S, 2) sector centres
+    half_sector = math.pi / BLIND_SECTORS  # a corner moving at a sector's edge still enters it
+    reach = (velocities @ directions.T) > -np.linalg.norm(velocities, axis=1)[:, None] * math.sin(half_sector)
+    return np.asarray(np.any(reach & (np.linalg.norm(velocities, axis=1)[:, None] > 0.0), axis=0))
 
 
 class BlindCheck:
@@ -148,15 +173,27 @@ class BlindCheck:
     def __init__(self, fraction: float) -> None:
         self.fraction = fraction
         self._counts: deque[int] = deque(maxlen=BLIND_HISTORY)
+        self._sectors: deque[NDArray[np.int64]] = deque(maxlen=BLIND_HISTORY)
         self._good_in_row = BLIND_RECOVERY_SCANS
 
     def reset(self) -> None:
         self._counts.clear()
+        self._sectors.clear()
         self._good_in_row = BLIND_RECOVERY_SCANS
 
     @property
     def usual(self) -> float:
         return float(np.median(self._counts)) if self._counts else math.nan
+
+    def blind_sectors(self, counts: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Judge the sectors of a scan that is not blind as a whole (then kept as the usual per
+        sector): a sector is blind with no returns, or under ``fraction`` of its usual count (a
+        masked part of the field of view leaves the rest of the scan looking normal)."""
+        usual = np.median(np.array(self._sectors), axis=0) if len(self._sectors) >= BLIND_MIN_HISTORY else None
+        blind = counts <= 0 if usual is None else (counts <= 0) | (counts < self.fraction * usual)
+        if not blind.any():
+            self._sectors.append(np.asarray(counts))
+        return np.asarray(blind)
 
     def blind(self, count: int) -> bool:
         """Judge one scan's usable return count; good scans update the usual count."""

@@ -7,13 +7,16 @@ Each command is checked against the newest raw scan (``services.monitor.core``),
 the MPC's model, and marked with what was done to it (``VelocityCommand.intervention``), which
 the sim counts per episode.
 
-A command is zeroed when its stamp is older than ``tracker.stale_after_s``, or ahead of the clock
-(``COMMAND_FUTURE_SLACK_S``), or older than the command before it (a replay). Zero is also
-commanded when the scan is blind (no usable returns, or far fewer than usual: logged once
-per stretch of blindness, at most every ``BLIND_LOG_EVERY_S``) or when the pose or scan is older
-than ``tracker.stale_after_s``. In real time it also commands zero while any service of the chain
-that produced the command (``CHAIN``) has lost its liveliness token, at once when one goes: a dead
-mapper or planner leaves the tracker following an old plan, which must not move the robot.
+A command is first clipped to the robot's box (``limits``; marked "slow" when that changed it).
+It is zeroed when its stamp is older than ``tracker.stale_after_s``, ahead of the clock
+(``shared.runtime.watchdog.stamp_fresh``) or older than the command before it (a replay); when
+the scan is blind (no usable returns, or far fewer than usual: logged once per stretch of
+blindness, at most every ``BLIND_LOG_EVERY_S``), or blind in a sector the command moves the body
+into; or when the pose or scan is older than ``tracker.stale_after_s`` (in real time: since its
+stamp last advanced, so a frozen sensor goes stale). In real time it also commands zero while
+any service of the chain that produced the command (``CHAIN``) has lost its liveliness token, at
+once when one goes: a dead mapper or planner leaves the tracker following an old plan, which
+must not move the robot.
 In lock-step the monitor runs on every tick (it needs the command, pose and cloud of that tick); in
 real time it checks each command as it arrives, and a
 watchdog sends one zero when commands stop for ``COMMAND_TIMEOUT_S``, then stays silent.
@@ -26,14 +29,24 @@ import sys
 import time
 from typing import Any
 
-from services.monitor.core import BlindCheck, Decision, check_command, obstacle_points, reach_m, usable_returns
+import numpy as np
+
+from services.monitor.core import (
+    BLIND_SECTORS,
+    BlindCheck,
+    Decision,
+    check_command,
+    obstacle_points,
+    reach_m,
+    sector_returns,
+    sectors_ahead,
+)
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog
+from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
 from shared.schemas.keys import STACK_SERVICES
 
-COMMAND_FUTURE_SLACK_S = 0.05  # a command stamped further ahead of this host's clock is refused [s]
 BLIND_LOG_EVERY_S = 10.0  # wall clock between two "blind" log lines [s]; only the log is limited
 CHAIN = tuple(s for s in STACK_SERVICES if s != "monitor")  # the services a command is computed from
 
@@ -44,6 +57,7 @@ class MonitorNode:
         self.blind_check = BlindCheck(shell.params.monitor.blind_fraction)
         self.judged_cloud: PointCloud | None = None
         self.cloud_blind = False
+        self.blind_sectors = np.ones(BLIND_SECTORS, bool)
         self.blind_logged_at = -math.inf
         self.watchdog = CommandWatchdog(COMMAND_TIMEOUT_S)
         self.alive: set[str] = set()
@@ -61,6 +75,7 @@ class MonitorNode:
         self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)
         self.judged_cloud = None
         self.cloud_blind = False
+        self.blind_sectors = np.ones(BLIND_SECTORS, bool)
 
     # --- checking ---------------------------------------------------------------------------
 
@@ -68,8 +83,18 @@ class MonitorNode:
         """Judge each cloud once (in order of use), so lock-step stays a function of the inputs."""
         if cloud is not self.judged_cloud:
             self.judged_cloud = cloud
-            count = usable_returns(cloud.points, (pose.x, pose.y, pose.psi), self.shell.params.grid.max_range_m)
+            params = self.shell.params
+            counts = sector_returns(
+                cloud.points,
+                (pose.x, pose.y, pose.psi),
+                params.robot.footprint().circumscribed_radius_m,
+                params.grid.max_range_m,
+            )
+            count = int(counts.sum())
             blind = self.blind_check.blind(count)
+            self.blind_sectors = np.ones(BLIND_SECTORS, bool) if blind else self.blind_check.blind_sectors(counts)
+            if self.blind_sectors.any() and not blind:
+                self.shell.count("blind_sector_scans")
             if blind:
                 self.shell.count("blind_scans")
                 if not self.cloud_blind:
@@ -89,10 +114,12 @@ class MonitorNode:
         self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None
     ) -> tuple[Decision, str]:
         """The decision on one command and, for a stop, why."""
-        command = (raw.vx, raw.vy, raw.omega)
+        params = self.shell.params
+        # Within the robot's box first: the sweep samples a faster command too coarsely to see
+        # what lies between its poses (1e6 m/s leapt over every wall), and the robot clips anyway.
+        command = params.limits.clip(raw.vx, raw.vy, raw.omega)
         moving = command != (0.0, 0.0, 0.0)
         stop = Decision((0.0, 0.0, 0.0), "stop" if moving else "", 0.0, 0.0)
-        params = self.shell.params
         if pose is None or cloud is None:
             return stop, "monitor: no pose or scan"
         if tick >= 0:
@@ -111,12 +138,15 @@ class MonitorNode:
             self.shell.count("stale_stops")
             return stop, "monitor: stale pose or scan"
         stale = params.tracker.stale_after_s
-        if moving and not (-COMMAND_FUTURE_SLACK_S <= command_age <= stale and order_age <= stale):
+        if moving and not (stamp_fresh(command_age, stale) and order_age <= stale):
             self.shell.count("stale_commands")  # a replayed, delayed or future-stamped command
             return stop, "monitor: stale command"
         if not moving:
             return stop, raw.reason
         footprint = params.robot.footprint()
+        if (self.blind_sectors & sectors_ahead(command, footprint)).any():
+            self.shell.count("blind_sector_stops")  # no returns is no free space
+            return stop, "monitor: blind sector ahead"
         xy = obstacle_points(
             cloud.points,
             (pose.x, pose.y, pose.psi),
@@ -125,6 +155,8 @@ class MonitorNode:
             params.grid.max_z_m,
         )
         decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor)
+        if decision.action == "" and command != (raw.vx, raw.vy, raw.omega):
+            decision = Decision(decision.command, "slow", decision.time_to_contact_s, decision.scale)  # clipped
         return decision, "monitor: contact ahead" if decision.action == "stop" else raw.reason
 
     def forward(self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None) -> None:

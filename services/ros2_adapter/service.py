@@ -15,7 +15,9 @@ process turns them into the stack's messages and back:
 * ``<ns>/control/cmd_vel`` (our ``VelocityCommand``) is clipped per axis to the robot limits of
   the ``--params`` file as read at start (no message can change them), the last line of defence,
   and sent as geometry_msgs/Twist on ``cmd_vel`` on a
-  real-time, express publisher that drops rather than queues under congestion; with
+  real-time, express publisher that drops rather than queues under congestion (a command stamped
+  older than ``tracker.stale_after_s``, ahead of this host's clock, or before the last one sent
+  goes out as zero: ``shared.runtime.watchdog.stamp_fresh``); with
   ``--sport-api`` also as a Go2 sport Move request (StopMove for a zero command) on
   ``api/sport/request``. A watchdog sends one zero Twist (and StopMove) when no fresh command
   has come for ``COMMAND_TIMEOUT_S`` (so within 0.25 s of the last), then stays silent until commands return: the
@@ -36,9 +38,8 @@ import time
 import zenoh
 
 from services.ros2_adapter.frames import PoseHistory, cloud_to_odom
-from shared.params import RobotLimits
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import WATCHDOG_PERIOD_S, CommandWatchdog
+from shared.runtime.watchdog import WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
 from shared.schemas import Goal, Header, PointCloud, VelocityCommand
 from shared.schemas.cdr import (
     CdrError,
@@ -55,20 +56,6 @@ from shared.sensor_mount import GO2_BASE_HEIGHT_M, GO2_L1_EXTRINSIC, SensorExtri
 
 NAME = "ros2_adapter"
 ODOM_MAX_GAP_S = 0.25  # a cloud further than this from odometry samples is dropped [s]
-
-
-def clip_command(vx: float, vy: float, omega: float, limits: RobotLimits) -> tuple[float, float, float]:
-    """Each axis clipped to the robot's velocity box (as the tracker clips), [m/s] and [rad/s];
-    a non-finite value is 0 (``max`` and ``min`` would pass a NaN through)."""
-
-    def clip(value: float, low: float, high: float) -> float:
-        return min(max(value, low), high) if math.isfinite(value) else 0.0
-
-    return (
-        clip(vx, limits.vx_min, limits.vx_max),
-        clip(vy, -limits.vy_max, limits.vy_max),
-        clip(omega, -limits.omega_max, limits.omega_max),
-    )
 
 
 def _finite(text: str) -> float:
@@ -133,6 +120,7 @@ class Ros2Adapter:
         shell.subscribe_raw(ros_key(ros_ns, extra.get("cloud_key") or CLOUD_KEY), self.on_cloud)
         shell.subscribe_raw(ros_key(ros_ns, extra.get("goal_key") or GOAL_KEY), self.on_goal)
         self.watchdog = CommandWatchdog()
+        self.command_stamp = -math.inf  # the stamp of the last command sent on
         shell.subscribe(shell.keys.cmd_vel, VelocityCommand, self.on_command)
         shell.add_loop(Loop("watchdog", 1, WATCHDOG_PERIOD_S, {}, self.watch, wall_only=True))
         shell.on_close(self.stop_robot)
@@ -229,7 +217,13 @@ class Ros2Adapter:
 
     def on_command(self, command: VelocityCommand) -> None:
         self.watchdog.feed(time.monotonic())
-        vx, vy, omega = clip_command(command.vx, command.vy, command.omega, self.limits)
+        stamp = command.header.stamp
+        if stamp < self.command_stamp or not stamp_fresh(time.time() - stamp, self.shell.params.tracker.stale_after_s):
+            self.shell.count("stale_commands")  # a replayed, delayed or future-stamped command: stop
+            self._send(0.0, 0.0, 0.0)
+            return
+        self.command_stamp = stamp
+        vx, vy, omega = self.limits.clip(command.vx, command.vy, command.omega)
         if (vx, vy, omega) != (command.vx, command.vy, command.omega):
             self.shell.count("clipped")
         self._send(vx, vy, omega)

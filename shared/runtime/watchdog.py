@@ -14,6 +14,13 @@ import math
 WATCHDOG_PERIOD_S = 0.05  # how often a hop checks [s]
 STOP_WITHIN_S = 0.25  # the promise: zero at most this long after the last command [s]
 COMMAND_TIMEOUT_S = STOP_WITHIN_S - WATCHDOG_PERIOD_S  # a command older than this is no command [s]
+COMMAND_FUTURE_SLACK_S = 0.05  # a command stamped further ahead of this host's clock is no command [s]
+
+
+def stamp_fresh(age_s: float, stale_after_s: float) -> bool:
+    """Whether a command ``age_s`` old by its stamp (on this host's clock: the tracker stamps it)
+    may move the robot: not older than ``stale_after_s`` (a replay, a delay) nor from the future."""
+    return -COMMAND_FUTURE_SLACK_S <= age_s <= stale_after_s
 
 
 class CommandWatchdog:
