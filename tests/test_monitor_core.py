@@ -171,19 +171,20 @@ def test_blindness_is_an_empty_scan_or_far_fewer_returns_than_usual() -> None:
     assert [check.blind(700) for _ in range(BLIND_RECOVERY_SCANS)] == [True] * (BLIND_RECOVERY_SCANS - 1) + [False]
     assert check.blind(0) and check.blind(900) and not check.reset() and not check.blind(900)
     all_nan = np.full((500, 3), np.nan)
-    assert sector_returns(all_nan, (0.0, 0.0, 0.0), 0.4, 15.0).sum() == 0
+    assert sector_returns(all_nan, (0.0, 0.0, 0.0), FOOTPRINT, 15.0).sum() == 0
     # Beyond or at the maximum range, or at the sensor (inside the body): no-returns, not returns.
-    junk = np.array([[20.0, 0.0, 0.0], [15.0, 0.0, 0.0], [0.28, 0.0, 0.3], [1.0, 0.0, 0.0]])
-    assert sector_returns(junk, (0.0, 0.0, 0.0), 0.4, 15.0).tolist() == [1] + [0] * (BLIND_SECTORS - 1)
+    # A wall beside the body, nearer than its corners' radius, is a return all the same.
+    junk = np.array([[20.0, 0.0, 0.0], [15.0, 0.0, 0.0], [0.28, 0.0, 0.3], [1.0, 0.0, 0.0], [0.0, 0.2, 0.5]])
+    assert sector_returns(junk, (0.0, 0.0, 0.0), FOOTPRINT, 15.0).tolist() == [1, 0, 1] + [0] * (BLIND_SECTORS - 3)
 
 
 def test_sectors_are_in_the_body_frame_and_a_masked_one_is_blind_where_the_body_moves() -> None:
     angles = np.linspace(-math.pi, math.pi, 720, endpoint=False)
     ring = np.column_stack([3.0 * np.cos(angles), 3.0 * np.sin(angles), np.zeros_like(angles)])
-    counts = sector_returns(ring + [1.0, 2.0, 0.0], (1.0, 2.0, math.pi / 2), 0.4, 15.0)
+    counts = sector_returns(ring + [1.0, 2.0, 0.0], (1.0, 2.0, math.pi / 2), FOOTPRINT, 15.0)
     assert counts.tolist() == [90] * BLIND_SECTORS
     left_of_world_x = ring[ring[:, 1] > 0.0] + [1.0, 2.0, 0.0]  # facing +y: the left half is world x < 1
-    assert sector_returns(left_of_world_x, (1.0, 2.0, math.pi / 2), 0.4, 15.0)[[0, 1, 7]].tolist() == [90, 90, 90]
+    assert sector_returns(left_of_world_x, (1.0, 2.0, math.pi / 2), FOOTPRINT, 15.0)[[0, 1, 7]].tolist() == [90, 90, 90]
     check = BlindCheck(0.25)
     for _ in range(6):
         assert not check.blind_sectors(counts).any()

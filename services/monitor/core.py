@@ -131,17 +131,17 @@ def clearance_of(distances: FloatArray, min_points: int) -> float:
     return float(np.partition(distances, min_points - 1)[min_points - 1])
 
 
-def sector_returns(points: ArrayLike, pose: ArrayLike, min_range_m: float, max_range_m: float) -> NDArray[np.int64]:
+def sector_returns(points: ArrayLike, pose: ArrayLike, footprint: Footprint, max_range_m: float) -> NDArray[np.int64]:
     """Usable returns per body-frame azimuth sector (``BLIND_SECTORS``, sector 0 centred ahead,
-    counter-clockwise): finite, farther than ``min_range_m`` (inside the body a "return" is the
-    sensor's own, or a no-return reported as zero range) and nearer than ``max_range_m`` [m] (a
-    no-return reported as the maximum range is no return) horizontally, the ground included."""
+    counter-clockwise): finite, outside the body's rectangle (inside it a "return" is the sensor's
+    own, or a no-return reported as zero range) and nearer than ``max_range_m`` [m] (a no-return
+    reported as the maximum range is no return) horizontally, the ground included."""
     cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
     finite = cloud[np.all(np.isfinite(cloud), axis=1)]
     dx, dy = finite[:, 0] - x, finite[:, 1] - y
-    distance = np.hypot(dx, dy)
-    keep = (distance > min_range_m) & (distance < max_range_m)
+    keep = np.hypot(dx, dy) < max_range_m
+    keep[keep] = footprint.distance((x, y, yaw), finite[keep, :2]) > 0.0
     bearing = np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS
     sector = np.floor(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / BLIND_SECTORS)).astype(np.int64)
     return np.bincount(np.minimum(sector, BLIND_SECTORS - 1), minlength=BLIND_SECTORS)

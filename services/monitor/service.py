@@ -87,7 +87,7 @@ class MonitorNode:
             counts = sector_returns(
                 cloud.points,
                 (pose.x, pose.y, pose.psi),
-                params.robot.footprint().circumscribed_radius_m,
+                params.robot.footprint(),
                 params.grid.max_range_m,
             )
             count = int(counts.sum())
