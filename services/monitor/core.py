@@ -38,6 +38,7 @@ Command = tuple[float, float, float]
 Action = Literal["", "slow", "stop"]
 SWEEP_DT_S = 0.05  # step of the swept poses [s]: a body point at 1.5 m/s moves 7.5 cm, well under the body
 APPROACH_EPS_M = 1e-3  # a return counts only when the sweep brings the body nearer than this [m]
+SWEEP_COARSE = 4  # near_sweep's first pass takes every this many swept poses
 BLIND_HISTORY = 20  # scans that make up the sensor's usual count
 BLIND_MIN_HISTORY = 5  # before this many good scans, only an empty scan is blind
 BLIND_SECTORS = 8  # body-frame azimuth sectors judged each on its own (45 deg each)
@@ -59,14 +60,21 @@ def obstacle_points(
 ) -> FloatArray:
     """The (M, 2) world-frame returns that can touch the body: finite, between the ground and
     overhead heights, within ``reach_m`` [m] of the robot horizontally."""
+    return within_reach(height_band(points, ground_z_m, max_z_m), pose, reach_m)
+
+
+def height_band(points: ArrayLike, ground_z_m: float, max_z_m: float) -> FloatArray:
+    """The (M, 2) world-frame xy of the finite returns between the ground and overhead heights, in
+    cloud order (once per cloud; ``within_reach`` then picks those near a pose)."""
     cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cloud = cloud[np.all(np.isfinite(cloud), axis=1)]
+    return cloud[(cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m), :2]
+
+
+def within_reach(xy: FloatArray, pose: ArrayLike, reach_m: float) -> FloatArray:
+    """The points of ``xy`` (M, 2) within ``reach_m`` [m] of the pose's position, in order."""
     x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
-    finite = np.all(np.isfinite(cloud), axis=1)
-    cloud = cloud[finite]
-    keep = (
-        (cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m) & (np.hypot(cloud[:, 0] - x, cloud[:, 1] - y) <= reach_m)
-    )
-    return cloud[keep, :2]
+    return xy[np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach_m]
 
 
 def reach_m(command: Command, footprint: Footprint, params: MonitorParams) -> float:
@@ -117,8 +125,20 @@ def near_sweep(poses: FloatArray, points: FloatArray, footprint: Footprint) -> N
     margin (and twice the approach epsilon) of some swept pose's centre. Every other return lies
     farther than the margin from the body at every pose, so it is never a contact, and the
     clearance now only counts when it is within the margin plus the epsilon: leaving them out
-    changes no decision, and saves the full (poses x returns) distance matrix."""
+    changes no decision, and saves the full (poses x returns) distance matrix.
+
+    Found in two passes: every fourth pose with the reach grown by the farthest any pose lies from
+    its nearest such pose (a superset), then every pose on that superset (the exact set)."""
     reach = footprint.circumscribed_radius_m + footprint.margin_m + 2.0 * APPROACH_EPS_M
+    coarse = poses[::SWEEP_COARSE]
+    gap = np.sqrt(((poses[:, None, :2] - coarse[None, :, :2]) ** 2).sum(axis=2).min(axis=1).max())
+    candidates = np.nonzero(_within(coarse, points, reach + gap + 1e-9))[0]
+    mask = np.zeros(len(points), dtype=bool)
+    mask[candidates[_within(poses, points[candidates], reach)]] = True
+    return mask
+
+
+def _within(poses: FloatArray, points: FloatArray, reach: float) -> NDArray[np.bool_]:
     dx = points[None, :, 0] - poses[:, None, 0]
     dy = points[None, :, 1] - poses[:, None, 1]
     return np.asarray(((dx * dx + dy * dy) <= reach * reach).any(axis=0))

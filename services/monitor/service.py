@@ -36,10 +36,11 @@ from services.monitor.core import (
     BlindCheck,
     Decision,
     check_command,
-    obstacle_points,
+    height_band,
     reach_m,
     sector_returns,
     sectors_ahead,
+    within_reach,
 )
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -56,6 +57,8 @@ class MonitorNode:
         self.shell = shell
         self.blind_check = BlindCheck(shell.params.monitor.blind_fraction)
         self.judged_cloud: PointCloud | None = None
+        self.banded_cloud: PointCloud | None = None
+        self.band = np.zeros((0, 2))
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
         self.blind_logged_at = -math.inf
@@ -74,6 +77,7 @@ class MonitorNode:
     def on_episode(self, _: EpisodeStart) -> None:
         self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)
         self.judged_cloud = None
+        self.banded_cloud = None
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
 
@@ -147,13 +151,10 @@ class MonitorNode:
         if (self.blind_sectors & sectors_ahead(command, footprint)).any():
             self.shell.count("blind_sector_stops")  # no returns is no free space
             return stop, "monitor: blind sector ahead"
-        xy = obstacle_points(
-            cloud.points,
-            (pose.x, pose.y, pose.psi),
-            reach_m(command, footprint, params.monitor),
-            params.grid.ground_z_m,
-            params.grid.max_z_m,
-        )
+        if cloud is not self.banded_cloud:  # once per cloud: its returns between ground and overhead
+            self.banded_cloud = cloud
+            self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
+        xy = within_reach(self.band, (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
         decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor)
         if decision.action == "" and command != (raw.vx, raw.vy, raw.omega):
             decision = Decision(decision.command, "slow", decision.time_to_contact_s, decision.scale)  # clipped
