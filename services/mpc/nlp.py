@@ -199,10 +199,15 @@ class _BufferedCall:
         return dict(self._buffer.stats())
 
 
-def _step(x: FloatArray, u: FloatArray, dt: float) -> FloatArray:
-    """``_dynamics`` in numpy."""
-    c, s = math.cos(x[2]), math.sin(x[2])
-    return np.array((x[0] + (u[0] * c - u[1] * s) * dt, x[1] + (u[0] * s + u[1] * c) * dt, x[2] + u[2] * dt))
+def _rollout(x0: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+    """States (N+1, 3) from ``x0`` under ``controls`` (N, 3): ``_dynamics`` in Python floats."""
+    x, y, yaw = (float(v) for v in x0)
+    out = [(x, y, yaw)]
+    for vx, vy, omega in controls.tolist():
+        c, s = math.cos(yaw), math.sin(yaw)
+        x, y, yaw = x + (vx * c - vy * s) * dt, y + (vx * s + vy * c) * dt, yaw + omega * dt
+        out.append((x, y, yaw))
+    return np.array(out)
 
 
 def _dynamics(x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
@@ -460,10 +465,8 @@ class MpcController:
         if np.array_equal(clipped, w):
             return w
         states, controls = self.split(clipped)
-        for k in range(self.n):
-            states[k + 1] = _step(states[k], controls[k], self.params.dt)
         nx = NX * (self.n + 1)
-        clipped[:nx] = states.reshape(-1)
+        clipped[:nx] = _rollout(states[0], controls, self.params.dt).reshape(-1)
         return clipped
 
     def _clearance_inputs(self, obstacle_points: object, predicted: FloatArray) -> tuple[FloatArray, FloatArray]:
