@@ -186,17 +186,13 @@ def test_sectors_are_in_the_body_frame_and_a_masked_one_is_blind_where_the_body_
     left_of_world_x = ring[ring[:, 1] > 0.0] + [1.0, 2.0, 0.0]  # facing +y: the left half is world x < 1
     assert sector_returns(left_of_world_x, (1.0, 2.0, math.pi / 2), FOOTPRINT, 15.0)[[0, 1, 7]].tolist() == [90, 90, 90]
     check = BlindCheck(0.25)
-    for _ in range(6):
-        assert not check.blind_sectors(counts).any()
+    assert not check.blind_sectors(counts).any()
     half = counts.copy()
     half[2:6] = 0  # the left and back-left masked (sectors 90..225 deg)
     assert check.blind_sectors(half).tolist() == [False, False, True, True, True, True, False, False]
     rear = counts.copy()
     rear[3:6] = 0  # the back masked (135..225 deg)
     blind = check.blind_sectors(rear)
-    thin = counts.copy()
-    thin[0] = 10  # ahead, under a quarter of its usual 90
-    assert check.blind_sectors(thin).tolist() == [True] + [False] * (BLIND_SECTORS - 1)
     assert (sectors_ahead((-0.3, 0.0, 0.0), FOOTPRINT) & blind).any()  # backing into it
     assert (sectors_ahead((0.0, -0.3, 0.0), FOOTPRINT) & blind).any()  # sideways: its edge is ahead too
     assert not (sectors_ahead((0.5, 0.0, 0.0), FOOTPRINT) & blind).any()  # forward: away from it

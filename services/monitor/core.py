@@ -16,7 +16,7 @@ grows and none changes sign.
 
 Blindness: a scan with no finite returns in range, or with far fewer than the sensor usually
 gives (``BlindCheck``), is no scan at all; the service then commands zero. So is a scan with a
-blind sector (``sector_returns``: none, or far fewer than usual, in a 45-degree sector) for any
+blind sector (``sector_returns``: no usable returns in a 45-degree sector) for any
 command that moves a corner of the body into that sector (``sectors_ahead``).
 """
 
@@ -193,27 +193,23 @@ class BlindCheck:
     def __init__(self, fraction: float) -> None:
         self.fraction = fraction
         self._counts: deque[int] = deque(maxlen=BLIND_HISTORY)
-        self._sectors: deque[NDArray[np.int64]] = deque(maxlen=BLIND_HISTORY)
         self._good_in_row = BLIND_RECOVERY_SCANS
 
     def reset(self) -> None:
         self._counts.clear()
-        self._sectors.clear()
         self._good_in_row = BLIND_RECOVERY_SCANS
 
     @property
     def usual(self) -> float:
         return float(np.median(self._counts)) if self._counts else math.nan
 
-    def blind_sectors(self, counts: NDArray[np.int64]) -> NDArray[np.bool_]:
-        """Judge the sectors of a scan that is not blind as a whole (then kept as the usual per
-        sector): a sector is blind with no returns, or under ``fraction`` of its usual count (a
-        masked part of the field of view leaves the rest of the scan looking normal)."""
-        usual = np.median(np.array(self._sectors), axis=0) if len(self._sectors) >= BLIND_MIN_HISTORY else None
-        blind = counts <= 0 if usual is None else (counts <= 0) | (counts < self.fraction * usual)
-        if not blind.any():
-            self._sectors.append(np.asarray(counts))
-        return np.asarray(blind)
+    @staticmethod
+    def blind_sectors(counts: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """The sectors of a scan with no usable returns: a 3D LiDAR sees the ground all round, so a
+        masked part of the field of view (which leaves the rest of the scan looking normal) is
+        blind there. A sector with fewer returns than usual is not judged: the count of one
+        sector swings with the walls that face it (against its median, a dead end read blind)."""
+        return np.asarray(counts <= 0)
 
     def blind(self, count: int) -> bool:
         """Judge one scan's usable return count; good scans update the usual count."""
