@@ -224,3 +224,25 @@ def test_returns_far_from_the_sweep_change_no_decision(
         patch.setattr(core, "near_sweep", lambda poses, pts, footprint: np.ones(len(pts), bool))
         full = check_command((vx, vy, omega), pose, points, FOOTPRINT, PARAMS)
     assert fast == full
+
+
+class _RectangleEverywhere(Footprint):
+    """The same rectangle, with no radius beyond which a return is known to lie outside it."""
+
+    @property
+    def circumscribed_radius_m(self) -> float:
+        return math.inf
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), yaw=st.floats(-math.pi, math.pi))
+def test_sector_returns_measures_the_rectangle_only_near_the_body(seed: int, yaw: float) -> None:
+    """Returns beyond the circumscribed radius are outside the rectangle: the counts equal those
+    of the rectangle test on every return."""
+    rng = np.random.default_rng(seed)
+    cloud = np.column_stack([rng.normal(0.0, 0.6, (800, 2)) + (0.2, -0.1), rng.uniform(0.0, 1.0, 800)])
+    pose = (0.2, -0.1, yaw)
+    everywhere = _RectangleEverywhere(FOOTPRINT.length_m, FOOTPRINT.width_m, FOOTPRINT.margin_m)
+    counts = sector_returns(cloud, pose, FOOTPRINT, 2.0)
+    assert counts.tolist() == sector_returns(cloud, pose, everywhere, 2.0).tolist()
+    assert counts.sum() < 800  # some returns fell inside the body or out of range

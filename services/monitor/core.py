@@ -160,8 +160,10 @@ def sector_returns(points: ArrayLike, pose: ArrayLike, footprint: Footprint, max
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
     finite = cloud[np.all(np.isfinite(cloud), axis=1)]
     dx, dy = finite[:, 0] - x, finite[:, 1] - y
-    keep = np.hypot(dx, dy) < max_range_m
-    keep[keep] = footprint.distance((x, y, yaw), finite[keep, :2]) > 0.0
+    distance = np.hypot(dx, dy)
+    keep = distance < max_range_m
+    near = keep & (distance <= footprint.circumscribed_radius_m)  # farther out is outside the rectangle
+    keep[near] = footprint.distance((x, y, yaw), finite[near, :2]) > 0.0
     bearing = np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS
     sector = np.floor(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / BLIND_SECTORS)).astype(np.int64)
     return np.bincount(np.minimum(sector, BLIND_SECTORS - 1), minlength=BLIND_SECTORS)
