@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial import cKDTree
 
 from services.mpc.reference import (
     FAR_SENTINEL_M,
     advancing_start,
     closest_arc_length,
     horizon_obstacles,
+    nearest_within,
     reference_trajectory,
     wrap_angle,
 )
@@ -167,3 +169,24 @@ def test_horizon_obstacles_keep_both_corridor_walls_for_every_state() -> None:
 def test_bad_input_raises_value_error(call: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         call()  # type: ignore[operator]
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    seed=st.integers(0, 100_000),
+    n=st.integers(1, 400),
+    m=st.integers(1, 60),
+    decimals=st.integers(1, 6),
+    radius=st.floats(0.3, 3.0),
+)
+def test_nearest_within_is_the_kd_tree_query(seed: int, n: int, m: int, decimals: int, radius: float) -> None:
+    """The brute-force neighbours are cKDTree's, distances and order (ties included: rounded
+    coordinates make many), inf and P past the radius."""
+    rng = np.random.default_rng(seed)
+    points = np.unique(rng.normal(0.0, rng.uniform(0.2, 4.0), (n, 2)).round(decimals), axis=0)
+    where = rng.normal(0.0, 2.0, (m, 2))
+    k = min(128, len(points))
+    dist, index = cKDTree(points).query(where, k=k, distance_upper_bound=radius)
+    got_dist, got_index = nearest_within(points, where, k, radius)
+    assert np.array_equal(got_dist, dist.reshape(m, k))
+    assert np.array_equal(got_index, index.reshape(m, k))

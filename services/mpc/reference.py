@@ -160,9 +160,7 @@ def horizon_obstacles(
     if len(xy) == 0:
         return out
     xy = xy[first_per_cell(xy, voxel_m)]
-    k = min(candidates, len(xy))
-    dist, index = cKDTree(xy).query(where, k=k, distance_upper_bound=radius)
-    dist, index = dist.reshape(len(where), k), index.reshape(len(where), k)
+    dist, index = nearest_within(xy, where, min(candidates, len(xy)), radius)
     # (K, C) candidates not yet covered by a plane, nearest first (the tree returns them sorted), so
     # the nearest one alive is the first alive. Each round works on the positions with candidates
     # left and the columns up to the last one alive: the same arithmetic on a shrinking block.
@@ -189,3 +187,26 @@ def horizon_obstacles(
         alive &= np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
         alive[rows, nearest] = False
     return out
+
+
+BRUTE_FORCE_PAIRS = 20_000  # nearest_within measures every pair up to this many, else builds a KD-tree
+
+
+def nearest_within(points: FloatArray, where: FloatArray, k: int, radius: float) -> tuple[FloatArray, NDArray[np.intp]]:
+    """The ``k`` points (P, 2) nearest to each of ``where`` (K, 2), nearest first: distances (K, k),
+    inf past ``radius`` (exclusive), and indices (K, k), P there, as ``cKDTree.query`` returns them.
+
+    A few thousand pairs (the barrier's ~50 positions among the ~200 returns left after thinning)
+    are measured all at once, faster than building and querying a tree; the distances are the
+    tree's (sqrt of the summed squares) and equal distances keep the points' order.
+    """
+    if len(points) * len(where) > BRUTE_FORCE_PAIRS:
+        dist, index = cKDTree(points).query(where, k=k, distance_upper_bound=radius)
+        return dist.reshape(len(where), k), index.reshape(len(where), k)
+    dx = where[:, None, 0] - points[None, :, 0]
+    dy = where[:, None, 1] - points[None, :, 1]
+    distance = np.sqrt(dx * dx + dy * dy)
+    order = np.argsort(distance, axis=1, kind="stable")[:, :k]
+    nearest = np.take_along_axis(distance, order, axis=1)
+    inside = nearest < radius
+    return np.where(inside, nearest, np.inf), np.where(inside, order, len(points))
