@@ -517,3 +517,18 @@ def test_a_post_dead_ahead_is_passed_with_the_margin(solver: str) -> None:
         least = min(least, footprint.clearance(pose, post))
     assert pose[0] > 2.0  # past the post, not stopped in front of it
     assert least >= footprint.margin_m
+
+
+def test_an_episode_solves_alike_whatever_ran_before_it() -> None:
+    """start_episode gives the solvers fresh memory: a closed loop after another one solves bit for
+    bit as on a new controller (osqp keeps its workspace between calls; reset alone let the last
+    bits of an RTI step depend on the previous episode)."""
+    params = MpcParams(horizon=N, solver="rti")
+    fresh = MpcController(params, LIMITS)
+    fresh.start_episode()
+    expected, _ = closed_loop(fresh, disc(2.5, 0.3), ticks=30)
+    used = MpcController(params, LIMITS)
+    closed_loop(used, np.vstack([disc(1.5, -0.3), disc(3.0, 0.4)]), ticks=30)
+    used.start_episode()
+    again, _ = closed_loop(used, disc(2.5, 0.3), ticks=30)
+    assert np.array_equal(again, expected)

@@ -174,6 +174,8 @@ class _BufferedCall:
     """
 
     def __init__(self, function: ca.Function, outputs: tuple[str, ...]) -> None:
+        self._function = function
+        self._names = outputs
         self._buffer: Any  # casadi's stubs lack the one-argument (memoryview) form of set_arg
         self._buffer, self._trigger = function.buffer()
         self._inputs = {function.name_in(i): (i, function.nnz_in(i)) for i in range(function.n_in())}
@@ -197,6 +199,10 @@ class _BufferedCall:
     def stats(self) -> dict[str, Any]:
         """Solver statistics: return status and iteration count of the last call (timers accumulate)."""
         return dict(self._buffer.stats())
+
+    def fresh(self) -> _BufferedCall:
+        """The same function with memory of its own, untouched by any call."""
+        return _BufferedCall(self._function, self._names)
 
 
 def _rollout(x0: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
@@ -317,9 +323,20 @@ class MpcController:
         self._theta = np.array([checked.theta()[name] for name in TUNABLE_NAMES])
 
     def reset(self) -> None:
-        """Forget the warm start and the reference progress (new episode)."""
+        """Forget the warm start and the reference progress (a stop within an episode)."""
         self._warm = None
         self._expected = None
+
+    def start_episode(self) -> None:
+        """``reset``, and fresh solver memory: osqp keeps its workspace (its step size rho among
+        it) from one call to the next, so without this an episode's RTI steps differed in the last
+        bits with what ran before it in the process (2e-15 at the first step, a different command
+        digest after a few hundred ticks), and two farm workers disagreed on the same job."""
+        self.reset()
+        self._ipopt = self._ipopt.fresh()
+        if self._rti is not None:
+            self._rti = self._rti.fresh()
+        self._cost = self._cost.fresh()
 
     # -- numeric helpers -------------------------------------------------------------------
 

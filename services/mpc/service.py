@@ -63,7 +63,7 @@ class MpcNode:
             self._build(params)
         else:
             self.controller.set_weights(params.mpc.theta())
-            self.controller.reset()
+            self.controller.start_episode()  # an episode is the same whatever ran before it
             self.policy.reset()
             self.params = params
             self.last_plan = None
