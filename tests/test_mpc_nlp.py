@@ -424,10 +424,11 @@ def test_set_weights_changes_the_cost_without_rebuild(ipopt: MpcController) -> N
 
 
 def test_infinite_limits_or_penalty_are_refused_at_build() -> None:
+    """Params files refuse inf at load; the controller also refuses it from code that skipped validation."""
     with pytest.raises(MpcInputError, match=r"limits.vx_max = inf"):
-        MpcController(MpcParams(horizon=N), RobotLimits(vx_max=math.inf))
+        MpcController(MpcParams(horizon=N), LIMITS.model_copy(update={"vx_max": math.inf}))
     with pytest.raises(MpcInputError, match=r"mpc.clearance_penalty = inf"):
-        MpcController(MpcParams(horizon=N, clearance_penalty=math.inf), LIMITS)
+        MpcController(MpcParams(horizon=N).model_copy(update={"clearance_penalty": math.inf}), LIMITS)
 
 
 def test_bad_input_raises_mpc_input_error(ipopt: MpcController) -> None:
