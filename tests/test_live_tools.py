@@ -232,7 +232,7 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
         assert now["restarts"] == 1 and now["pid"] != mapper["pid"]
     finally:
         watch.send_signal(signal.SIGINT)
-        watch.wait(10)
+        watch.wait(60)  # a loaded host takes seconds to deliver SIGINT through the Zenoh session
     text = navstack("status", "--window", "1.2", "--zenoh-connect", live)
     assert text.returncode == 0 and "mapper" in text.stdout and "restarts" in text.stdout
 
