@@ -44,6 +44,7 @@ Cell = tuple[int, int]
 """A grid cell as (ix, iy): column along x, row along y."""
 
 FloatArray = NDArray[np.float64]
+VISIBILITY_RINGS = 16  # distance rings of visible_cells: each samples only out to its own reach
 
 
 def as_xy(value: ArrayLike, name: str) -> tuple[float, float]:
@@ -232,20 +233,31 @@ def visible_cells(grid: OccupancyGrid, origin: tuple[float, float]) -> NDArray[n
     """(ny, nx) mask of the cells whose centre a ray from ``origin`` reaches unobstructed.
 
     Rays are sampled every half cell; samples within 0.75 cell of either end are not judged
-    (the robot may stand in an inflated cell, and an obstacle cell is itself seen).
+    (the robot may stand in an inflated cell, and an obstacle cell is itself seen). Cells are
+    taken in rings of distance, each sampled only out to its own farthest cell (the same
+    samples, a prefix of the full ray's): on a 0.1 m grid that is a third of the work.
     """
     ny, nx = grid.shape
+    blocked = grid.blocked.ravel()
+    if not blocked.any():
+        return np.ones((ny, nx), dtype=bool)
     cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
     cells = np.column_stack([cols.ravel(), rows.ravel()])
     vectors = grid.cell_centers(cells) - np.asarray(origin)
     distance = np.hypot(vectors[:, 0], vectors[:, 1])
     res = grid.resolution
-    along = np.arange(0.75 * res, float(distance.max()), 0.5 * res)  # [m] from the origin
-    judged = along[None, :] < distance[:, None] - 0.75 * res
-    fractions = along[None, :] / np.maximum(distance, 1e-9)[:, None]
     local = np.asarray(origin) - np.asarray(grid.origin_xy)
-    sx = np.floor((local[0] + fractions * vectors[:, 0:1]) / res).astype(np.intp)
-    sy = np.floor((local[1] + fractions * vectors[:, 1:2]) / res).astype(np.intp)
-    flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
-    occluded = grid.blocked.ravel()[flat] & judged
-    return ~occluded.any(axis=1).reshape(ny, nx)
+    seen = np.ones(ny * nx, dtype=bool)
+    order = np.argsort(distance, kind="stable")
+    for ring in np.array_split(order, min(VISIBILITY_RINGS, len(order))):
+        reach = float(distance[ring].max())
+        along = np.arange(0.75 * res, reach, 0.5 * res)  # [m] from the origin: a prefix of the longest ray's
+        if along.size == 0:
+            continue
+        judged = along[None, :] < distance[ring, None] - 0.75 * res
+        fractions = along[None, :] / np.maximum(distance[ring], 1e-9)[:, None]
+        sx = np.floor((local[0] + fractions * vectors[ring, 0:1]) / res).astype(np.intp)
+        sy = np.floor((local[1] + fractions * vectors[ring, 1:2]) / res).astype(np.intp)
+        flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
+        seen[ring] = ~(blocked[flat] & judged).any(axis=1)
+    return seen.reshape(ny, nx)

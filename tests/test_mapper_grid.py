@@ -13,7 +13,7 @@ from scipy.special import ndtr
 
 from services.mapper.grid import RecentReturns, build_grid, densify, nearest_return_distance
 from services.planner.astar import astar
-from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, occupancy_from_distance
+from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, occupancy_from_distance, visible_cells
 from shared.params import GridParams
 
 PARAMS = GridParams()
@@ -301,3 +301,38 @@ def test_the_grid_builds_from_any_sparse_cloud(cloud: np.ndarray, duplicates: in
             assert grid.blocked[row, col], f"return {xy} not blocked"
     if len(points) == 0:
         assert not grid.blocked.any()
+
+
+def brute_force_visible(grid: OccupancyGrid, origin: tuple[float, float]) -> np.ndarray:
+    """visible_cells' rule cell by cell: a ray sampled every half cell, its ends' 0.75 cell not judged."""
+    ny, nx = grid.shape
+    res = grid.resolution
+    seen = np.ones((ny, nx), dtype=bool)
+    for iy in range(ny):
+        for ix in range(nx):
+            cx, cy = grid.cell_to_world((ix, iy))
+            dx, dy = cx - origin[0], cy - origin[1]
+            length = math.hypot(dx, dy)
+            s = 0.75 * res
+            while s < length - 0.75 * res:
+                f = s / length
+                jx = min(max(math.floor((origin[0] + f * dx - grid.origin_xy[0]) / res), 0), nx - 1)
+                jy = min(max(math.floor((origin[1] + f * dy - grid.origin_xy[1]) / res), 0), ny - 1)
+                if grid.blocked[jy, jx]:
+                    seen[iy, ix] = False
+                    break
+                s += 0.5 * res
+    return seen
+
+
+@pytest.mark.parametrize("resolution", [0.25, 0.1])
+def test_visible_cells_equals_a_ray_per_cell(resolution: float) -> None:
+    rng = np.random.default_rng(7)
+    n = round(4.0 / resolution)
+    for _ in range(3):
+        prob = (rng.random((n, n)) < 0.06).astype(float)
+        grid = OccupancyGrid((-2.0, -2.0), resolution, prob, PARAMS.p_thresh)
+        origin = (float(rng.uniform(-1.5, 1.5)), float(rng.uniform(-1.5, 1.5)))
+        expected = brute_force_visible(grid, origin)
+        assert not expected.all()
+        np.testing.assert_array_equal(visible_cells(grid, origin), expected)
