@@ -104,7 +104,12 @@ class GridParams(_Section):
     """Local Gaussian occupancy grid (eq. 6) and the cloud filters in front of it."""
 
     half_width_m: float = Field(5.0, gt=0.5, le=50.0, description="h_w: the grid is 2*h_w on a side [m]")
-    resolution_m: float = Field(0.25, gt=0.01, le=2.0, description="Delta, cell side [m]")
+    resolution_m: float = Field(
+        0.1,
+        gt=0.01,
+        le=2.0,
+        description="Delta, cell side [m]; the paper's 0.25 m cells close the 0.5 m gaps a 0.31 m wide body passes",
+    )
     sigma_m: float = Field(0.05, gt=0.0, le=2.0, description="Gaussian spread sigma [m]")
     inflation_m: float = Field(
         Footprint().inscribed_radius_m + Footprint().margin_m,
@@ -145,6 +150,9 @@ class GraphParams(_Section):
     edge_radius_m: float = Field(4.0, gt=0.1, description="line-of-sight edges to nodes within this range [m]")
     frontier_spacing_m: float = Field(1.0, gt=0.1, description="spacing of frontier nodes on the grid edge [m]")
     w_obs: float = Field(5.0, ge=0.0, description="edge cost = length * (1 + w_obs * mean P along the edge)")
+    frontier_switch_m: float = Field(
+        1.0, ge=0.0, description="the route keeps its frontier unless another scores this much better [m]"
+    )
     period_s: float = Field(0.5, gt=0.0, description="graph update period [s]")
 
 

@@ -76,7 +76,8 @@ def test_build_grid_rejects_non_finite_points() -> None:
 def test_grid_is_snapped_square_and_centred(center: tuple[float, float]) -> None:
     grid = build_grid(np.zeros((0, 3)), center, PARAMS)
     res = PARAMS.resolution_m
-    assert grid.shape == (40, 40)
+    side = round(2 * PARAMS.half_width_m / res)
+    assert grid.shape == (side, side)
     for value in grid.origin_xy:
         assert math.isclose(value / res, round(value / res), abs_tol=1e-9)
     x_min, y_min, x_max, y_max = grid.bounds
@@ -88,7 +89,7 @@ def test_grid_is_snapped_square_and_centred(center: tuple[float, float]) -> None
     cx, cy = grid.cell_to_world(cell)
     assert cx == pytest.approx(grid.origin_xy[0] + (cell[0] + 0.5) * res)
     assert cy == pytest.approx(grid.origin_xy[1] + (cell[1] + 0.5) * res)
-    assert abs(cx - center[0]) <= res / 2 and abs(cy - center[1]) <= res / 2
+    assert abs(cx - center[0]) <= res / 2 + 1e-9 and abs(cy - center[1]) <= res / 2 + 1e-9
     assert np.all(grid.prob == 0.0)
 
 
@@ -190,7 +191,7 @@ def test_segment_cells_matches_dense_sampling() -> None:
         t = np.linspace(0.0, 1.0, 20001)
         samples = a + t[:, None] * (b - a)
         sampled = np.floor((samples - grid.origin_xy) / grid.resolution).astype(int)
-        inside = np.all((sampled >= 0) & (sampled < 40), axis=1)
+        inside = np.all((sampled >= 0) & (sampled < grid.shape[0]), axis=1)
         # Every cell the dense samples visit is listed, in the same order of first visit.
         _, first = np.unique(sampled[inside], axis=0, return_index=True)
         ordered = sampled[inside][np.sort(first)]

@@ -26,7 +26,9 @@ leave a dead end that is larger than the grid.
 * ``route``: Dijkstra from the robot itself (a temporary vertex joined to every node it sees), to
   the goal when the goal is attached (in line of sight of a node on the grid, or within
   ``node_spacing_m`` of a visited node), else to the frontier minimising path cost plus
-  straight-line distance to the goal. The goal is an input of every query and never replaced
+  straight-line distance to the goal; the frontier of the last route is kept while no other
+  scores ``frontier_switch_m`` better (in a symmetric U two frontiers swapped the lead at every
+  step and the robot walked to and fro between them). The goal is an input of every query and never replaced
   by a waypoint, and a robot standing on the goal's node gets ``[goal]``, not a deadlock.
 """
 
@@ -294,18 +296,20 @@ class NavGraph:
                 for d, node in self._near_nodes(goal, self._params.node_spacing_m, frontiers=False)
                 if node in dist
             }
-        self._target = None
+        previous, self._target = self._target, None
         if goal_links:
             cost, end = min((dist[node] + link, node) for node, link in goal_links.items())
             return self._route(prev, end, cost, goal)
-        frontiers = [
-            (dist[node] + math.hypot(self._nodes[node][0] - goal[0], self._nodes[node][1] - goal[1]), node)
+        scores = {
+            node: dist[node] + math.hypot(self._nodes[node][0] - goal[0], self._nodes[node][1] - goal[1])
             for node in self._frontiers
             if node in dist
-        ]
-        if not frontiers:
+        }
+        if not scores:
             return None
-        _, end = min(frontiers)
+        best, end = min((score, node) for node, score in scores.items())
+        if previous in scores and scores[previous] <= best + self._params.frontier_switch_m:
+            end = previous  # hysteresis: two frontiers that score alike swapped at every step
         self._target = end
         return self._route(prev, end, dist[end], None)
 
