@@ -1,0 +1,300 @@
+"""Moving returns: constant-velocity prediction of small clusters that move between scans.
+
+The stack otherwise treats every LiDAR return as static. This module finds the returns that
+belong to something moving (a pedestrian) from the last few scans in the world frame, and
+estimates their velocity, so that the MPC can plan around where they will be and the collision
+monitor can sweep the body through space-time (``Movers.at``). Pure and typed: no I/O, no clock.
+
+Per scan (``clusters``): returns are thinned to one per ``voxel_m`` cell, cells closer than
+``link_m`` are joined (single linkage) into clusters, and only clusters whose extent (bounding-box
+diagonal) is below ``max_extent_m`` are candidates: the visible part of a wall slides with the
+viewpoint, so a long cluster is never tracked.
+
+Across scans (``MoverTracker``): each candidate is matched to the nearest candidate centroid of
+the previous scan within a gate (the farthest a plausible mover gets in that time, plus the
+centroid's jitter), mutual nearest only. A chain of matches is a track; a cluster with no match
+(one that appears from nothing) has no velocity, so a cart that pops up and stands still is
+static. A track moves when, over its last ``steps`` scan-to-scan steps, the mean velocity is at
+least ``min_speed_mps`` (and at most ``max_speed_mps``: faster is a wrong match) and every step
+goes the same way (its speed along the mean direction at least half ``min_speed_mps``): noise
+and a changing viewpoint jitter the centroid of a static post in all directions. Of a nearly
+straight cluster (a wall fragment, ``line_ratio``) only the motion across it is observable
+(the aperture problem), so the motion along it is discarded.
+
+``Movers.at(t)`` shifts the moving returns by v * min(t, ``predict_max_s``): a pedestrian
+does not walk straight on for ever.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MoverParams:
+    """How moving returns are found (units in brackets)."""
+
+    voxel_m: float = 0.05  # returns are thinned to one per cell of this size [m]
+    link_m: float = 0.30  # cells nearer than this belong to one cluster [m] (2-degree rays at 6 m: 0.21 m apart)
+    max_extent_m: float = 1.2  # clusters at least this long (bounding-box diagonal) are never tracked [m]
+    min_cells: int = 3  # a cluster of fewer cells is noise
+    min_speed_mps: float = 0.25  # slower is static [m/s]
+    max_speed_mps: float = 3.0  # faster is a wrong match [m/s]
+    steps: int = 3  # scan-to-scan steps a velocity is measured over (steps + 1 scans)
+    jitter_m: float = 0.15  # the gate's allowance for a centroid's jitter [m]
+    line_ratio: float = 4.0  # principal std ratio above which a cluster is a line (wall fragment)
+    predict_max_s: float = 2.0  # constant velocity is assumed this long at most [s]
+    free_margin_m: float = 0.10  # a return this far short of the old scan's range in its bearing is in free space [m]
+    free_fraction: float = 0.2  # a mover's cells in space the old scan saw free, at least this fraction
+    bearing_bin_rad: float = math.radians(0.5)  # the old scan's ranges are kept per bearing bin of this width
+    bearing_window: int = 2  # bins either side that must all lie beyond a return (the window spans a ray step)
+    free_lag: int = 5  # scans back the scan is that tells free space [scans]
+
+    def __post_init__(self) -> None:
+        positive = (
+            "voxel_m",
+            "link_m",
+            "max_extent_m",
+            "min_speed_mps",
+            "max_speed_mps",
+            "jitter_m",
+            "line_ratio",
+            "free_margin_m",
+            "free_fraction",
+            "bearing_bin_rad",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"MoverParams.{name} must be a positive number, got {value!r}")
+        if self.min_cells < 1 or self.steps < 1 or self.bearing_window < 0 or self.free_lag < 1:
+            raise ValueError(
+                f"MoverParams needs min_cells >= 1, steps >= 1, bearing_window >= 0 and free_lag >= 1, got "
+                f"{self.min_cells}, {self.steps}, {self.bearing_window}, {self.free_lag}"
+            )
+        if not (self.predict_max_s >= 0.0 and math.isfinite(self.predict_max_s)):
+            raise ValueError(f"MoverParams.predict_max_s must be finite and >= 0, got {self.predict_max_s!r}")
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """One candidate cluster of a scan: its centroid [m], principal axis (unit) and whether it is a
+    line, and the indices of the scan's returns in it."""
+
+    centroid: FloatArray  # (2,)
+    axis: FloatArray  # (2,) unit major axis
+    line: bool
+    members: NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class Movers:
+    """The moving returns of the newest scan (world frame) and their velocities."""
+
+    points: FloatArray  # (n, 2) [m]
+    velocities: FloatArray  # (n, 2) [m/s]
+    predict_max_s: float = MoverParams.predict_max_s
+    clusters: int = 0  # moving clusters
+
+    @classmethod
+    def none(cls) -> Movers:
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)))
+
+    @property
+    def empty(self) -> bool:
+        return len(self.points) == 0
+
+    def horizon(self, t: ArrayLike) -> FloatArray:
+        """The prediction times actually used, min(t, ``predict_max_s``), clipped at 0 [s]."""
+        return np.clip(np.asarray(t, dtype=np.float64), 0.0, self.predict_max_s)
+
+    def at(self, t: ArrayLike) -> FloatArray:
+        """The returns predicted at time(s) ``t`` [s] after the scan: (n, 2) for a scalar t,
+        (*t.shape, n, 2) for an array."""
+        tau = self.horizon(t)
+        return self.points + self.velocities * tau[..., None, None]
+
+    def select(self, keep: NDArray[np.bool_]) -> Movers:
+        return Movers(self.points[keep], self.velocities[keep], self.predict_max_s, self.clusters)
+
+
+def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
+    """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
+    points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    points = points[np.all(np.isfinite(points), axis=1)] if len(points) else points
+    if len(points) == 0:
+        return []
+    cells = np.floor(points / params.voxel_m).astype(np.int64)
+    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    seeds = points[first]  # one return per cell
+    pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seeds), len(seeds)))
+    _, labels = connected_components(graph, directed=False)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.flatnonzero(np.diff(labels[order])) + 1
+    found: list[Cluster] = []
+    point_label = labels[inverse]
+    for group in np.split(order, bounds):
+        if len(group) < params.min_cells:
+            continue
+        cell_xy = seeds[group]
+        low, high = cell_xy.min(axis=0), cell_xy.max(axis=0)
+        if math.hypot(*(high - low)) >= params.max_extent_m:
+            continue
+        centroid = cell_xy.mean(axis=0)
+        eigen, vectors = np.linalg.eigh(np.cov((cell_xy - centroid).T) + 1e-12 * np.eye(2))
+        line = bool(eigen[1] > params.line_ratio**2 * max(eigen[0], 1e-12))
+        members = np.flatnonzero(point_label == labels[group[0]])
+        found.append(Cluster(centroid, vectors[:, 1], line, members))
+    return found
+
+
+class FreeSpace:
+    """What one scan saw free: per bearing bin around its viewpoint, the nearest return [m]
+    (inf where the bin holds none). A thin post that the rays missed is "free" there, but a
+    post does not move, so its centroid never gives it a velocity."""
+
+    def __init__(self, xy: FloatArray, viewpoint: ArrayLike, params: MoverParams) -> None:
+        self.viewpoint = np.asarray(viewpoint, dtype=np.float64).reshape(2)
+        self.params = params
+        self.bins = int(math.ceil(2.0 * math.pi / params.bearing_bin_rad))
+        self.nearest = np.full(self.bins, np.inf)
+        bearing, distance = self._polar(xy)
+        np.minimum.at(self.nearest, bearing, distance)
+
+    def _polar(self, xy: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
+        offset = np.asarray(xy, dtype=np.float64).reshape(-1, 2) - self.viewpoint
+        angle = np.mod(np.arctan2(offset[:, 1], offset[:, 0]), 2.0 * math.pi)
+        bearing = np.minimum((angle / self.params.bearing_bin_rad).astype(np.intp), self.bins - 1)
+        return bearing, np.hypot(offset[:, 0], offset[:, 1])
+
+    def free(self, xy: FloatArray) -> NDArray[np.bool_]:
+        """Whether each point (n, 2) lies in space this scan saw free: every bin of the window
+        round its bearing has its nearest return at least ``free_margin_m`` beyond the point, or
+        none (rays that hit nothing give no return)."""
+        bearing, distance = self._polar(xy)
+        window = np.arange(-self.params.bearing_window, self.params.bearing_window + 1)
+        nearest = self.nearest[np.mod(bearing[:, None] + window[None, :], self.bins)].min(axis=1)
+        return np.asarray(nearest >= distance + self.params.free_margin_m)
+
+
+@dataclass
+class _Track:
+    stamps: deque[float]
+    centroids: deque[FloatArray]
+    confirmed: bool = False  # some scan put it in space an older one saw free
+
+
+@dataclass
+class MoverTracker:
+    """Tracks candidate clusters over the last scans; ``update`` gives the newest scan's movers.
+
+    A track with a moving centroid is a mover only once some of its returns lay in space that
+    the scan ``free_lag`` back saw free (``FreeSpace``; then for as long as it keeps moving): a
+    static object seen from a new viewpoint shows new parts of itself, and its centroid slides,
+    but those parts lie behind what the old scan saw, never in front of it. Something that walks
+    straight away from the sensor stays behind its old returns too, so it is never confirmed:
+    it is no danger to the robot it walks away from.
+    """
+
+    params: MoverParams = field(default_factory=MoverParams)
+    _previous: list[tuple[Cluster, _Track]] = field(default_factory=list)
+    _stamp: float = -math.inf
+    _seen: deque[FreeSpace] = field(default_factory=deque)
+
+    def reset(self) -> None:
+        self._previous = []
+        self._stamp = -math.inf
+        self._seen.clear()
+
+    def update(self, xy: ArrayLike, stamp: float, viewpoint: ArrayLike) -> Movers:
+        """Add one scan's world-frame (n, 2) returns taken at ``stamp`` [s] from ``viewpoint``
+        (the sensor's world x, y [m]). A scan not later than the last one restarts the tracks (a
+        new episode, or a clock that jumped back)."""
+        prm = self.params
+        points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        current = clusters(points, prm)
+        dt = stamp - self._stamp
+        if not (math.isfinite(dt) and dt > 0.0):
+            self._previous = []
+            self._seen.clear()
+        matches = self._match(current, dt) if self._previous else {}
+        oldest = self._seen[0] if len(self._seen) == prm.free_lag else None
+        tracked: list[tuple[Cluster, _Track]] = []
+        keep = np.zeros(len(points), dtype=bool)
+        velocity = np.zeros((len(points), 2))
+        moving = 0
+        for i, cluster in enumerate(current):
+            track = _Track(deque(maxlen=prm.steps + 1), deque(maxlen=prm.steps + 1))
+            if i in matches:
+                old = self._previous[matches[i]][1]
+                track.stamps.extend(old.stamps)
+                track.centroids.extend(old.centroids)
+                track.confirmed = old.confirmed
+            track.stamps.append(stamp)
+            track.centroids.append(cluster.centroid)
+            tracked.append((cluster, track))
+            v = self._velocity(cluster, track)
+            if v is None:
+                track.confirmed = False
+                continue
+            if not track.confirmed and oldest is not None:
+                free = oldest.free(points[cluster.members])
+                track.confirmed = bool(free.mean() >= prm.free_fraction)
+            if track.confirmed:
+                moving += 1
+                keep[cluster.members] = True
+                velocity[cluster.members] = v
+        self._previous = tracked
+        self._stamp = stamp
+        if len(self._seen) == prm.free_lag:
+            self._seen.popleft()
+        self._seen.append(FreeSpace(points, viewpoint, prm))
+        return Movers(points[keep], velocity[keep], prm.predict_max_s, moving)
+
+    def _match(self, current: list[Cluster], dt: float) -> dict[int, int]:
+        """Mutual-nearest centroid matches (current index -> previous index) within the gate."""
+        if not current:
+            return {}
+        gate = self.params.max_speed_mps * dt + self.params.jitter_m
+        new = np.array([c.centroid for c in current])
+        old = np.array([c.centroid for c, _ in self._previous])
+        distance = np.hypot(new[:, None, 0] - old[None, :, 0], new[:, None, 1] - old[None, :, 1])
+        nearest_old = distance.argmin(axis=1)
+        nearest_new = distance.argmin(axis=0)
+        return {i: int(j) for i, j in enumerate(nearest_old) if distance[i, j] <= gate and nearest_new[j] == i}
+
+    def _velocity(self, cluster: Cluster, track: _Track) -> FloatArray | None:
+        """The track's velocity [m/s] when it moves (see the module docstring), else None."""
+        prm = self.params
+        if len(track.centroids) < prm.steps + 1:
+            return None
+        centroids = np.array(track.centroids)
+        stamps = np.array(track.stamps)
+        steps = np.diff(centroids, axis=0)
+        if cluster.line:  # only the motion across a straight cluster is observable
+            normal = np.array([-cluster.axis[1], cluster.axis[0]])
+            steps = (steps @ normal)[:, None] * normal[None, :]
+        t = stamps - stamps.mean()
+        v = (t @ (centroids - centroids.mean(axis=0))) / float(t @ t)  # least-squares slope
+        if cluster.line:
+            v = (v @ normal) * normal
+        speed = float(np.hypot(*v))
+        if not (prm.min_speed_mps <= speed <= prm.max_speed_mps):
+            return None
+        along = (steps @ (v / speed)) / np.diff(stamps)
+        if np.any(along < 0.5 * prm.min_speed_mps):
+            return None
+        return np.asarray(v, dtype=np.float64)

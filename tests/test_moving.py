@@ -1,0 +1,146 @@
+"""shared.moving: moving returns found and measured on synthetic scans cast by brute force."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.moving import MoverParams, Movers, MoverTracker, clusters
+
+SCAN_DT = 0.1  # [s]
+
+
+def cast(
+    viewpoint: tuple[float, float],
+    discs: list[tuple[float, float, float]],
+    segments: list[tuple[float, float, float, float]],
+    rng: np.random.Generator,
+    noise_m: float = 0.02,
+    rays: int = 180,
+    rings: int = 4,
+    max_range_m: float = 8.0,
+) -> np.ndarray:
+    """A 2-D LiDAR scan: ``rings`` turns of ``rays`` rays each at a random offset (a non-repetitive
+    pattern), the nearest hit of each ray on discs (cx, cy, r) and segments (x0, y0, x1, y1), with
+    Gaussian range noise. Every ray against every solid: brute force."""
+    ox, oy = viewpoint
+    angles = (np.arange(rays)[None, :] + rng.random((rings, 1))).reshape(-1) * (2.0 * math.pi / rays)
+    dx, dy = np.cos(angles), np.sin(angles)
+    best = np.full(len(angles), np.inf)
+    for cx, cy, r in discs:
+        fx, fy = ox - cx, oy - cy
+        b = fx * dx + fy * dy
+        c = fx * fx + fy * fy - r * r
+        disc = b * b - c
+        t = -b - np.sqrt(np.maximum(disc, 0.0))
+        best = np.where((disc >= 0.0) & (t > 0.0), np.minimum(best, t), best)
+    for x0, y0, x1, y1 in segments:
+        ex, ey = x1 - x0, y1 - y0
+        denom = dx * ey - dy * ex
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((x0 - ox) * ey - (y0 - oy) * ex) / denom
+            s = ((x0 - ox) * dy - (y0 - oy) * dx) / denom
+        hit = (np.abs(denom) > 1e-12) & (t > 0.0) & (s >= 0.0) & (s <= 1.0)
+        best = np.where(hit, np.minimum(best, t), best)
+    keep = best <= max_range_m
+    ranges = best[keep] + rng.normal(0.0, noise_m, int(keep.sum()))
+    return np.column_stack([ox + ranges * dx[keep], oy + ranges * dy[keep]])
+
+
+def feed(tracker: MoverTracker, t: float, viewpoint: tuple[float, float], *solids: object, **options: float) -> Movers:
+    """One scan cast from ``viewpoint`` at time ``t`` [s], given to the tracker."""
+    return tracker.update(cast(viewpoint, *solids, **options), t, viewpoint)  # type: ignore[arg-type]
+
+
+Disc = tuple[float, float, float]
+Segment = tuple[float, float, float, float]
+
+
+def static_field(rng: np.random.Generator) -> tuple[list[Disc], list[Segment]]:
+    """Thin posts and box-sized discs in a walled room (walls far longer than any tracked cluster)."""
+    xs, ys, rs = rng.uniform(-4, 4, 25), rng.uniform(-3, 3, 25), rng.uniform(0.03, 0.3, 25)
+    posts = [(float(x), float(y), float(r)) for x, y, r in zip(xs, ys, rs, strict=True)]
+    posts = [p for p in posts if math.hypot(p[0], p[1]) > 0.8 and abs(p[1]) > 0.6]  # keep the drive line free
+    walls = [(-5.0, -4.0, 5.0, -4.0), (5.0, -4.0, 5.0, 4.0), (5.0, 4.0, -5.0, 4.0), (-5.0, 4.0, -5.0, -4.0)]
+    return posts, [*walls, (1.0, 1.5, 1.0, 3.5)]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_static_field_with_noise_and_a_moving_viewpoint_has_no_movers(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    posts, walls = static_field(rng)
+    tracker = MoverTracker()
+    for k in range(40):  # the robot drives along y = 0 at 1 m/s
+        movers = feed(tracker, k * SCAN_DT, (-4.0 + 0.1 * k, 0.0), posts, walls, rng, noise_m=0.02)
+        assert movers.empty, f"scan {k}: {movers.clusters} static clusters read as moving"
+
+
+@pytest.mark.parametrize(("speed", "heading"), [(1.0, math.pi / 2), (1.0, 2.0), (0.6, -1.2), (1.2, math.pi)])
+def test_a_disc_moving_is_found_with_its_velocity(speed: float, heading: float) -> None:
+    rng = np.random.default_rng(7)
+    posts, walls = static_field(rng)
+    velocity = speed * np.array([math.cos(heading), math.sin(heading)])
+    start = np.array([0.5, 0.0]) - velocity * 1.0  # passes (0.5, 0) at t = 1 s
+    tracker = MoverTracker()
+    found: list[Movers] = []
+    for k in range(20):
+        t = k * SCAN_DT
+        centre = start + velocity * t
+        movers = feed(tracker, t, (-2.0, -0.3), [*posts, (*centre, 0.25)], walls, rng)
+        if k < max(tracker.params.steps, tracker.params.free_lag):
+            assert movers.empty, "no velocity before steps + 1 scans, no free space before free_lag"
+        elif not movers.empty:
+            found.append(movers)
+            assert movers.clusters == 1, f"scan {k}: {movers.clusters} moving clusters"
+            assert np.all(np.hypot(*(movers.points - centre).T) <= 0.25 + 0.1), "only the disc's returns move"
+            assert np.allclose(movers.velocities, movers.velocities[0])
+            error = np.hypot(*(movers.velocities[0] - velocity))
+            assert error <= 0.25 * speed + 0.1, f"scan {k}: velocity {movers.velocities[0]} for {velocity}"
+    # it passes posts and walls on its way (merged with one, it is no small cluster for a while)
+    assert len(found) >= 8, f"found in {len(found)} of 14 scans"
+    predicted = found[-1].at(0.5)
+    assert np.allclose(predicted, found[-1].points + 0.5 * found[-1].velocities)
+    assert found[-1].at(np.array([0.0, 10.0])).shape == (2, len(found[-1].points), 2)
+    assert np.allclose(found[-1].at(10.0), found[-1].at(found[-1].predict_max_s)), "the prediction is capped"
+
+
+def test_a_box_that_appears_and_stands_is_static() -> None:
+    rng = np.random.default_rng(3)
+    posts, walls = static_field(rng)
+    tracker = MoverTracker()
+    box = [(0.0, -0.8, 0.5, -0.8), (0.5, -0.8, 0.5, -1.3), (0.5, -1.3, 0.0, -1.3), (0.0, -1.3, 0.0, -0.8)]
+    for k in range(20):
+        extra = box if k >= 5 else []  # pops up at scan 5
+        movers = feed(tracker, k * SCAN_DT, (-2.0 + 0.1 * k, 0.0), posts, walls + extra, rng)
+        assert movers.empty
+
+
+def test_a_stroller_below_the_speed_floor_is_static_and_one_above_it_moves() -> None:
+    for speed, moves in ((0.15, False), (0.5, True)):
+        rng = np.random.default_rng(11)
+        tracker = MoverTracker()
+        seen = 0
+        for k in range(15):
+            movers = feed(tracker, k * SCAN_DT, (0.0, 0.0), [(2.0, 1.0 + speed * k * SCAN_DT, 0.25)], [], rng)
+            seen += movers.clusters
+        assert (seen > 0) == moves, f"{speed} m/s"
+
+
+def test_a_long_wall_is_never_a_cluster_and_time_going_back_restarts() -> None:
+    rng = np.random.default_rng(5)
+    scan = cast((0.0, 0.0), [], [(-3.0, 1.0, 3.0, 1.0)], rng)
+    assert clusters(scan, MoverParams()) == []
+    tracker = MoverTracker()
+    for k in range(6):
+        feed(tracker, k * SCAN_DT, (0.0, 0.0), [(2.0 + 1.0 * k * SCAN_DT, 1.0, 0.25)], [], rng)
+    assert feed(tracker, 0.0, (0.0, 0.0), [(2.6, 1.0, 0.25)], [], rng).empty, "a new episode starts afresh"
+    assert tracker.update(np.zeros((0, 2)), 0.1, (0.0, 0.0)).empty
+
+
+def test_params_are_checked() -> None:
+    with pytest.raises(ValueError, match="min_speed_mps"):
+        MoverParams(min_speed_mps=0.0)
+    with pytest.raises(ValueError, match="steps"):
+        MoverParams(steps=0)
