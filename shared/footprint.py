@@ -87,10 +87,16 @@ class Footprint:
 
     def clearance_matrix(self, poses: ArrayLike, points: ArrayLike) -> FloatArray:
         """Signed distance of every point to the rectangle at every pose, (m, n) [m]."""
-        poses_arr = np.asarray(poses, dtype=float).reshape(-1, 3)
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        dx = pts[None, :, 0] - poses_arr[:, None, 0]
-        dy = pts[None, :, 1] - poses_arr[:, None, 1]
+        return self.paired_clearance_matrix(poses, pts[None])
+
+    def paired_clearance_matrix(self, poses: ArrayLike, points: ArrayLike) -> FloatArray:
+        """Signed distance of points (m, n, 2) to the rectangle at poses (m, 3), pose i against its
+        own points i (those predicted at that pose's time), (m, n) [m]; (1, n, 2) is every pose's."""
+        poses_arr = np.asarray(poses, dtype=float).reshape(-1, 3)
+        pts = np.asarray(points, dtype=float)
+        dx = pts[..., 0] - poses_arr[:, None, 0]
+        dy = pts[..., 1] - poses_arr[:, None, 1]
         c = np.cos(poses_arr[:, 2])[:, None]
         s = np.sin(poses_arr[:, 2])[:, None]
         # Into the body frame, folded into the first quadrant, then measured against the corner.

@@ -37,6 +37,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from shared.footprint import Footprint
+from shared.grid import filter_cloud
+from shared.params import GridParams
+from shared.sensor_mount import GO2_L1_EXTRINSIC
+
 FloatArray = NDArray[np.float64]
 
 
@@ -126,6 +131,26 @@ class Movers:
 
     def select(self, keep: NDArray[np.bool_]) -> Movers:
         return Movers(self.points[keep], self.velocities[keep], self.predict_max_s, self.clusters)
+
+
+def scan_returns(points: ArrayLike, pose: ArrayLike, grid: GridParams, footprint: Footprint) -> FloatArray:
+    """The (n, 2) world-frame returns of a cloud that the tracker looks at: those that can be
+    obstacles (``filter_cloud``), outside the body's rectangle (inside it they are the robot's
+    own, which move with it). Both the MPC and the monitor track these, so both see one set."""
+    x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+    xy = filter_cloud(points, (x, y), grid)[:, :2].astype(np.float64)
+    near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= footprint.circumscribed_radius_m
+    keep = np.ones(len(xy), dtype=bool)
+    keep[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
+    return xy[keep]
+
+
+def sensor_position(pose: ArrayLike) -> FloatArray:
+    """The LiDAR's world x, y [m] at the robot's ``pose`` (the Go2 L1 mount): the viewpoint of
+    its scan, from which ``FreeSpace`` measures bearings."""
+    x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+    dx, dy = GO2_L1_EXTRINSIC.x, GO2_L1_EXTRINSIC.y
+    return np.array([x + math.cos(yaw) * dx - math.sin(yaw) * dy, y + math.sin(yaw) * dx + math.cos(yaw) * dy])
 
 
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:

@@ -26,6 +26,7 @@ from services.monitor.core import (
     stoppable_speed,
 )
 from shared.footprint import Footprint, sweep_poses
+from shared.moving import Movers
 from shared.params import MonitorParams
 
 FOOTPRINT = Footprint()
@@ -246,3 +247,88 @@ def test_sector_returns_measures_the_rectangle_only_near_the_body(seed: int, yaw
     counts = sector_returns(cloud, pose, FOOTPRINT, 2.0)
     assert counts.tolist() == sector_returns(cloud, pose, everywhere, 2.0).tolist()
     assert counts.sum() < 800  # some returns fell inside the body or out of range
+
+
+# --- moving returns (shared.moving): the sweep through space-time ------------------------------
+
+
+def pedestrian(centre: np.ndarray, velocity: np.ndarray) -> Movers:
+    points = post(float(centre[0]), float(centre[1]), radius=0.25, count=16)
+    return Movers(points, np.repeat(velocity[None, :], len(points), axis=0))
+
+
+def drive_among(
+    pose: np.ndarray,
+    command: tuple[float, float, float],
+    centre: np.ndarray,
+    velocity: np.ndarray,
+    seconds: float,
+    predict: bool,
+) -> tuple[float, list[str], list[bool]]:
+    """``drive`` with a pedestrian walking at ``velocity``: the scan holds it where it is now, and
+    with ``predict`` the monitor also knows its velocity. Returns the least clearance to it and
+    the actions and moving flags."""
+    robot_velocity = np.zeros(3)
+    delayed = np.zeros(3)
+    least = math.inf
+    actions: list[str] = []
+    moving: list[bool] = []
+    for _ in range(round(seconds / TICK)):
+        walker = pedestrian(centre, velocity)
+        decision = check_command(command, pose, walker.points, FOOTPRINT, PARAMS, walker if predict else None)
+        actions.append(decision.action)
+        moving.append(decision.moving)
+        target, delayed = delayed, np.array(decision.command)
+        for _ in range(5):
+            robot_velocity = robot_velocity + (target - robot_velocity) * (TICK / 5) / TAU
+            pose = sweep_poses(pose, robot_velocity, TICK / 5, TICK / 5)[-1]
+            centre = centre + velocity * TICK / 5
+            least = min(least, box_distance(pose, pedestrian(centre, velocity).points))
+    return least, actions, moving
+
+
+def test_a_pedestrian_crossing_ahead_is_met_only_without_prediction() -> None:
+    # The robot drives +x at 1 m/s; a pedestrian at 1.2 m/s crosses its line at x = 1.8 m, timed to meet it.
+    start, velocity = np.array([1.8, -2.1]), np.array([0.0, 1.2])
+    blind_least, _, _ = drive_among(np.zeros(3), (1.0, 0.0, 0.0), start, velocity, 4.0, predict=False)
+    least, actions, moving = drive_among(np.zeros(3), (1.0, 0.0, 0.0), start, velocity, 4.0, predict=True)
+    assert blind_least <= 0.0, "the scan alone lets the robot into the pedestrian's way"
+    assert least >= 0.5 * FOOTPRINT.margin_m, f"with prediction it waits for the pedestrian: {least:.3f} m"
+    assert any(m and a for m, a in zip(moving, actions, strict=True)), "the moving check acted"
+
+
+def test_a_command_fleeing_a_pedestrian_who_walks_into_the_robot_is_not_held() -> None:
+    # The pedestrian comes from behind faster than the robot can leave: staying put meets it
+    # sooner, so the prediction does not slow the escape.
+    walker = pedestrian(np.array([-1.2, 0.0]), np.array([1.2, 0.0]))
+    decision = check_command((0.5, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
+    assert decision.action == "" and not decision.moving
+    # Driving towards it instead is stopped or slowed for the predicted contact.
+    decision = check_command((-0.5, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
+    assert decision.action in ("slow", "stop") and decision.moving
+
+
+def test_a_mover_that_stays_clear_changes_nothing_and_none_is_the_old_check() -> None:
+    points = np.vstack([post(2.0, 0.4), post(3.0, -0.5)])
+    for command in ((1.0, 0.0, 0.0), (0.5, 0.2, 0.5), (0.0, 0.0, 1.0)):
+        plain = check_command(command, np.zeros(3), points, FOOTPRINT, PARAMS)
+        assert check_command(command, np.zeros(3), points, FOOTPRINT, PARAMS, Movers.none()) == plain
+        away = pedestrian(np.array([0.0, 3.0]), np.array([0.0, 1.0]))
+        decision = check_command(command, np.zeros(3), np.vstack([points, away.points]), FOOTPRINT, PARAMS, away)
+        assert decision == check_command(command, np.zeros(3), np.vstack([points, away.points]), FOOTPRINT, PARAMS)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    command=st.tuples(command_axis, command_axis, st.floats(-3.0, 3.0)),
+    centre=st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)),
+    velocity=st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)),
+)
+def test_prediction_never_raises_a_speed_and_is_never_laxer_than_the_scan(command, centre, velocity) -> None:
+    walker = pedestrian(np.array(centre), np.array(velocity))
+    plain = check_command(command, np.zeros(3), walker.points, FOOTPRINT, PARAMS)
+    decision = check_command(command, np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
+    for before, after in zip(command, decision.command, strict=True):
+        assert abs(after) <= abs(before)
+        assert after * before >= 0.0
+    assert decision.scale <= plain.scale

@@ -17,6 +17,10 @@ stamp last advanced, so a frozen sensor goes stale). In real time it also comman
 any service of the chain that produced the command (``CHAIN``) has lost its liveliness token, at
 once when one goes: a dead mapper or planner leaves the tracker following an old plan, which
 must not move the robot.
+Every scan also updates the tracker of moving returns (``shared.moving``: counted in health as
+``mover_scans``, scans with any, and ``movers_seen``, moving clusters summed over scans), and the
+sweep checks the body against them in space-time (``moving_interventions``: a command slowed or
+stopped for a predicted contact that the scan alone did not give so soon).
 In lock-step the monitor runs on every tick (it needs the command, pose and cloud of that tick); in
 real time it checks each command as it arrives, and a
 watchdog sends one zero when commands stop for ``COMMAND_TIMEOUT_S``, then stays silent.
@@ -42,6 +46,7 @@ from services.monitor.core import (
     sectors_ahead,
     within_reach,
 )
+from shared.moving import Movers, MoverTracker, scan_returns, sensor_position
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
@@ -59,6 +64,9 @@ class MonitorNode:
         self.judged_cloud: PointCloud | None = None
         self.banded_cloud: PointCloud | None = None
         self.band = np.zeros((0, 2))
+        self.tracker = MoverTracker()
+        self.tracked_cloud: PointCloud | None = None
+        self.movers = Movers.none()
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
         self.blind_logged_at = -math.inf
@@ -78,8 +86,25 @@ class MonitorNode:
         self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)
         self.judged_cloud = None
         self.banded_cloud = None
+        self.tracker.reset()
+        self.tracked_cloud = None
+        self.movers = Movers.none()
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
+
+    def _track(self, cloud: PointCloud, pose: Pose2D) -> Movers:
+        """Each cloud once, in order of use: its moving returns (``shared.moving``)."""
+        if cloud is not self.tracked_cloud:
+            self.tracked_cloud = cloud
+            params = self.shell.params
+            where = (pose.x, pose.y, pose.psi)
+            xy = scan_returns(cloud.points, where, params.grid, params.robot.footprint())
+            self.movers = self.tracker.update(xy, cloud.header.stamp, sensor_position(where))
+            if not self.movers.empty:
+                self.shell.count("mover_scans")
+                for _ in range(self.movers.clusters):
+                    self.shell.count("movers_seen")
+        return self.movers
 
     # --- checking ---------------------------------------------------------------------------
 
@@ -133,6 +158,7 @@ class MonitorNode:
         else:  # the tracker stamps on this host's clock; pose and scan come on the robot's
             pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
             command_age, order_age = time.time() - raw.header.stamp, self.shell.age_s("cmd_raw")
+        movers = self._track(cloud, pose)
         if self._blind(cloud, pose):
             return stop, "monitor: blind scan"
         if not self.shell.lockstep and (missing := self.chain_missing()):
@@ -155,10 +181,14 @@ class MonitorNode:
             self.banded_cloud = cloud
             self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
         xy = within_reach(self.band, (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
-        decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor)
+        decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor, movers)
+        if decision.moving:
+            self.shell.count("moving_interventions" if decision.action else "moving_contacts_passed")
         if decision.action == "" and command != (raw.vx, raw.vy, raw.omega):
             decision = Decision(decision.command, "slow", decision.time_to_contact_s, decision.scale)  # clipped
-        return decision, "monitor: contact ahead" if decision.action == "stop" else raw.reason
+        if decision.action == "stop":
+            return decision, "monitor: moving contact ahead" if decision.moving else "monitor: contact ahead"
+        return decision, raw.reason
 
     def forward(self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None) -> None:
         decision, reason = self.decide(tick, raw, pose, cloud)
