@@ -110,10 +110,11 @@ class Movers:
     velocities: FloatArray  # (n, 2) [m/s]
     predict_max_s: float = MoverParams.predict_max_s
     clusters: int = 0  # moving clusters
+    members: NDArray[np.intp] | None = None  # their indices among the tracker's input returns
 
     @classmethod
     def none(cls) -> Movers:
-        return cls(np.zeros((0, 2)), np.zeros((0, 2)))
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), members=np.zeros(0, dtype=np.intp))
 
     @property
     def empty(self) -> bool:
@@ -129,20 +130,26 @@ class Movers:
         tau = self.horizon(t)
         return self.points + self.velocities * tau[..., None, None]
 
-    def select(self, keep: NDArray[np.bool_]) -> Movers:
-        return Movers(self.points[keep], self.velocities[keep], self.predict_max_s, self.clusters)
 
-
-def scan_returns(points: ArrayLike, pose: ArrayLike, grid: GridParams, footprint: Footprint) -> FloatArray:
-    """The (n, 2) world-frame returns of a cloud that the tracker looks at: those that can be
-    obstacles (``filter_cloud``), outside the body's rectangle (inside it they are the robot's
-    own, which move with it). Both the MPC and the monitor track these, so both see one set."""
+def track_cloud(
+    tracker: MoverTracker, points: ArrayLike, pose: ArrayLike, stamp: float, grid: GridParams, footprint: Footprint
+) -> tuple[FloatArray, Movers, NDArray[np.bool_]]:
+    """One cloud (N, 3) taken at ``pose`` and ``stamp`` [s] through the tracker: the returns that
+    can be obstacles (``filter_cloud``, (M, 3)), the movers among them, and which of the M those
+    are. The tracker sees the returns outside the body's rectangle (inside it they are the
+    robot's own, which move with it). The MPC and the monitor both call this on every scan, so
+    both see one set of movers."""
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-    xy = filter_cloud(points, (x, y), grid)[:, :2].astype(np.float64)
+    filtered = filter_cloud(points, (x, y), grid)
+    xy = filtered[:, :2].astype(np.float64)
     near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= footprint.circumscribed_radius_m
-    keep = np.ones(len(xy), dtype=bool)
-    keep[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
-    return xy[keep]
+    outside = np.ones(len(xy), dtype=bool)
+    outside[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
+    movers = tracker.update(xy[outside], stamp, sensor_position((x, y, yaw)))
+    moving = np.zeros(len(xy), dtype=bool)
+    if movers.members is not None:
+        moving[np.flatnonzero(outside)[movers.members]] = True
+    return filtered, movers, moving
 
 
 def sensor_position(pose: ArrayLike) -> FloatArray:
@@ -160,7 +167,10 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     if len(points) == 0:
         return []
     cells = np.floor(points / params.voxel_m).astype(np.int64)
-    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    if np.abs(cells).max() < 1 << 30:  # one int64 key per cell: a 1-D sort, not a sort of rows
+        _, first, inverse = np.unique((cells[:, 0] << 32) + (cells[:, 1] + (1 << 31)), True, True)
+    else:
+        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     seeds = points[first]  # one return per cell
     pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
@@ -170,6 +180,8 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     bounds = np.flatnonzero(np.diff(labels[order])) + 1
     found: list[Cluster] = []
     point_label = labels[inverse]
+    by_label = np.argsort(point_label, kind="stable")
+    starts = np.searchsorted(point_label[by_label], np.arange(labels.max() + 2))
     for group in np.split(order, bounds):
         if len(group) < params.min_cells:
             continue
@@ -180,7 +192,8 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
         centroid = cell_xy.mean(axis=0)
         eigen, vectors = np.linalg.eigh(np.cov((cell_xy - centroid).T) + 1e-12 * np.eye(2))
         line = bool(eigen[1] > params.line_ratio**2 * max(eigen[0], 1e-12))
-        members = np.flatnonzero(point_label == labels[group[0]])
+        label = labels[group[0]]
+        members = np.sort(by_label[starts[label] : starts[label + 1]])
         found.append(Cluster(centroid, vectors[:, 1], line, members))
     return found
 
@@ -287,7 +300,7 @@ class MoverTracker:
         if len(self._seen) == prm.free_lag:
             self._seen.popleft()
         self._seen.append(FreeSpace(points, viewpoint, prm))
-        return Movers(points[keep], velocity[keep], prm.predict_max_s, moving)
+        return Movers(points[keep], velocity[keep], prm.predict_max_s, moving, np.flatnonzero(keep))
 
     def _match(self, current: list[Cluster], dt: float) -> dict[int, int]:
         """Mutual-nearest centroid matches (current index -> previous index) within the gate."""

@@ -14,6 +14,7 @@ from services.mpc.bench import integrate
 from services.mpc.cost import SLACK_QUADRATIC
 from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, MpcSolution
 from shared.footprint import Footprint
+from shared.moving import Movers
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 N = 20  # a shorter horizon keeps the tests quick; the structure is the same
@@ -533,3 +534,38 @@ def test_an_episode_solves_alike_whatever_ran_before_it() -> None:
     used.start_episode()
     again, _ = closed_loop(used, disc(2.5, 0.3), ticks=30)
     assert np.array_equal(again, expected)
+
+
+@pytest.mark.parametrize("start", [(1.5, -3.0), (2.0, -3.0)])
+def test_closed_loop_keeps_clear_of_a_crossing_pedestrian_only_with_its_velocity(
+    ipopt: MpcController, start: tuple[float, float]
+) -> None:
+    # A pedestrian walks across the straight path at 1 m/s, timed to meet the robot. Seen as
+    # static (its returns where it is now), the robot drives into its walk; with its velocity
+    # (shared.moving: the NLP sees it where it will be), it keeps clear by the margin.
+    footprint = Footprint()
+
+    def least_clearance(predict: bool) -> float:
+        ipopt.reset()
+        pose, u, centre, least = np.zeros(3), np.zeros(3), np.array(start), math.inf
+        for _ in range(80):
+            walker = disc(*centre, radius=0.25, n=16)
+            movers = Movers(walker, np.repeat([[0.0, 1.0]], len(walker), axis=0))
+            if predict:
+                sol = ipopt.solve(pose, STRAIGHT, np.empty((0, 2)), u, movers=movers)
+            else:
+                sol = ipopt.solve(pose, STRAIGHT, walker, u)
+            assert sol.success
+            u = sol.controls[0]
+            pose = integrate(pose, u, 0.1)
+            centre = centre + np.array([0.0, 0.1])
+            least = min(least, footprint.clearance(pose, disc(*centre, radius=0.25, n=16)))
+        assert pose[0] > 4.0, "it got past"
+        return least
+
+    assert least_clearance(predict=False) < 0.0
+    assert least_clearance(predict=True) >= footprint.margin_m
+    ipopt.reset()
+    plain = ipopt.solve(np.zeros(3), STRAIGHT, disc(*start)).states
+    ipopt.reset()
+    assert np.array_equal(ipopt.solve(np.zeros(3), STRAIGHT, disc(*start), movers=Movers.none()).states, plain)

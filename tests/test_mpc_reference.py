@@ -19,6 +19,7 @@ from services.mpc.reference import (
     reference_trajectory,
     wrap_angle,
 )
+from shared.moving import Movers
 
 
 def test_straight_path_advances_at_v_ref_and_stops_at_the_end() -> None:
@@ -190,3 +191,29 @@ def test_nearest_within_is_the_kd_tree_query(seed: int, n: int, m: int, decimals
     got_dist, got_index = nearest_within(points, where, k, radius)
     assert np.array_equal(got_dist, dist.reshape(m, k))
     assert np.array_equal(got_index, index.reshape(m, k))
+
+
+def test_horizon_obstacles_see_movers_where_they_will_be_at_each_position_s_time() -> None:
+    # Position k at time t_k sees the static returns and the movers shifted by v * t_k: the same
+    # planes as the brute-force greedy search on that union, position by position.
+    rng = np.random.default_rng(8)
+    static = rng.uniform(-4, 4, size=(150, 2))
+    walker = rng.normal(0.0, 0.15, size=(12, 2)) + np.array([1.0, -1.5])
+    movers = Movers(walker, np.repeat([[0.2, 1.2]], len(walker), axis=0))
+    positions = np.column_stack([np.linspace(-1.0, 2.0, 9), np.zeros(9)])
+    times = np.arange(9) * 0.3
+    got = horizon_obstacles(
+        static, positions, M=4, radius=3.0, candidates=10_000, voxel_m=1e-6, movers=movers, times=times
+    )
+    for k, position in enumerate(positions):
+        union = np.vstack([static, movers.at(times[k])])
+        want = brute_force_half_planes(union, position, 4, 3.0, 10_000, 1e-6)
+        np.testing.assert_allclose(got[k, : len(want)], np.reshape(want, (-1, 4)), atol=1e-12)
+    assert np.any(np.isin(got[..., 0], movers.at(times)[..., 0])), "some planes stand on a mover"
+    # none, or no movers, is the static search exactly
+    plain = horizon_obstacles(static, positions, M=4, radius=3.0)
+    assert np.array_equal(
+        horizon_obstacles(static, positions, M=4, radius=3.0, movers=Movers.none(), times=times), plain
+    )
+    with pytest.raises(ValueError, match="times"):
+        horizon_obstacles(static, positions, M=4, radius=3.0, movers=movers, times=times[:3])

@@ -46,7 +46,7 @@ from services.monitor.core import (
     sectors_ahead,
     within_reach,
 )
-from shared.moving import Movers, MoverTracker, scan_returns, sensor_position
+from shared.moving import Movers, MoverTracker, track_cloud
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
@@ -98,8 +98,9 @@ class MonitorNode:
             self.tracked_cloud = cloud
             params = self.shell.params
             where = (pose.x, pose.y, pose.psi)
-            xy = scan_returns(cloud.points, where, params.grid, params.robot.footprint())
-            self.movers = self.tracker.update(xy, cloud.header.stamp, sensor_position(where))
+            _, self.movers, _ = track_cloud(
+                self.tracker, cloud.points, where, cloud.header.stamp, params.grid, params.robot.footprint()
+            )
             if not self.movers.empty:
                 self.shell.count("mover_scans")
                 for _ in range(self.movers.clusters):

@@ -90,6 +90,7 @@ from services.mpc.reference import FAR_SENTINEL_M, advancing_start, horizon_obst
 from services.mpc.tracker import shift_plan
 from shared.footprint import Footprint
 from shared.geometry import first_per_cell
+from shared.moving import Movers
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
 FloatArray = NDArray[np.float64]
@@ -413,11 +414,15 @@ class MpcController:
         obstacle_points: object,
         u_prev: object = (0.0, 0.0, 0.0),
         reverse: bool = False,
+        movers: Movers | None = None,
     ) -> MpcSolution:
         """One MPC tick. All inputs in the world frame: x0 (x, y, psi), path (K, 2), points (P, 2|3).
 
         ``u_prev`` is the command applied since the previous tick (the jerk term's u_{-1});
-        ``reverse``: back along the path, facing away from it (``reference_trajectory``).
+        ``reverse``: back along the path, facing away from it (``reference_trajectory``);
+        ``movers``: moving returns (not among the points), which predicted state k sees where they
+        will be at k * dt (``shared.moving``: constant velocity) in its half-planes, clearance
+        returns and clearance. None, or no movers, is exactly the static problem.
         Never raises on solver failure: check ``success``.
         """
         prm = self.params
@@ -429,8 +434,13 @@ class MpcController:
             reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0, reverse=reverse)
             guess = self._initial_guess(pose, reference)
             predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
-            obstacles = horizon_obstacles(obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m)
-            clearance_points, clearance = self._clearance_inputs(obstacle_points, predicted)
+            if movers is None or movers.empty:
+                movers = None
+            times = np.arange(self.n + 1) * prm.dt
+            obstacles = horizon_obstacles(
+                obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m, movers=movers, times=times
+            )
+            clearance_points, clearance = self._clearance_inputs(obstacle_points, predicted, movers)
         except ValueError as error:
             raise MpcInputError(str(error)) from None
         self._expected = reference[1, :2].copy()
@@ -486,14 +496,17 @@ class MpcController:
         clipped[:nx] = _rollout(states[0], controls, self.params.dt).reshape(-1)
         return clipped
 
-    def _clearance_inputs(self, obstacle_points: object, predicted: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def _clearance_inputs(
+        self, obstacle_points: object, predicted: FloatArray, movers: Movers | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Returns (kc, D, P, 2) near each disc of the warm-start states 1..kc, and the footprint
         clearance (N+1,) of the warm-start states 0..kc (inf past kc: the full box there, since
         a tail capped like state kc turned the far plan from side to side between ticks).
 
         The returns are the points of the greedy half-plane cover (``horizon_obstacles``) around the
         disc's warm-start centre: the nearest one, then the nearest not behind its plane, and so on,
-        so that a disc between two posts sees both, and one beside a wall sees it once."""
+        so that a disc between two posts sees both, and one beside a wall sees it once. ``movers``
+        are seen by state k where they will be at k * dt."""
         cloud = np.asarray(obstacle_points, dtype=np.float64)
         cloud = cloud.reshape(-1, cloud.shape[-1]) if cloud.size else np.empty((0, 2))
         xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
@@ -506,10 +519,17 @@ class MpcController:
         cx = states[:, None, 0] + c[:, None] * dx - s[:, None] * dy
         cy = states[:, None, 1] + s[:, None] * dx + c[:, None] * dy
         centres = np.stack((cx, cy), axis=-1).reshape(-1, 2)  # (kc * D, 2)
-        planes = horizon_obstacles(near, centres, self.n_cp, CLEARANCE_SEARCH_M, voxel_m=CLEARANCE_VOXEL_M)
+        times = np.repeat(np.arange(1, self.kc + 1) * self.params.dt, len(self.discs))
+        planes = horizon_obstacles(
+            near, centres, self.n_cp, CLEARANCE_SEARCH_M, voxel_m=CLEARANCE_VOXEL_M, movers=movers, times=times
+        )
         points = planes[..., :2].reshape(self.kc, len(self.discs), self.n_cp, 2)
         clearance = np.full(self.n + 1, np.inf)
         clearance[: self.kc + 1] = self.footprint.clearances(predicted[: self.kc + 1], near)
+        if movers is not None:
+            ahead = movers.at(np.arange(self.kc + 1) * self.params.dt)  # (kc + 1, Q, 2)
+            moving = self.footprint.paired_clearance_matrix(predicted[: self.kc + 1], ahead).min(axis=1)
+            clearance[: self.kc + 1] = np.minimum(clearance[: self.kc + 1], moving)
         return points, clearance
 
     def _ipopt_solve(

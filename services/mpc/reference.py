@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from shared.geometry import first_per_cell, wrap_angle
+from shared.moving import Movers
 
 FloatArray = NDArray[np.float64]
 
@@ -128,9 +129,20 @@ def reference_trajectory(
 
 
 def horizon_obstacles(
-    points: object, positions: object, M: int, radius: float, candidates: int = 128, voxel_m: float = 0.1
+    points: object,
+    positions: object,
+    M: int,
+    radius: float,
+    candidates: int = 128,
+    voxel_m: float = 0.1,
+    movers: Movers | None = None,
+    times: object = None,
 ) -> FloatArray:
     """Barrier half-planes (K, M, 4) = (px, py, nx, ny) of each position (K, 2) [m].
+
+    ``movers`` (not among ``points``) are moving returns: position k sees them where they will
+    be at ``times[k]`` [s] (``Movers.at``, constant velocity), beside the static ``points``. With
+    none (or no movers) the planes are exactly those of the static points.
 
     For each position, greedily (as in safe-flight-corridor decompositions): take the nearest
     return p within ``radius``, add the half-plane through p with the unit normal n from p towards
@@ -157,15 +169,22 @@ def horizon_obstacles(
     out = np.zeros((len(where), M, 4))
     out[:, :, :2] = (where - FAR_SENTINEL_M)[:, None, :]
     out[:, :, 2:] = math.sqrt(0.5)  # sentinel: a plane ~1.4 km away, facing the position
-    if len(xy) == 0:
+    moving = movers is not None and not movers.empty
+    if len(xy) == 0 and not moving:
         return out
-    xy = xy[first_per_cell(xy, voxel_m)]
-    dist, index = nearest_within(xy, where, min(candidates, len(xy)), radius)
+    if len(xy):
+        xy = xy[first_per_cell(xy, voxel_m)]
+        dist, index = nearest_within(xy, where, min(candidates, len(xy)), radius)
+        alive = np.isfinite(dist)
+        candidate = xy[np.where(alive, index, 0)]  # (K, C, 2)
+    else:
+        dist, candidate = np.zeros((len(where), 0)), np.zeros((len(where), 0, 2))
+    if movers is not None and moving:
+        dist, candidate = _with_movers(dist, candidate, where, movers, times, radius, voxel_m)
+        alive = np.isfinite(dist)
     # (K, C) candidates not yet covered by a plane, nearest first (the tree returns them sorted), so
     # the nearest one alive is the first alive. Each round works on the positions with candidates
     # left and the columns up to the last one alive: the same arithmetic on a shrinking block.
-    alive = np.isfinite(dist)
-    candidate = xy[np.where(alive, index, 0)]  # (K, C, 2)
     active = np.arange(len(where))
     here = where
     for slot in range(M):
@@ -187,6 +206,30 @@ def horizon_obstacles(
         alive &= np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
         alive[rows, nearest] = False
     return out
+
+
+def _with_movers(
+    dist: FloatArray,
+    candidate: FloatArray,
+    where: FloatArray,
+    movers: Movers,
+    times: object,
+    radius: float,
+    voxel_m: float,
+) -> tuple[FloatArray, FloatArray]:
+    """The candidates (K, C) and (K, C, 2) with the movers at each position's time added, all
+    nearest first again (inf past ``radius``)."""
+    at = np.asarray(times, dtype=np.float64).reshape(-1)
+    if at.shape != (len(where),) or not np.all(np.isfinite(at)):
+        raise ValueError(f"times must be {len(where)} finite numbers (one per position), got shape {at.shape}")
+    keep = first_per_cell(movers.points, voxel_m)
+    thinned = Movers(movers.points[keep], movers.velocities[keep], movers.predict_max_s)
+    shifted = thinned.at(at)  # (K, Q, 2)
+    away = np.hypot(shifted[..., 0] - where[:, None, 0], shifted[..., 1] - where[:, None, 1])
+    dist = np.concatenate([np.where(np.isfinite(dist), dist, np.inf), np.where(away < radius, away, np.inf)], axis=1)
+    candidate = np.concatenate([candidate, shifted], axis=1)
+    order = np.argsort(dist, axis=1, kind="stable")
+    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(candidate, order[..., None], axis=1)
 
 
 BRUTE_FORCE_PAIRS = 20_000  # nearest_within measures every pair up to this many, else builds a KD-tree

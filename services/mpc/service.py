@@ -11,6 +11,11 @@ is a stop. The plan carries the path's and the scan's age, so the tracker can ju
 the plan itself ages. Every stop drops the warm start and the reference progress, so planning
 resumes from the measured pose and velocity: a plan solved from where the robot was before a gap
 (an odom_bridge restart) would have the tracker drag it back there.
+
+Each scan goes through the tracker of moving returns once (``shared.moving``; health
+``mover_scans`` and ``movers_seen``): the moving returns leave the static cloud, and the NLP sees
+them where they will be at each predicted state's time. With none, the NLP's inputs are exactly
+the static ones.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 
 from services.mpc.nlp import MpcController, MpcPolicy
 from services.mpc.tracker import sample_plan
-from shared.grid import filter_cloud
+from shared.moving import Movers, MoverTracker, track_cloud
 from shared.params import TUNABLE_NAMES, StackParams
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -54,6 +59,9 @@ class MpcNode:
         self.params = params
         self.controller = MpcController(params.mpc, params.limits, params.robot.footprint())
         self.policy = MpcPolicy(params.mpc.failure_hold_s, params.mpc.dt)
+        self.tracker = MoverTracker()
+        self.tracked_cloud: PointCloud | None = None
+        self.scan: tuple[np.ndarray, Movers | None] = (np.zeros((0, 3)), None)
         self.built_shape = _shape(params)
         self.last_plan: MpcPlan | None = None
 
@@ -65,6 +73,8 @@ class MpcNode:
             self.controller.set_weights(params.mpc.theta())
             self.controller.start_episode()  # an episode is the same whatever ran before it
             self.policy.reset()
+            self.tracker.reset()
+            self.tracked_cloud = None
             self.params = params
             self.last_plan = None
 
@@ -101,13 +111,30 @@ class MpcNode:
             self.shell.count("stale_paths")
         elif cloud is None or scan_age > self.params.tracker.stale_after_s:
             reason = "no fresh scan"
+        if cloud is not None and cloud is not self.tracked_cloud:  # every scan once, in order
+            self.tracked_cloud = cloud
+            points, movers, moving = track_cloud(
+                self.tracker,
+                cloud.points,
+                (pose.x, pose.y, pose.psi),
+                cloud.header.stamp,
+                self.params.grid,
+                self.params.robot.footprint(),
+            )
+            if movers.clusters:
+                self.shell.count("mover_scans")
+                for _ in range(movers.clusters):
+                    self.shell.count("movers_seen")
+            self.scan = (points[~moving] if moving.any() else points, movers if movers.clusters else None)
         if reason or path is None or cloud is None:
             self.policy.reset()
             self.controller.reset()
             self._publish_stop(header, reason, scan_age, path_age)
             return
-        points = filter_cloud(cloud.points, (pose.x, pose.y), self.params.grid)
-        solution = self.controller.solve(x0, np.array(path.points), points, self._u_prev(pose, now), path.reverse)
+        points, movers = self.scan  # the static returns, and the moving ones apart (shared.moving)
+        solution = self.controller.solve(
+            x0, np.array(path.points), points, self._u_prev(pose, now), path.reverse, movers
+        )
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)
         if plan is None:
