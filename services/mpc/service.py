@@ -131,9 +131,9 @@ class MpcNode:
             self.controller.reset()
             self._publish_stop(header, reason, scan_age, path_age)
             return
-        points, movers = self.scan  # the static returns, and the moving ones apart (shared.moving)
+        static, predicted = self.scan  # the static returns, and the moving ones apart (shared.moving)
         solution = self.controller.solve(
-            x0, np.array(path.points), points, self._u_prev(pose, now), path.reverse, movers
+            x0, np.array(path.points), static, self._u_prev(pose, now), path.reverse, predicted
         )
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)
