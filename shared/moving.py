@@ -14,12 +14,19 @@ Across scans (``MoverTracker``): each candidate is matched to the nearest candid
 the previous scan within a gate (the farthest a plausible mover gets in that time, plus the
 centroid's jitter), mutual nearest only. A chain of matches is a track; a cluster with no match
 (one that appears from nothing) has no velocity, so a cart that pops up and stands still is
-static. A track moves when, over its last ``steps`` scan-to-scan steps, the mean velocity is at
-least ``min_speed_mps`` (and at most ``max_speed_mps``: faster is a wrong match) and every step
-goes the same way (its speed along the mean direction at least half ``min_speed_mps``): noise
-and a changing viewpoint jitter the centroid of a static post in all directions. Of a nearly
-straight cluster (a wall fragment, ``line_ratio``) only the motion across it is observable
-(the aperture problem), so the motion along it is discarded.
+static. A track's velocity is the least-squares slope of its last ``steps`` + 1 centroids; it
+counts when it is at least ``min_speed_mps`` (and at most ``max_speed_mps``: faster is a wrong
+match) and every step goes the same way (its speed along the velocity at least half
+``min_speed_mps``). Of a nearly straight cluster (a wall fragment, ``line_ratio``) only the
+motion across it is observable (the aperture problem), so the motion along it is discarded.
+
+A centroid also slides when nothing moves: the visible side of a box or post turns with the
+viewpoint, and a wall seen through a gap shows another piece of itself (measured on cast scans
+of a static field from a driving robot: dozens of such "movers" in 40 scans). So a moving track
+becomes a mover only once some of its returns (``free_fraction``) lie in space that the scan
+``free_lag`` back saw free (``FreeSpace``: nearer than that scan's nearest return in the same
+bearing from its viewpoint, by ``free_margin_m``): what a static object shows of itself lies
+behind what was seen of it before, never in front. Then it stays one while it keeps moving.
 
 ``Movers.at(t)`` shifts the moving returns by v * min(t, ``predict_max_s``): a pedestrian
 does not walk straight on for ever.
