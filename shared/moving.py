@@ -69,7 +69,7 @@ class MoverParams:
     free_margin_m: float = 0.10  # a return this far short of the old scan's range in its bearing is in free space [m]
     free_fraction: float = 0.2  # a mover's cells in space the old scan saw free, at least this fraction
     bearing_bin_rad: float = math.radians(0.5)  # the old scan's ranges are kept per bearing bin of this width
-    bearing_window: int = 2  # bins either side that must all lie beyond a return (the window spans a ray step)
+    bearing_window: int = 4  # bins either side that must all lie beyond a return (the window spans two ray steps)
     free_lag: int = 5  # scans back the scan is that tells free space [scans]
 
     def __post_init__(self) -> None:
@@ -208,7 +208,9 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
 class FreeSpace:
     """What one scan saw free: per bearing bin around its viewpoint, the nearest return [m]
     (inf where the bin holds none). A thin post that the rays missed is "free" there, but a
-    post does not move, so its centroid never gives it a velocity."""
+    post does not move, so its centroid never gives it a velocity. The window spans two ray
+    steps (2 degrees each on the L1): with one, the edge of a post that one old ray just missed
+    read as free, and E1-E3 runs saw posts and box corners "move" now and then."""
 
     def __init__(self, xy: FloatArray, viewpoint: ArrayLike, params: MoverParams) -> None:
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64).reshape(2)

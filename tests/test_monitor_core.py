@@ -298,14 +298,23 @@ def test_a_pedestrian_crossing_ahead_is_met_only_without_prediction() -> None:
 
 
 def test_a_command_fleeing_a_pedestrian_who_walks_into_the_robot_is_not_held() -> None:
-    # The pedestrian comes from behind faster than the robot can leave: staying put meets it
-    # sooner, so the prediction does not slow the escape.
+    # The pedestrian comes from behind faster than the robot can leave: every fraction of the
+    # command meets it, standing still too, so the prediction does not slow the escape.
     walker = pedestrian(np.array([-1.2, 0.0]), np.array([1.2, 0.0]))
     decision = check_command((0.5, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
     assert decision.action == "" and not decision.moving
-    # Driving towards it instead is stopped or slowed for the predicted contact.
-    decision = check_command((-0.5, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
-    assert decision.action in ("slow", "stop") and decision.moving
+    # Nor is any other: it meets the robot whatever it does, so the scan alone decides.
+    for command in ((-0.5, 0.0, 0.0), (0.0, 0.3, 0.0)):
+        plain = check_command(command, np.zeros(3), walker.points, FOOTPRINT, PARAMS)
+        assert check_command(command, np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker) == plain
+
+
+def test_a_pedestrian_about_to_cross_slows_the_robot_to_the_fastest_clear_fraction() -> None:
+    # It crosses 1.5 m ahead in about a second: full speed meets it, standing still does not.
+    walker = pedestrian(np.array([1.3, -1.4]), np.array([0.0, 1.2]))
+    decision = check_command((1.0, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS, walker)
+    assert decision.moving and decision.action in ("slow", "stop") and decision.scale < 1.0
+    assert check_command((1.0, 0.0, 0.0), np.zeros(3), walker.points, FOOTPRINT, PARAMS).scale == 1.0
 
 
 def test_a_mover_that_stays_clear_changes_nothing_and_none_is_the_old_check() -> None:

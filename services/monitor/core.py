@@ -14,15 +14,13 @@ can stop, after ``latency_s`` and at ``decel_mps2``, within the path it has left
 contact. A contact on the very next swept pose stops the robot. k is in [0, 1], so no component
 grows and none changes sign.
 
-Moving returns (``shared.moving``): the body swept along the command is also checked through
-space-time against the moving returns shifted by v * t (``moving_contact_s``): a swept pose is
-met when a mover comes through it at or after the time the body gets there (the body may have to
-stop there). Such a predicted contact counts only when it comes sooner than the mover meets the
-body where it stands: when staying put is met sooner (the mover walks into the robot), slowing
-down or stopping would not avoid it, so the decision stays what the scan alone gives (a command
-that flees is not held). The earlier of the two contacts then sets the scale, as above. The
-moving returns' present positions are in the scan too, so the check is never weaker than without
-them.
+Moving returns (``shared.moving``): the command is also swept through space-time, each swept
+pose at time t against the moving returns shifted by v * t, at the fractions ``MOVING_SCALES``
+of its speed (no more than the scan allows), and the fastest fraction whose sweep is clear wins
+(``moving_scale``). When none is, standing still included (the mover walks into the robot
+whatever it does), the decision stays what the scan alone gives: slowing down would not avoid
+the contact, and a command that gets the robot out of the way is not held. The moving returns'
+present positions are in the scan too, so the check is never weaker than without them.
 
 Blindness: a scan with no finite returns in range, or with far fewer than the sensor usually
 gives (``BlindCheck``), is no scan at all; the service then commands zero. So is a scan with a
@@ -64,7 +62,7 @@ class Decision:
     action: Action  # "" passed unchanged, "slow" scaled down, "stop" zeroed
     time_to_contact_s: float  # along the command as given; inf when none within the horizon
     scale: float  # the factor applied, in [0, 1]
-    moving: bool = False  # a predicted contact with a moving return set it (it is sooner than the scan's)
+    moving: bool = False  # the space-time check against moving returns set it (stricter than the scan's)
 
 
 def obstacle_points(
@@ -126,52 +124,52 @@ def check_command(
     limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
     contacts = np.nonzero((distances[1:] < limit).sum(axis=1) >= params.min_points)[0]
     time_to_contact = float(contacts[0]) * SWEEP_DT_S if contacts.size else math.inf  # the last pose still clear
-    moving = False
-    if movers is not None and not movers.empty:
-        predicted = moving_contact_s(poses, movers, footprint, params.min_points)
-        if predicted < time_to_contact:
-            time_to_contact, moving = predicted, True
     if not math.isfinite(time_to_contact):
-        return Decision((vx, vy, omega), "", math.inf, 1.0)
+        decision = Decision((vx, vy, omega), "", math.inf, 1.0)
+    else:
+        decision = _scaled((vx, vy, omega), time_to_contact, footprint, params)
+    if movers is None or movers.empty or decision.scale <= 0.0:
+        return decision
+    k = moving_scale((vx, vy, omega), pose, movers, footprint, params, decision.scale)
+    if k >= decision.scale:
+        return decision
+    action: Action = "stop" if k <= 0.0 else "slow"
+    return Decision((vx * k, vy * k, omega * k), action, decision.time_to_contact_s, k, True)
+
+
+def _scaled(command: Command, time_to_contact: float, footprint: Footprint, params: MonitorParams) -> Decision:
+    """The command slowed so that its fastest body point can stop within the path it has left
+    before a contact ``time_to_contact`` [s] ahead."""
+    vx, vy, omega = command
     fastest = math.hypot(vx, vy) + abs(omega) * footprint.circumscribed_radius_m  # [m/s]
     allowed = stoppable_speed(fastest * time_to_contact, params.decel_mps2, params.latency_s)
     scale = min(1.0, allowed / fastest)
     if scale >= 1.0:
-        return Decision((vx, vy, omega), "", time_to_contact, 1.0, moving)
+        return Decision((vx, vy, omega), "", time_to_contact, 1.0)
     if scale <= 0.0:
-        return Decision((0.0, 0.0, 0.0), "stop", time_to_contact, 0.0, moving)
-    return Decision((vx * scale, vy * scale, omega * scale), "slow", time_to_contact, scale, moving)
+        return Decision((0.0, 0.0, 0.0), "stop", time_to_contact, 0.0)
+    return Decision((vx * scale, vy * scale, omega * scale), "slow", time_to_contact, scale)
 
 
-def moving_contact_s(poses: FloatArray, movers: Movers, footprint: Footprint, min_points: int) -> float:
-    """The last time [s] the swept ``poses`` (at 0, ``SWEEP_DT_S``, ...) are clear of the moving
-    returns, or inf when the moving returns do not call for slowing down.
+MOVING_SCALES = (1.0, 0.75, 0.5, 0.25, 0.0)  # the speed fractions the space-time check tries, fastest first
 
-    A body may have to stop anywhere on its sweep and stay there, so swept pose i at t_i meets a
-    mover when the mover, shifted by v * t, comes within the stop distance (the margin; or nearer
-    than now when already inside it, as for the scan) of the body at that pose at some t >= t_i:
-    ``min_points`` of its returns. The first pose met, at c_i, counts only when c_i is sooner
-    than the time c_0 at which the mover meets the body where it stands (or as soon, and nearer): then stopping short of
-    pose i avoids a contact that staying here would not (see the module docstring)."""
-    m = len(poses)
-    predicted = movers.at(np.arange(m) * SWEEP_DT_S)  # (m, n, 2): the movers at each sweep time
-    pairs = footprint.paired_clearance_matrix(np.repeat(poses, m, axis=0), np.tile(predicted, (m, 1, 1))).reshape(
-        m, m, -1
-    )  # [i, j]: pose i against the movers at time j
-    limit = min(footprint.margin_m, clearance_of(pairs[0, 0], min_points) - APPROACH_EPS_M)
-    hit = (pairs < limit).sum(axis=2) >= min_points
-    hit &= np.triu(np.ones((m, m), dtype=bool))  # only once the body can be at pose i (j >= i)
-    met = hit.any(axis=1)
-    met[0] = False  # where it stands is c_0, not a pose the command leads to
-    if not met.any():
-        return math.inf
-    first = int(np.argmax(met))
-    if hit[0].any():
-        still, along = int(np.argmax(hit[0])), int(np.argmax(hit[first]))
-        nearer = clearance_of(pairs[first, along], min_points) < clearance_of(pairs[0, along], min_points)
-        if still < along or (still == along and not nearer):
-            return math.inf  # staying put meets the mover as soon: slowing down would not help
-    return float(first - 1) * SWEEP_DT_S
+
+def moving_scale(
+    command: Command, pose: ArrayLike, movers: Movers, footprint: Footprint, params: MonitorParams, scale: float
+) -> float:
+    """The largest fraction (of ``MOVING_SCALES``, at most ``scale``) of the command whose sweep
+    stays clear of the moving returns in space-time: each swept pose at t against the movers
+    shifted by v * t. A contact is ``min_points`` shifted returns within the stop distance (the
+    margin), or nearer than they are now when they are already inside it, as for the scan.
+    ``scale`` itself when none is clear, standing still included: the mover walks into the
+    robot whatever it does, and slowing down would not avoid it."""
+    for k in (c for c in MOVING_SCALES if c <= scale):
+        poses = sweep_poses(pose, (k * command[0], k * command[1], k * command[2]), params.horizon_s, SWEEP_DT_S)
+        distances = footprint.paired_clearance_matrix(poses, movers.at(np.arange(len(poses)) * SWEEP_DT_S))
+        limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
+        if not np.any((distances[1:] < limit).sum(axis=1) >= params.min_points):
+            return k
+    return scale
 
 
 def near_sweep(poses: FloatArray, points: FloatArray, footprint: Footprint) -> NDArray[np.bool_]:
