@@ -183,8 +183,8 @@ class MonitorNode:
             self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
         xy = within_reach(self.band, (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
         decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor, movers)
-        if decision.moving:
-            self.shell.count("moving_interventions" if decision.action else "moving_contacts_passed")
+        if decision.moving:  # the space-time check slowed or stopped it
+            self.shell.count("moving_interventions")
         if decision.action == "" and command != (raw.vx, raw.vy, raw.omega):
             decision = Decision(decision.command, "slow", decision.time_to_contact_s, decision.scale)  # clipped
         if decision.action == "stop":
