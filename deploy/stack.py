@@ -128,6 +128,11 @@ class AliveWatcher:
         with self._lock:
             return set(self._alive)
 
+    def close(self) -> None:
+        """Undeclare the subscriber before its session closes: a session closed with Python
+        callbacks still declared can hang at exit (zenoh-python issue 434)."""
+        self._subscriber.undeclare()
+
     def wait_for(self, services: Iterable[str], timeout_s: float, supervisor: Supervisor | None = None) -> set[str]:
         """Wait until every service is alive; return those still missing at the timeout."""
         wanted = set(services)

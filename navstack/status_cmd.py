@@ -57,6 +57,12 @@ class StackView:
 
         return mark
 
+    def close(self) -> None:
+        """Undeclare every subscriber before the session closes (see ``AliveWatcher.close``)."""
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self.alive.close()
+
     def supervisor(self) -> SupervisorStatus | None:
         for reply in self._session.get(self._keys.supervisor, timeout=SUPERVISOR_TIMEOUT_S):
             if reply.ok is not None:
@@ -125,6 +131,7 @@ def status(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     session = client_session(args.zenoh_connect, args.zenoh_config)
+    view: StackView | None = None
     try:
         view = StackView(session, keys)
         while True:
@@ -141,4 +148,6 @@ def status(args: argparse.Namespace) -> int:
             if not args.watch:
                 return 0
     finally:
+        if view is not None:
+            view.close()
         session.close()

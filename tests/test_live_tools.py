@@ -232,7 +232,9 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
         assert now["restarts"] == 1 and now["pid"] != mapper["pid"]
     finally:
         watch.send_signal(signal.SIGINT)
-        watch.wait(60)  # a loaded host takes seconds to deliver SIGINT through the Zenoh session
+        # Read what it still prints while it exits: a watcher writing into a full pipe that nobody
+        # reads blocks for ever (in its last flush at exit too), however long the wait.
+        watch.communicate(timeout=60)
     text = navstack("status", "--window", "1.2", "--zenoh-connect", live)
     assert text.returncode == 0 and "mapper" in text.stdout and "restarts" in text.stdout
 
