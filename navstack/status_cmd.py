@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import threading
 import time
@@ -130,6 +131,10 @@ def status(args: argparse.Namespace) -> int:
         keys = StackKeys(args.namespace)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    if args.watch:
+        # Ctrl-C is the watcher's only way out: a shell starting it in the background of a script
+        # hands it SIGINT ignored, and Python then installs no KeyboardInterrupt (it ran for ever).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     session = client_session(args.zenoh_connect, args.zenoh_config)
     view: StackView | None = None
     try:

@@ -216,6 +216,8 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
         cwd=REPO,
         stdout=subprocess.PIPE,
         text=True,
+        # Started as a script's background job is: SIGINT ignored. Ctrl-C must still end it.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )
     try:
         assert watch.stdout is not None
@@ -232,9 +234,7 @@ def test_status_shows_a_killed_service_down_then_restarted(live: str) -> None:
         assert now["restarts"] == 1 and now["pid"] != mapper["pid"]
     finally:
         watch.send_signal(signal.SIGINT)
-        # Read what it still prints while it exits: a watcher writing into a full pipe that nobody
-        # reads blocks for ever (in its last flush at exit too), however long the wait.
-        watch.communicate(timeout=60)
+        watch.communicate(timeout=60)  # reads what it still prints: a full pipe would block its exit
     text = navstack("status", "--window", "1.2", "--zenoh-connect", live)
     assert text.returncode == 0 and "mapper" in text.stdout and "restarts" in text.stdout
 
