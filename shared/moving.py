@@ -138,25 +138,19 @@ class Movers:
         return self.points + self.velocities * tau[..., None, None]
 
 
-def track_cloud(
-    tracker: MoverTracker, points: ArrayLike, pose: ArrayLike, stamp: float, grid: GridParams, footprint: Footprint
-) -> tuple[FloatArray, Movers, NDArray[np.bool_]]:
-    """One cloud (N, 3) taken at ``pose`` and ``stamp`` [s] through the tracker: the returns that
-    can be obstacles (``filter_cloud``, (M, 3)), the movers among them, and which of the M those
-    are. The tracker sees the returns outside the body's rectangle (inside it they are the
-    robot's own, which move with it). The MPC and the monitor both call this on every scan, so
-    both see one set of movers."""
-    x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-    filtered = filter_cloud(points, (x, y), grid)
-    xy = filtered[:, :2].astype(np.float64)
-    near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= footprint.circumscribed_radius_m
-    outside = np.ones(len(xy), dtype=bool)
-    outside[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
-    movers = tracker.update(xy[outside], stamp, sensor_position((x, y, yaw)))
-    moving = np.zeros(len(xy), dtype=bool)
-    if movers.members is not None:
-        moving[np.flatnonzero(outside)[movers.members]] = True
-    return filtered, movers, moving
+@dataclass(frozen=True)
+class TrackedScan:
+    """One cloud through the tracker: the returns that can be obstacles (``filter_cloud``,
+    (M, 3)), the movers among them, and which of the M those are."""
+
+    points: FloatArray
+    movers: Movers
+    moving: NDArray[np.bool_]
+
+    @property
+    def static(self) -> FloatArray:
+        """The returns that are not movers."""
+        return self.points[~self.moving] if self.moving.any() else self.points
 
 
 def sensor_position(pose: ArrayLike) -> FloatArray:
@@ -345,3 +339,50 @@ class MoverTracker:
         if np.any(along < 0.5 * prm.min_speed_mps):
             return None
         return np.asarray(v, dtype=np.float64)
+
+
+@dataclass
+class ScanTracker:
+    """A ``MoverTracker`` fed each cloud once, in order of use, so that lock-step stays a function
+    of the inputs. The MPC and the monitor each keep one and call it on every scan, so both see
+    one set of movers; each keeps its own because the monitor is independent of the MPC."""
+
+    tracker: MoverTracker = field(default_factory=MoverTracker)
+    latest: TrackedScan = field(
+        default_factory=lambda: TrackedScan(np.zeros((0, 3)), Movers.none(), np.zeros(0, dtype=bool))
+    )
+    _cloud: object | None = None
+
+    def reset(self) -> None:
+        self.tracker.reset()
+        self.latest = TrackedScan(np.zeros((0, 3)), Movers.none(), np.zeros(0, dtype=bool))
+        self._cloud = None
+
+    def see(
+        self,
+        cloud: object,
+        points: ArrayLike,
+        pose: ArrayLike,
+        stamp: float,
+        grid: GridParams,
+        footprint: Footprint,
+    ) -> bool:
+        """Track the (N, 3) ``points`` of ``cloud`` (any object that names the scan: it is
+        tracked only when it is not the one seen last), taken at ``pose`` and ``stamp`` [s].
+        True when it was a new scan (``latest`` then holds it). The tracker sees the returns
+        outside the body's rectangle: inside it they are the robot's own, which move with it."""
+        if cloud is self._cloud:
+            return False
+        self._cloud = cloud
+        x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+        filtered = filter_cloud(points, (x, y), grid)
+        xy = filtered[:, :2].astype(np.float64)
+        near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= footprint.circumscribed_radius_m
+        outside = np.ones(len(xy), dtype=bool)
+        outside[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
+        movers = self.tracker.update(xy[outside], stamp, sensor_position((x, y, yaw)))
+        moving = np.zeros(len(xy), dtype=bool)
+        if movers.members is not None:
+            moving[np.flatnonzero(outside)[movers.members]] = True
+        self.latest = TrackedScan(filtered, movers, moving)
+        return True

@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from shared.moving import MoverParams, Movers, MoverTracker, clusters
+from shared.footprint import Footprint
+from shared.moving import MoverParams, Movers, MoverTracker, ScanTracker, clusters, sensor_position
+from shared.params import GridParams
 
 SCAN_DT = 0.1  # [s]
 
@@ -144,3 +146,30 @@ def test_params_are_checked() -> None:
         MoverParams(min_speed_mps=0.0)
     with pytest.raises(ValueError, match="steps"):
         MoverParams(steps=0)
+
+
+def test_scan_tracker_tracks_each_cloud_once_and_leaves_the_robots_own_returns_static() -> None:
+    """The walker is found through ``ScanTracker`` as through ``MoverTracker``; the same cloud
+    given twice is tracked once (a second update would read it as a scan 0 s later and restart
+    the tracks); returns inside the body's rectangle never reach the tracker."""
+    rng = np.random.default_rng(7)
+    posts, walls = static_field(rng)
+    footprint, grid = Footprint(0.70, 0.31, 0.05), GridParams()
+    velocity = np.array([0.0, 1.0])
+    scans, plain = ScanTracker(), MoverTracker()
+    pose = (-2.0, -0.3, 0.0)
+    for k in range(20):
+        centre = np.array([0.5, -1.0]) + velocity * k * SCAN_DT
+        xy = cast((pose[0], pose[1]), [*posts, (*centre, 0.25)], walls, rng)
+        own = np.array([[pose[0] + 0.2, pose[1]], [pose[0] - 0.2, pose[1] + 0.1]])  # on the body
+        cloud = np.column_stack([np.vstack([xy, own]), np.full(len(xy) + 2, 0.3)])
+        assert scans.see(cloud, cloud, pose, k * SCAN_DT, grid, footprint)
+        assert not scans.see(cloud, cloud, pose, k * SCAN_DT, grid, footprint), "the same cloud is tracked once"
+        latest = scans.latest
+        assert not latest.moving[-2:].any() and len(latest.points) == len(cloud)
+        assert len(latest.static) == len(cloud) - int(latest.moving.sum())
+        plain_movers = plain.update(xy, k * SCAN_DT, sensor_position(pose))
+        assert latest.movers.clusters == plain_movers.clusters
+    assert latest.movers.clusters == 1
+    scans.reset()
+    assert scans.latest.movers.empty and scans.see(cloud, cloud, pose, 0.0, grid, footprint)

@@ -46,7 +46,7 @@ from services.monitor.core import (
     sectors_ahead,
     within_reach,
 )
-from shared.moving import Movers, MoverTracker, track_cloud
+from shared.moving import Movers, ScanTracker
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
@@ -64,9 +64,7 @@ class MonitorNode:
         self.judged_cloud: PointCloud | None = None
         self.banded_cloud: PointCloud | None = None
         self.band = np.zeros((0, 2))
-        self.tracker = MoverTracker()
-        self.tracked_cloud: PointCloud | None = None
-        self.movers = Movers.none()
+        self.scans = ScanTracker()
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
         self.blind_logged_at = -math.inf
@@ -86,26 +84,20 @@ class MonitorNode:
         self.blind_check = BlindCheck(self.shell.params.monitor.blind_fraction)
         self.judged_cloud = None
         self.banded_cloud = None
-        self.tracker.reset()
-        self.tracked_cloud = None
-        self.movers = Movers.none()
+        self.scans.reset()
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
 
     def _track(self, cloud: PointCloud, pose: Pose2D) -> Movers:
-        """Each cloud once, in order of use: its moving returns (``shared.moving``)."""
-        if cloud is not self.tracked_cloud:
-            self.tracked_cloud = cloud
-            params = self.shell.params
-            where = (pose.x, pose.y, pose.psi)
-            _, self.movers, _ = track_cloud(
-                self.tracker, cloud.points, where, cloud.header.stamp, params.grid, params.robot.footprint()
-            )
-            if not self.movers.empty:
-                self.shell.count("mover_scans")
-                for _ in range(self.movers.clusters):
-                    self.shell.count("movers_seen")
-        return self.movers
+        """Each usable cloud once, in order of use: its moving returns (``shared.moving``)."""
+        params = self.shell.params
+        where = (pose.x, pose.y, pose.psi)
+        if self.scans.see(cloud, cloud.points, where, cloud.header.stamp, params.grid, params.robot.footprint()) and (
+            clusters := self.scans.latest.movers.clusters
+        ):
+            self.shell.count("mover_scans")
+            self.shell.count("movers_seen", clusters)
+        return self.scans.latest.movers
 
     # --- checking ---------------------------------------------------------------------------
 
@@ -159,9 +151,9 @@ class MonitorNode:
         else:  # the tracker stamps on this host's clock; pose and scan come on the robot's
             pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
             command_age, order_age = time.time() - raw.header.stamp, self.shell.age_s("cmd_raw")
-        movers = self._track(cloud, pose)
         if self._blind(cloud, pose):
             return stop, "monitor: blind scan"
+        movers = self._track(cloud, pose)
         if not self.shell.lockstep and (missing := self.chain_missing()):
             self.shell.count("chain_stops")
             return stop, f"monitor: {', '.join(missing)} not alive"

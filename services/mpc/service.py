@@ -29,7 +29,7 @@ import numpy as np
 
 from services.mpc.nlp import MpcController, MpcPolicy
 from services.mpc.tracker import sample_plan
-from shared.moving import Movers, MoverTracker, track_cloud
+from shared.moving import ScanTracker
 from shared.params import TUNABLE_NAMES, StackParams
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -59,9 +59,7 @@ class MpcNode:
         self.params = params
         self.controller = MpcController(params.mpc, params.limits, params.robot.footprint())
         self.policy = MpcPolicy(params.mpc.failure_hold_s, params.mpc.dt)
-        self.tracker = MoverTracker()
-        self.tracked_cloud: PointCloud | None = None
-        self.scan: tuple[np.ndarray, Movers | None] = (np.zeros((0, 3)), None)
+        self.scans = ScanTracker()
         self.built_shape = _shape(params)
         self.last_plan: MpcPlan | None = None
 
@@ -73,8 +71,7 @@ class MpcNode:
             self.controller.set_weights(params.mpc.theta())
             self.controller.start_episode()  # an episode is the same whatever ran before it
             self.policy.reset()
-            self.tracker.reset()
-            self.tracked_cloud = None
+            self.scans.reset()
             self.params = params
             self.last_plan = None
 
@@ -111,29 +108,23 @@ class MpcNode:
             self.shell.count("stale_paths")
         elif cloud is None or scan_age > self.params.tracker.stale_after_s:
             reason = "no fresh scan"
-        if cloud is not None and cloud is not self.tracked_cloud:  # every scan once, in order
-            self.tracked_cloud = cloud
-            points, movers, moving = track_cloud(
-                self.tracker,
-                cloud.points,
-                (pose.x, pose.y, pose.psi),
-                cloud.header.stamp,
-                self.params.grid,
-                self.params.robot.footprint(),
-            )
-            if movers.clusters:
+        if cloud is not None:  # every scan once, in order
+            where = (pose.x, pose.y, pose.psi)
+            grid, footprint = self.params.grid, self.params.robot.footprint()
+            if self.scans.see(cloud, cloud.points, where, cloud.header.stamp, grid, footprint) and (
+                clusters := self.scans.latest.movers.clusters
+            ):
                 self.shell.count("mover_scans")
-                for _ in range(movers.clusters):
-                    self.shell.count("movers_seen")
-            self.scan = (points[~moving] if moving.any() else points, movers if movers.clusters else None)
+                self.shell.count("movers_seen", clusters)
         if reason or path is None or cloud is None:
             self.policy.reset()
             self.controller.reset()
             self._publish_stop(header, reason, scan_age, path_age)
             return
-        static, predicted = self.scan  # the static returns, and the moving ones apart (shared.moving)
+        scan = self.scans.latest  # the static returns, and the moving ones apart (shared.moving)
+        movers = scan.movers if scan.movers.clusters else None
         solution = self.controller.solve(
-            x0, np.array(path.points), static, self._u_prev(pose, now), path.reverse, predicted
+            x0, np.array(path.points), scan.static, self._u_prev(pose, now), path.reverse, movers
         )
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)

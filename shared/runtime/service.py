@@ -352,8 +352,8 @@ class ServiceShell:
 
     # --- bookkeeping --------------------------------------------------------------------------------
 
-    def count(self, what: str) -> None:
-        self.counts[what] += 1
+    def count(self, what: str, amount: int = 1) -> None:
+        self.counts[what] += amount
 
     def mark(self, loop_name: str) -> None:
         self._rates.setdefault(loop_name, RateMeter()).mark()
