@@ -18,6 +18,7 @@ from navstack.errors import NoStackError, UsageError
 from services.tuner.farm import FarmError
 from shared.geometry import parse_pose
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
+from shared.schemas.messages import PLANT_NAMES
 
 FARM_ENDPOINT = "tcp/127.0.0.1:7450"  # services.tuner.farm.DEFAULT_FARM_ENDPOINT
 FOXGLOVE_PORT = 8765  # Foxglove's usual WebSocket port
@@ -222,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--params", type=_existing_file, help="stack params TOML (default params/baseline.toml)")
     run.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
     run.add_argument("--seed", type=_positive_int, default=0, help="episode seed")
+    run.add_argument(
+        "--plant",
+        choices=PLANT_NAMES,
+        default=PLANT_NAMES[0],
+        help="what the sim simulates: nominal, or perturbed (slower robot, noisy odometry and LiDAR, a "
+        "pedestrian crossing the route: the E4* column of navstack eval)",
+    )
     run.add_argument("--start", type=_pose, help="ad-hoc start x,y[,yaw] (with --goal)")
     run.add_argument("--goal", type=_pose, action="append", help="ad-hoc goal x,y (repeatable, in order)")
     run.add_argument("--json", type=Path, help="write per-task results and a summary as JSON")

@@ -15,9 +15,10 @@ import tomli_w
 from navstack.errors import UsageError
 from shared.params import ParamsError, StackParams, load_params
 from shared.schemas import EpisodeResult
+from shared.schemas.messages import PLANT_NAMES
 from shared.worlds import Task, World, WorldError, family_worlds, load_world
 
-NOMINAL, PERTURBED = "nominal", "perturbed"
+NOMINAL, PERTURBED = PLANT_NAMES
 _SET_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 

@@ -358,6 +358,7 @@ def run(args: argparse.Namespace) -> int:
                 world=ref,
                 task=task.name,
                 seed=args.seed,
+                plant=args.plant,
                 params_toml=params_toml(params),
                 start=task.start if args.goal else None,
                 goals=list(task.goals) if args.goal else None,

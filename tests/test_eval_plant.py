@@ -32,6 +32,7 @@ from services.sim.route import Route, reference_route
 from services.sim.service import seen_from_odometry
 from services.sim.tools import ROBOT_RADIUS_M, blocking_footprints, polygon_distance
 from shared.schemas import EpisodeRequest, StackKeys, encode
+from shared.schemas.messages import PLANT_NAMES
 from shared.worlds import SHIPPED_WORLDS, load_world
 from tests.conftest import REPO
 
@@ -59,7 +60,7 @@ def test_profiles_are_the_brief_s_and_unknown_names_are_refused() -> None:
     assert perturbed.robot.odom_yaw_drift > 0 and perturbed.pedestrian
     with pytest.raises(PlantError, match=r"unknown plant 'sunny' \(plants: nominal, perturbed\)"):
         plant_profile("sunny")
-    assert set(PLANTS) == {"nominal", "perturbed"}
+    assert tuple(PLANTS) == PLANT_NAMES, "the names the CLI and the request schema offer"
 
 
 @pytest.mark.parametrize(("world_name", "task_name"), TASKS)

@@ -50,6 +50,13 @@ def test_a_goal_outside_the_world_exits_2_with_one_line(tmp_path: Path) -> None:
     assert not list(tmp_path.iterdir())  # nothing was started
 
 
+def test_an_unknown_plant_exits_2_with_one_line(tmp_path: Path) -> None:
+    proc = navstack("run", "--world", "E2", "--plant", "windy", "--log-dir", str(tmp_path))
+    assert proc.returncode == 2
+    assert "--plant: invalid choice: 'windy'" in one_line(proc.stderr)
+    assert not list(tmp_path.iterdir())  # nothing was started
+
+
 def test_a_world_without_tasks_exits_2_with_one_line(tmp_path: Path) -> None:
     world = tmp_path / "empty.toml"
     world.write_text(

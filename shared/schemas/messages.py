@@ -274,6 +274,9 @@ class Ready(Message):
     error: str = ""
 
 
+PLANT_NAMES = ("nominal", "perturbed")  # the sim's plant profiles (services.sim.plant.PLANTS)
+
+
 class EpisodeRequest(Message):
     """Ask a sim to run one episode (query payload of the sim's episode queryable)."""
 
