@@ -173,6 +173,8 @@ def test_shipped_worlds_suites_and_tuning_set() -> None:
         select_tasks("E3", "train")
     with pytest.raises(WorldError, match="no suite 'bogus'"):
         select_tasks(None, "bogus")
+    e2 = load_world("E2")
+    assert e2.suite("e2_dynamic") == [e2.task("e2_dynamic")], "a task's name is the suite of that task"
 
 
 def test_adhoc_task() -> None:

@@ -423,10 +423,15 @@ class World(_Model):
         raise WorldError(f"world {self.name}: no task '{name}' (tasks: {', '.join(t.name for t in self.tasks)})")
 
     def suite(self, name: str) -> list[Task]:
-        """The tasks of suite ``name``, in suite order."""
-        if name not in self.suites:
-            raise WorldError(f"world {self.name}: no suite '{name}' (suites: {', '.join(sorted(self.suites))})")
-        return [self.task(n) for n in self.suites[name]]
+        """The tasks of suite ``name``, in suite order; a task's own name is the suite of that task
+        alone (to rerun, record or draw one episode of a suite)."""
+        if name in self.suites:
+            return [self.task(n) for n in self.suites[name]]
+        if name in (t.name for t in self.tasks):
+            return [self.task(name)]
+        raise WorldError(
+            f"world {self.name}: no suite '{name}' (suites: {', '.join(sorted(self.suites))}; or a task's name)"
+        )
 
     def adhoc_task(
         self,
