@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -261,3 +262,59 @@ def test_with_auth_off_the_robot_services_refuse_episode_start_and_the_adapter_c
         if observer is not None:
             observer.close()
         stop_process(up)
+
+
+@pytest.fixture
+def secured_router(secrets: Path, tmp_path: Path) -> Iterator[str]:
+    """The stack's router process with log-ins and access control for the namespace ``nav``."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, "-m", "deploy.router", "--listen", endpoint, "--secrets", str(secrets)]
+    argv += ["--namespace", "nav"]
+    log = tmp_path / "router.log"
+    with log.open("wb") as out:
+        router = subprocess.Popen(argv, cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_for_line(log, "router: listening", 30.0)
+        yield endpoint
+    finally:
+        stop_process(router)
+
+
+def answered(asker: zenoh.Session, key: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in asker.get(key, timeout=2.0) if r.ok is not None]
+
+
+@pytest.mark.integration
+def test_only_the_servers_of_a_query_answer_it_and_only_navstack_asks_for_episodes(
+    secured_router: str, secrets: Path
+) -> None:
+    """The two holes an outside attack found: any log-in could serve a forged latched goal (taken
+    by a restarting planner), and any log-in could ask the sim for an episode with its own params."""
+    sessions: list[zenoh.Session] = []
+
+    def as_(who: str) -> zenoh.Session:
+        sessions.append(login(secured_router, secrets, who))
+        return sessions[-1]
+
+    def serve(session: zenoh.Session, key: str, payload: bytes) -> None:
+        sessions.append(session)  # keep the queryable's owner open
+        queryable = session.declare_queryable(key, lambda query: query.reply(key, payload))
+        served.append(queryable)
+
+    served: list[zenoh.Queryable] = []  # type: ignore[type-arg]
+    try:
+        planner, navstack, goal = as_("planner"), as_("navstack"), as_("goal")
+        serve(as_("navstack"), "nav/latched/goal/navstack", b"forged by navstack")
+        serve(as_("goal"), "nav/latched/goal/evil", b"forged by goal")
+        serve(as_("planner"), "nav/latched/goal/planner", b"the planner's goal")
+        serve(as_("sim"), "nav/sim/run", b"an episode")
+        time.sleep(1.0)  # the declarations reach the router
+        assert answered(planner, "nav/latched/goal/*") == [b"the planner's goal"]
+        assert answered(navstack, "nav/sim/run") == [b"an episode"]
+        assert answered(goal, "nav/sim/run") == [], "the goal tool asked the sim for an episode"
+        assert answered(navstack, "nav/latched/goal/*") == [], "only the holders ask for a latched goal"
+    finally:
+        for queryable in served:
+            queryable.undeclare()
+        for session in sessions:
+            session.close()

@@ -453,3 +453,41 @@ def test_a_command_beyond_the_robot_box_is_clipped_before_it_is_checked(
     assert seen and max(c.vx for c in seen) <= StackParams().limits.vx_max
     assert (1.0, 0.0, 0.1) in {(c.vx, c.vy, c.omega) for c in seen}  # the far wall: the clipped command passes
     assert {c.intervention for c in seen if c.vx > 0.0} == {"slow"}
+
+
+@pytest.mark.integration
+def test_the_real_time_sim_does_not_move_on_a_command_that_aged_on_its_way(
+    router: zenoh.Session, endpoint: str
+) -> None:
+    """A monitor frozen between its check and its publish sends, on waking, a command judged on
+    input a second old; the sim (as the robot's adapter) takes it as a stop."""
+    keys = StackKeys("agedcmd")
+    argv = [sys.executable, "-m", "services.sim", "--namespace", keys.namespace, "--connect", endpoint]
+    sim = subprocess.Popen(
+        [*argv, "--realtime", "--mode", "live", "--world", "E2", "--start=-7.2,0,0"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    poses: list[Pose2D] = []
+    subscriber = router.declare_subscriber(keys.odom_raw, lambda s: poses.append(decode(s.payload.to_bytes(), Pose2D)))
+
+    def drive(seconds: float, age_s: float) -> float:
+        """Forward commands at 20 Hz, stamped ``age_s`` before they are sent; how far the robot went."""
+        before = poses[-1].x
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            header = Header(stamp=time.time() - age_s, frame_id="base_link")
+            router.put(keys.cmd_vel, encode(VelocityCommand(header=header, vx=0.4, vy=0.0, omega=0.0)))
+            time.sleep(0.05)
+        time.sleep(0.3)
+        return poses[-1].x - before
+
+    try:
+        assert _wait(lambda: len(poses) > 20, 60.0), "the live sim published no odometry"
+        assert abs(drive(1.0, age_s=1.2)) < 0.01, "a command 1.2 s old moved the robot"
+        assert drive(1.0, age_s=0.0) > 0.2, "fresh commands drive"
+    finally:
+        subscriber.undeclare()
+        sim.terminate()
+        sim.wait(10)

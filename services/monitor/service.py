@@ -185,6 +185,11 @@ class MonitorNode:
 
     def forward(self, tick: int, raw: VelocityCommand, pose: Pose2D | None, cloud: PointCloud | None) -> None:
         decision, reason = self.decide(tick, raw, pose, cloud)
+        if tick < 0 and decision.command != (0.0, 0.0, 0.0):
+            stale = self.shell.params.tracker.stale_after_s
+            if not stamp_fresh(time.time() - raw.header.stamp, stale):  # it aged while judged (a frozen monitor)
+                self.shell.count("stale_commands")
+                decision, reason = Decision((0.0, 0.0, 0.0), "stop", 0.0, 0.0), "monitor: stale command"
         if decision.action:
             self.shell.count("interventions")
             self.shell.count("slowed" if decision.action == "slow" else "stopped")

@@ -62,7 +62,7 @@ from shared.geometry import parse_pose
 from shared.params import ParamsError, StackParams, parse_params
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
-from shared.runtime.watchdog import CommandWatchdog
+from shared.runtime.watchdog import CommandWatchdog, stamp_fresh
 from shared.schemas import (
     Clock,
     EpisodeRequest,
@@ -298,6 +298,9 @@ class SimNode:
                 else:
                     current = decode(payload, VelocityCommand, self.shell.keys.cmd_vel)
                     self.interventions += bool(current.intervention)
+                    if not stamp_fresh(time.time() - current.header.stamp, self.shell.params.tracker.stale_after_s):
+                        self.shell.count("stale_commands")  # delayed on its way, like the robot's adapter
+                        current = None
                 self._watchdog.feed(time.monotonic())
             except MessageError as error:
                 self.shell.bad_message(error.key, error.reason)

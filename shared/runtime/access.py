@@ -4,10 +4,13 @@ Every process logs in to the router with its own identity (a Zenoh user/password
 ``deploy/farm/make-secrets.sh``), and the router admits a publication only from the identities that
 produce that key: only the collision monitor commands the robot (the tracker feeds it), the planner and the
 mpc publish the path and the plan, only the sim or the bridge's identity publishes sensor data,
-only the named clients (the goal tool, Foxglove) and the sources of goals publish goals. Anyone
-may subscribe, query and reply; a process may put its own health and hold its own liveliness
-token. Everything else is refused (``default_permission: "deny"``), and a client without valid
-credentials cannot connect at all.
+only the named clients (the goal tool, Foxglove) and the sources of goals publish goals. Queries
+are limited the same way (``servers``, ``askers``): only the sim answers ``sim/run`` and only
+``navstack`` asks it (an episode carries its params: a goal tool that could ask for one raised the
+limits to 6 m/s), and only a service that holds a latched input answers for it on its own key
+(any login could serve a forged goal that a restarting planner took). Anyone may subscribe; a
+process may put its own health and hold its own liveliness token. Everything else is refused
+(``default_permission: "deny"``), and a client without valid credentials cannot connect at all.
 
 On a robot (``robot=True``) there is no sim: the ``sim`` identity gets no publishing role, so no
 login can publish an ``EpisodeStart``, odometry or clouds in its place.
@@ -29,15 +32,14 @@ CLIENT_IDENTITIES = (
 )
 IDENTITIES = SERVICE_IDENTITIES + CLIENT_IDENTITIES
 GOAL_SOURCES = ("sim", "ros2_adapter", "goal", "foxglove")
+LATCH_HOLDERS = ("mapper", "planner")  # the services with a latched input (ServiceShell.input(latched=True))
 _OWN_KEYS = ("health/{who}", "sim/ready/{who}")
 _EVERYONE = (  # messages anyone logged in may send or receive, on any key
     "declare_subscriber",
-    "declare_queryable",
-    "query",
-    "reply",
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
+_ANSWER = ("declare_queryable", "reply")  # what a server sends
 
 
 def _ros_key(ros_namespace: str, name: str) -> str:
@@ -82,6 +84,32 @@ def publishers(namespace: str, ros_namespace: str = "", robot: bool = False) -> 
     return {key: allowed for key, allowed in table.items() if allowed}
 
 
+def servers(namespace: str, robot: bool = False) -> dict[str, tuple[str, ...]]:
+    """Key expression -> the identities that may answer queries on it (declare a queryable, reply).
+    ``@/**`` is the admin space, whose answers never reach a stack key."""
+    check_namespace(namespace)
+    table = {
+        f"{namespace}/sim/run": ("sim", "bridge"),  # the bridge's: the sim playing a robot behind it (tests)
+        f"{namespace}/supervisor": ("navstack",),
+        **{f"{namespace}/latched/*/{who}": (who,) for who in LATCH_HOLDERS},
+        "@/**": IDENTITIES,
+    }
+    if robot:
+        table = {key: tuple(who for who in allowed if who != "sim") for key, allowed in table.items()}
+    return {key: allowed for key, allowed in table.items() if allowed}
+
+
+def askers(namespace: str) -> dict[str, tuple[str, ...]]:
+    """Key expression -> the identities that may query it."""
+    check_namespace(namespace)
+    return {
+        f"{namespace}/sim/run": ("navstack",),
+        f"{namespace}/supervisor": IDENTITIES,
+        f"{namespace}/latched/**": LATCH_HOLDERS,
+        "@/**": IDENTITIES,
+    }
+
+
 def access_control(namespace: str, ros_namespace: str = "", robot: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` config section for one stack instance."""
     rules: list[dict[str, Any]] = [
@@ -96,7 +124,7 @@ def access_control(namespace: str, ros_namespace: str = "", robot: bool = False)
             "id": "deliver",
             "permission": "allow",
             "flows": ["egress"],
-            "messages": ["put", "delete", "liveliness_token"],
+            "messages": ["put", "delete", "liveliness_token", "declare_queryable", "query", "reply"],
             "key_exprs": ["**"],
         },
     ]
@@ -106,6 +134,14 @@ def access_control(namespace: str, ros_namespace: str = "", robot: bool = False)
     for key, allowed in publishers(namespace, ros_namespace, robot).items():
         for who in allowed:
             roles[who].append(key)
+    answers: dict[str, list[str]] = {who: [] for who in IDENTITIES}
+    for key, allowed in servers(namespace, robot).items():
+        for who in allowed:
+            answers[who].append(key)
+    asks: dict[str, list[str]] = {who: [] for who in IDENTITIES}
+    for key, allowed in askers(namespace).items():
+        for who in allowed:
+            asks[who].append(key)
     for who, keys in roles.items():
         own = [f"{namespace}/{pattern.format(who=who)}" for pattern in _OWN_KEYS]
         rules.append(
@@ -126,8 +162,24 @@ def access_control(namespace: str, ros_namespace: str = "", robot: bool = False)
                 "key_exprs": [f"{namespace}/alive/{who}"],
             }
         )
+        own_rules = [f"put-{who}", f"alive-{who}"]
+        for rule_id, messages, key_exprs in (
+            (f"answer-{who}", _ANSWER, answers[who]),
+            (f"ask-{who}", ("query",), asks[who]),
+        ):
+            if key_exprs:
+                rules.append(
+                    {
+                        "id": rule_id,
+                        "permission": "allow",
+                        "flows": ["ingress"],
+                        "messages": list(messages),
+                        "key_exprs": key_exprs,
+                    }
+                )
+                own_rules.append(rule_id)
         subjects.append({"id": who, "usernames": [who]})
-        policies.append({"rules": [f"put-{who}", f"alive-{who}"], "subjects": [who]})
+        policies.append({"rules": own_rules, "subjects": [who]})
     return {
         "enabled": True,
         "default_permission": "deny",

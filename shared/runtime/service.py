@@ -56,6 +56,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from shared.params import ParamsError, StackParams, load_params, parse_params
+from shared.runtime.access import LATCH_HOLDERS
 from shared.runtime.zenoh_config import CONNECT_TIMEOUT_S, DEFAULT_ENDPOINT, ConfigError, open_session
 from shared.schemas import (
     EpisodeStart,
@@ -304,7 +305,11 @@ class ServiceShell:
                 if name in self._latest:
                     query.reply(own, encode(self._latest[name]))
 
+            holders = {self.keys.latched(name, who) for who in LATCH_HOLDERS}
+
             def restore(payload: bytes, key_expr: str) -> None:
+                if key_expr not in holders:  # the router refuses other servers; this holds without auth too
+                    raise MessageError(key_expr, f"a latched {name} comes only from {', '.join(LATCH_HOLDERS)}")
                 message = decode(payload, model, key_expr)
                 held = self._latest.get(name)
                 if held is None or _stamp(held) < _stamp(message):
