@@ -129,7 +129,7 @@ class GridParams(_Section):
     )
     bridge_max_m: float = Field(1.2, ge=0.0, le=5.0, description="longest join by bearing [m]")
     memory_s: float = Field(
-        5.0, ge=0.0, le=10.0, description="returns are remembered this long unless seen through [s]"
+        1.0, ge=0.0, le=10.0, description="returns are remembered this long unless seen through [s]"
     )
     memory_bearing_deg: float = Field(1.0, gt=0.0, le=10.0, description="bearing bin of the see-through test [deg]")
     memory_clear_m: float = Field(0.3, ge=0.0, description="a newer return this much farther clears an old one [m]")
@@ -175,12 +175,6 @@ class PlannerParams(_Section):
         4.0, ge=0.0, description="step cost added at the inscribed core, falling to 0 at the circumscribed radius"
     )
     unseen_w: float = Field(1.0, ge=0.0, description="step cost added to cells the robot cannot see past a hard cell")
-    blocked_graze_m: float = Field(
-        0.1,
-        ge=0.0,
-        description="the current path counts as blocked (replan at once) only where it runs longer than this "
-        "through hard cells; a shorter stretch is a graze of an obstacle's inflated edge [m]",
-    )
     recovery_after_s: float = Field(
         5.0, gt=0.0, description="recover when the robot has moved less than recovery_progress_m for this long [s]"
     )

@@ -262,50 +262,6 @@ def test_recent_returns_keep_what_is_out_of_view_and_forget_what_a_ray_passed_th
         RecentReturns(horizon_s=1.0, step_m=0.0, bearing_bin_rad=0.1, clear_margin_m=0.3)
 
 
-def test_recent_returns_keep_a_post_in_a_nearer_posts_shadow_while_the_robot_backs_away() -> None:
-    """clutter-87: seen from close up, a post behind a nearer one closed the direct route; as the
-    robot backed away along the detour the far post fell into the near one's shadow, and with
-    1 s of memory the direct route looked open again a second later (115 route changes in 60 s).
-    With the theta_0 grid parameters it stays on the grid for as long as a detour takes to start."""
-    params = GridParams()
-    memory = RecentReturns.from_params(params)
-    near = np.array([[1.85, 0.45]])  # a 0.1 m post...
-    far = np.array([[2.3, 0.75]])  # ...and one behind it, seen from (1.45, 0.2)
-
-    def post(centre: np.ndarray, viewpoint: tuple[float, float]) -> np.ndarray:
-        facing = np.arctan2(viewpoint[1] - centre[0, 1], viewpoint[0] - centre[0, 0])
-        angles = facing + np.linspace(-1.2, 1.2, 9)  # the lit half
-        return centre + 0.05 * np.column_stack([np.cos(angles), np.sin(angles)])
-
-    memory.update(0.0, np.vstack([post(near, (1.45, 0.2)), post(far, (1.45, 0.2))]), (1.45, 0.2))
-    # Backing away to (0.6, -0.1): from there the far post is right behind the near one.
-    for k in range(1, 31):
-        x, y = 1.45 - 0.85 * k / 30, 0.2 - 0.3 * k / 30
-        seen = memory.update(0.1 * k, post(near, (x, y)), (x, y))
-    assert np.hypot(*(seen - far[0]).T).min() < 0.06  # still remembered after 3 s
-    grid = build_grid(seen, (0.6, -0.1), params)
-    assert grid.blocked[grid.world_to_cell((2.3, 0.75))[::-1]]
-
-
-def test_remembered_returns_are_joined_by_distance_only() -> None:
-    """Two posts 1 m apart in one line of sight: in one scan the bearing join takes them for a
-    grazing wall and closes the space between them; a remembered post (in the shadow of the
-    nearer one) is joined by distance only, so the space stays open; and posts closer than
-    ``bridge_gap_m`` are joined either way."""
-    params = GridParams()
-    assert params.bridge_gap_m < 1.0 < params.bridge_max_m
-    near, far = np.array([[1.0, 0.0]]), np.array([[2.0, 0.0]])
-    between = (1.5, 0.0)
-    scan = build_grid(np.vstack([near, far]), (0.0, 0.0), params)
-    assert scan.blocked[scan.world_to_cell(between)[::-1]]
-    remembered = build_grid(near, (0.0, 0.0), params, remembered=far)
-    assert not remembered.blocked[remembered.world_to_cell(between)[::-1]]
-    assert remembered.blocked[remembered.world_to_cell((2.0, 0.0))[::-1]]  # the remembered post itself
-    close = np.array([[1.0, 0.45]])  # beside the near post, 0.45 m away: closer than bridge_gap_m
-    joined = build_grid(near, (0.0, 0.0), params, remembered=close)
-    assert joined.blocked[joined.world_to_cell((1.0, 0.225))[::-1]]
-
-
 def test_distance_from_occupancy_inverts_the_mapping() -> None:
     contact = max(PARAMS.inflation_m, PARAMS.resolution_m / math.sqrt(2))
     d = np.linspace(contact + 1e-3, contact + 7.0 * PARAMS.sigma_m, 50)

@@ -197,24 +197,3 @@ def test_path_blocked() -> None:
     assert not path_blocked(np.array([[0.6, 1.3], [1.0, 3.0]]), grid, P_THRESH)  # starts in a blocked cell
     assert path_blocked(np.array([[0.6, 1.3], [1.0, 3.0], [3.0, 3.0]]), grid, P_THRESH)
     assert not path_blocked(np.array([[20.0, 1.0], [30.0, 1.0]]), grid, P_THRESH)  # off the grid
-
-
-def test_path_blocked_graze() -> None:
-    """A path that clips the corner of a hard cell grazes it; one that crosses it is blocked.
-
-    The planner's early replanning asks this of the current path every grid: in clutter its
-    paths hug the hard cells' edges, and a cell corner flickering over the threshold re-routed
-    the robot several times a second (clutter-87, 22: 40% of the 150 early replans a minute)."""
-    prob = np.zeros((20, 20), np.float32)
-    prob[8:12, 8:12] = 1.0  # a post's hard cells, x, y in [0.8, 1.2) on 0.1 m cells
-    grid = OccupancyGrid((0.0, 0.0), 0.1, prob, P_THRESH)
-    clip = np.array([[1.95, 0.4], [0.4, 1.95]])  # x + y = 2.35: across the corner cell only, ~0.07 m
-    through = np.array([[0.2, 1.0], [1.8, 1.0]])  # 0.4 m through the hard cells
-    assert path_blocked(clip, grid, P_THRESH)  # no tolerance: as before
-    assert not path_blocked(clip, grid, P_THRESH, graze_m=0.1)
-    assert path_blocked(through, grid, P_THRESH, graze_m=0.1)
-    assert path_blocked(through, grid, P_THRESH, graze_m=0.3)
-    assert not path_blocked(through, grid, P_THRESH, graze_m=0.5)
-    two_clips = np.vstack([clip, [[0.4, 1.25], [1.25, 0.4]]])  # x + y = 1.65: the opposite corner too
-    assert path_blocked(two_clips, grid, P_THRESH)
-    assert not path_blocked(two_clips, grid, P_THRESH, graze_m=0.1)  # stretches are judged one by one

@@ -45,10 +45,10 @@ def bench_grid(world: str, scans: Sequence[Scan]) -> dict[str, Any]:
         times, returns = [], []
         for stamp, robot, points in scans:
             t0 = time.perf_counter()
-            scan, kept = memory.update_split(stamp, filter_cloud(points, robot, params), robot)
-            build_grid(scan, robot, params, kept)
+            kept = memory.update(stamp, filter_cloud(points, robot, params), robot)
+            build_grid(kept, robot, params)
             times.append((time.perf_counter() - t0) * 1e3)
-            returns.append(len(scan) + len(kept))
+            returns.append(len(kept))
         figures["variants"][name] = {
             "median_ms": float(np.median(times)),
             "p90_ms": float(np.percentile(times, 90)),

@@ -27,13 +27,6 @@ e2_dead_end). ``RecentReturns`` therefore keeps the returns of the last ``memory
 through them: an older return is cleared when the newest scan has a return farther away in
 the same bearing bin, so a pedestrian leaves no trail. This departs from the paper's grid
 "rebuilt from each scan" in the amount of evidence only; the grid is still rebuilt every scan.
-``memory_s`` is 5 s, not 1 s: in clutter a post seen from close up falls into the shadow of a
-nearer one as the robot backs away, and after a second the route through it looked open again
-(clutter-87's recording: the planner switched between that route and the detour 115 times in
-60 s, and the robot circled in front of the field until the time ran out). Remembered returns
-are joined to others by distance only, not by bearing (``build_grid``): with 5 s of memory the
-bearing join walled off gaps beside posts hidden behind posts (clutter-32 and clutter-4 then
-timed out or took 22 s longer).
 """
 
 from __future__ import annotations
@@ -148,10 +141,6 @@ class RecentReturns:
         return bins, np.hypot(offset[:, 0], offset[:, 1])
 
     def update(self, stamp_s: float, points_xy: ArrayLike, robot_xy: ArrayLike) -> FloatArray:
-        return np.vstack(self.update_split(stamp_s, points_xy, robot_xy))
-
-    def update_split(self, stamp_s: float, points_xy: ArrayLike, robot_xy: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """``update``'s returns as two parts: this scan's (thinned), and the remembered ones."""
         current = as_points(points_xy)[:, :2]
         robot = np.asarray(as_xy(robot_xy, "robot_xy"))
         if not math.isfinite(stamp_s):
@@ -168,24 +157,16 @@ class RecentReturns:
         if self.horizon_s > 0:
             self._points = np.vstack([kept, thinned])
             self._stamps = np.concatenate([self._stamps[keep], np.full(len(thinned), stamp_s)])
-        return thinned, kept
+        return np.vstack([thinned, kept])
 
 
-def build_grid(
-    points: ArrayLike, center_xy: ArrayLike, params: GridParams, remembered: ArrayLike | None = None
-) -> OccupancyGrid:
+def build_grid(points: ArrayLike, center_xy: ArrayLike, params: GridParams) -> OccupancyGrid:
     """The occupancy grid around ``center_xy`` from filtered returns (N, 3) or (N, 2), world frame.
 
     Only x and y of the returns matter here: the height filtering is ``filter_cloud``'s job.
-    ``remembered`` are returns of earlier scans (``RecentReturns``): obstacles like the scan's,
-    but joined to other returns by distance only, never by bearing. The bearing join infers a
-    grazing wall from two returns in one line of sight from ``center_xy``; a remembered return
-    is often in that line only because it is in the shadow of a nearer one (a post behind a
-    post), and joining the two walled off the gap beside them.
     """
     cloud = as_points(points)
-    earlier = as_points(remembered)[:, :2] if remembered is not None else np.zeros((0, 2))
-    if not (np.all(np.isfinite(cloud)) and np.all(np.isfinite(earlier))):
+    if not np.all(np.isfinite(cloud)):
         raise ValueError("points contain NaN or inf: pass them through filter_cloud first")
     origin, n = grid_geometry(center_xy, params)
     index = np.arange(n)
@@ -201,10 +182,6 @@ def build_grid(
         max_angle=math.radians(params.bridge_angle_deg),
         angular_max_gap=params.bridge_max_m,
     )
-    if len(earlier):
-        returns = np.vstack(
-            [returns, densify(np.vstack([cloud[:, :2], earlier]), params.bridge_gap_m, params.resolution_m / 2.0)]
-        )
     distance = nearest_return_distance(centers, returns, contact_radius(params) + 8.0 * params.sigma_m)
     prob = occupancy_from_distance(distance, params).reshape(n, n).astype(np.float32)
     return OccupancyGrid(origin_xy=origin, resolution=params.resolution_m, prob=prob, p_thresh=params.p_thresh)

@@ -63,10 +63,8 @@ class MapperNode:
         self.last_cloud = cloud
         params = self.shell.params
         robot = (pose.x, pose.y)
-        scan, remembered = self.memory.update_split(
-            cloud.header.stamp, filter_cloud(cloud.points, robot, params.grid), robot
-        )
-        grid = build_grid(scan, robot, params.grid, remembered)
+        returns = self.memory.update(cloud.header.stamp, filter_cloud(cloud.points, robot, params.grid), robot)
+        grid = build_grid(returns, robot, params.grid)
         header = Header(stamp=cloud.header.stamp, tick=tick, episode=self.shell.episode, frame_id="map")
         self.shell.publish(self.shell.keys.grid, grid_message(grid, header))
         if tick >= 0:

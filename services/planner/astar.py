@@ -248,26 +248,19 @@ def resample_and_smooth(points: ArrayLike, ds: float = 0.2, width: int = 5) -> N
     return smoothed
 
 
-def path_blocked(path: ArrayLike, grid: OccupancyGrid, p_thresh: float, graze_m: float = 0.0) -> bool:
+def path_blocked(path: ArrayLike, grid: OccupancyGrid, p_thresh: float) -> bool:
     """Whether the path (K, 2) crosses a hard obstacle on this grid (checked every quarter cell).
 
     Parts off the grid are not judged. A blocked stretch at the very start of the path is not
     counted: the robot may stand in an inflated cell, and the planner starts such paths from a
-    free proxy cell anyway. A blocked stretch no longer than ``graze_m`` along the path [m] is a
-    graze, not a crossing, and is not counted either (see ``PlannerParams.blocked_graze_m``).
+    free proxy cell anyway.
     """
     _check_thresh(p_thresh)
-    step = 0.25 * grid.resolution
-    samples = _resample(_as_path(path), step)
+    samples = _resample(_as_path(path), 0.25 * grid.resolution)
     cells = np.floor((samples - np.asarray(grid.origin_xy)) / grid.resolution).astype(np.intp)
     ny, nx = grid.shape
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
     hit = np.zeros(len(cells), dtype=bool)
     hit[inside] = grid.prob[cells[inside, 1], cells[inside, 0]] >= p_thresh
     first_clear = int(np.argmin(hit)) if not hit.all() else len(hit)
-    hit = hit[first_clear:]
-    if graze_m <= 0.0 or not hit.any():
-        return bool(hit.any())
-    edges = np.diff(np.concatenate(([0], hit.astype(np.int8), [0])))
-    runs = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)  # samples per blocked stretch
-    return bool(np.any(runs * step > graze_m))
+    return bool(hit[first_clear:].any())

@@ -67,8 +67,7 @@ class PlannerNode:
         assert self.path is not None
         points = np.array(self.path.points)
         nearest = int(np.argmin(np.hypot(points[:, 0] - pose.x, points[:, 1] - pose.y)))
-        params = self.shell.params
-        return path_blocked(points[nearest:], grid, params.grid.p_thresh, params.planner.blocked_graze_m)
+        return path_blocked(points[nearest:], grid, self.shell.params.grid.p_thresh)
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")
