@@ -16,11 +16,15 @@ leave a dead end that is larger than the grid.
   the robot's node; when that node cannot see the frontier but the robot can (it has turned a
   corner: E3's north lane had no frontier and the route led into a shelf aisle), the edge runs
   through the robot and costs both legs. The next update's re-check finds it bent and drops
-  it, and the frontier with it unless the robot still sees it: such frontiers live while seen.
+  the edge.
+* A frontier that loses its edges (a re-check found them blocked, or bent) sleeps instead of
+  going: it is joined again, like a new one, whenever the robot sees it. A person who crossed
+  the corridor to the goal cut every edge to its frontiers for a moment; dropped, they never
+  came back (the space round them had been seen) and the robot explored a side pocket for ever.
   The set of seen cells (``explored``) is kept at grid resolution for the whole run: without
   it the ring would offer the inside of a dead end again as soon as the robot had left it.
   A frontier is dropped when the robot comes within ``frontier_spacing_m``, when its
-  cell turns out blocked, when all its neighbours have been seen, or when it loses its edges.
+  cell turns out blocked, or when all its neighbours have been seen.
   The one the last route ended at is kept although its neighbours have been seen: dropping it
   as its surroundings came into view on the approach made the route swing back and forth.
 * ``route``: Dijkstra from the robot itself (a temporary vertex joined to every node it sees), to
@@ -228,15 +232,13 @@ class NavGraph:
         return node
 
     def _prune_frontiers(self, grid: OccupancyGrid, robot: XY) -> None:
+        """Drop the frontiers the robot has reached, those with nothing unseen next to them and
+        those on a blocked cell. One that only lost its edges stays, asleep (see the module
+        docstring)."""
         for node in sorted(self._frontiers):
             xy = self._nodes[node]
-            stale = (
-                math.hypot(xy[0] - robot[0], xy[1] - robot[1]) < self._params.frontier_spacing_m
-                or not self._adjacency[node]
-                or (
-                    node != self._target
-                    and not self._next_to_unexplored(self._global_key(grid, grid.world_to_cell(xy)))
-                )
+            stale = math.hypot(xy[0] - robot[0], xy[1] - robot[1]) < self._params.frontier_spacing_m or (
+                node != self._target and not self._next_to_unexplored(self._global_key(grid, grid.world_to_cell(xy)))
             )
             if grid.contains(xy):
                 ix, iy = grid.world_to_cell(xy)
@@ -246,7 +248,12 @@ class NavGraph:
 
     def _add_frontiers(self, grid: OccupancyGrid, robot: XY, robot_node: int, visible: np.ndarray) -> None:
         """Frontier nodes joined to the robot's node, or through the robot where only the robot
-        sees them (see the module docstring)."""
+        sees them (see the module docstring); a sleeping frontier the robot sees again is joined
+        the same way."""
+        for node in sorted(n for n in self._frontiers if not self._adjacency[n]):
+            xy = self._nodes[node]
+            if grid.contains(xy) and visible[grid.world_to_cell(xy)[::-1]]:
+                self._set_edge(node, robot_node, self._frontier_link(grid, robot, robot_node, xy))
         ny, nx = grid.shape
         ring = (
             [(ix, 0) for ix in range(nx)]
@@ -255,7 +262,6 @@ class NavGraph:
             + [(0, iy) for iy in range(ny - 2, 0, -1)]
         )
         spacing = self._params.frontier_spacing_m
-        anchor = self._nodes[robot_node]
         for cell in ring:
             ix, iy = cell
             if grid.blocked[iy, ix] or not visible[iy, ix]:
@@ -265,12 +271,19 @@ class NavGraph:
             xy = grid.cell_to_world(cell)
             if self._near_nodes(xy, spacing, frontiers=True):
                 continue
-            cost = self._edge_cost(grid, anchor, xy)
-            if cost is None:  # round a corner from the node: through the robot, which sees both
-                seen = self._edge_cost(grid, robot, xy)
-                cost = None if seen is None else seen + (self._edge_cost(grid, robot, anchor) or 0.0)
+            cost = self._frontier_link(grid, robot, robot_node, xy)
             if cost is not None:
                 self._set_edge(self._add_node(xy, frontier=True), robot_node, cost)
+
+    def _frontier_link(self, grid: OccupancyGrid, robot: XY, robot_node: int, xy: XY) -> float | None:
+        """The cost of joining a frontier at ``xy`` to the robot's node: straight, else round a
+        corner through the robot, which sees both; None when neither is clear."""
+        anchor = self._nodes[robot_node]
+        cost = self._edge_cost(grid, anchor, xy)
+        if cost is None:
+            seen = self._edge_cost(grid, robot, xy)
+            cost = None if seen is None else seen + (self._edge_cost(grid, robot, anchor) or 0.0)
+        return cost
 
     def plan(self, robot_xy: ArrayLike, goal_xy: ArrayLike, grid: OccupancyGrid) -> GraphRoute | None:
         """The route towards the goal, or None when neither the goal nor a frontier is reachable."""
