@@ -147,6 +147,10 @@ class TrackedScan:
     movers: Movers
     moving: NDArray[np.bool_]
 
+    @classmethod
+    def none(cls) -> TrackedScan:
+        return cls(np.zeros((0, 3)), Movers.none(), np.zeros(0, dtype=bool))
+
     @property
     def static(self) -> FloatArray:
         """The returns that are not movers."""
@@ -348,14 +352,12 @@ class ScanTracker:
     one set of movers; each keeps its own because the monitor is independent of the MPC."""
 
     tracker: MoverTracker = field(default_factory=MoverTracker)
-    latest: TrackedScan = field(
-        default_factory=lambda: TrackedScan(np.zeros((0, 3)), Movers.none(), np.zeros(0, dtype=bool))
-    )
+    latest: TrackedScan = field(default_factory=TrackedScan.none)
     _cloud: object | None = None
 
     def reset(self) -> None:
         self.tracker.reset()
-        self.latest = TrackedScan(np.zeros((0, 3)), Movers.none(), np.zeros(0, dtype=bool))
+        self.latest = TrackedScan.none()
         self._cloud = None
 
     def see(

@@ -119,11 +119,7 @@ def check_command(
     poses = sweep_poses(pose, (vx, vy, omega), params.horizon_s, SWEEP_DT_S)
     distances = footprint.clearance_matrix(poses, points[near_sweep(poses, points, footprint)])  # (m, n) [m]
     distances = distances[:, distances[0] >= 0.0]  # returns inside the body now are its own
-    # A contact is min_points returns nearer than the stop distance, or than the body is now when
-    # it is already nearer: moving along or away from something close is never held.
-    limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
-    contacts = np.nonzero((distances[1:] < limit).sum(axis=1) >= params.min_points)[0]
-    time_to_contact = float(contacts[0]) * SWEEP_DT_S if contacts.size else math.inf  # the last pose still clear
+    time_to_contact = first_contact_s(distances, footprint, params)
     if not math.isfinite(time_to_contact):
         decision = Decision((vx, vy, omega), "", math.inf, 1.0)
     else:
@@ -135,6 +131,16 @@ def check_command(
         return decision
     action: Action = "stop" if k <= 0.0 else "slow"
     return Decision((vx * k, vy * k, omega * k), action, decision.time_to_contact_s, k, True)
+
+
+def first_contact_s(distances: FloatArray, footprint: Footprint, params: MonitorParams) -> float:
+    """Time of the last swept pose still clear before the first contact [s] (inf: none), from the
+    clearances (m, n) of the swept poses. A contact is ``min_points`` returns nearer than the stop
+    distance, or than the body is now when it is already nearer: moving along or away from
+    something close is never held."""
+    limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
+    contacts = np.nonzero((distances[1:] < limit).sum(axis=1) >= params.min_points)[0]
+    return float(contacts[0]) * SWEEP_DT_S if contacts.size else math.inf
 
 
 def _scaled(command: Command, time_to_contact: float, footprint: Footprint, params: MonitorParams) -> Decision:
@@ -166,8 +172,7 @@ def moving_scale(
     for k in (c for c in MOVING_SCALES if c <= scale):
         poses = sweep_poses(pose, (k * command[0], k * command[1], k * command[2]), params.horizon_s, SWEEP_DT_S)
         distances = footprint.paired_clearance_matrix(poses, movers.at(np.arange(len(poses)) * SWEEP_DT_S))
-        limit = min(footprint.margin_m, clearance_of(distances[0], params.min_points) - APPROACH_EPS_M)
-        if not np.any((distances[1:] < limit).sum(axis=1) >= params.min_points):
+        if not math.isfinite(first_contact_s(distances, footprint, params)):
             return k
     return scale
 
