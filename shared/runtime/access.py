@@ -18,6 +18,7 @@ login can publish an ``EpisodeStart``, odometry or clouds in its place.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from shared.schemas.keys import check_namespace
@@ -45,6 +46,31 @@ _ANSWER = ("declare_queryable", "reply")  # what a server sends
 def _ros_key(ros_namespace: str, name: str) -> str:
     prefix = ros_namespace.strip("/")
     return f"{prefix}/{name}" if prefix else name
+
+
+def _without_sim(table: dict[str, tuple[str, ...]]) -> dict[str, tuple[str, ...]]:
+    """``table`` on a robot: no identity acts as the sim there, and keys left to nobody go."""
+    less = {key: tuple(who for who in allowed if who != "sim") for key, allowed in table.items()}
+    return {key: allowed for key, allowed in less.items() if allowed}
+
+
+def _by_identity(table: dict[str, tuple[str, ...]]) -> dict[str, list[str]]:
+    """Identity -> its key expressions, from key expression -> identities."""
+    keys: dict[str, list[str]] = {who: [] for who in IDENTITIES}
+    for key, allowed in table.items():
+        for who in allowed:
+            keys[who].append(key)
+    return keys
+
+
+def _ingress(rule_id: str, messages: Sequence[str], key_exprs: list[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": ["ingress"],
+        "messages": list(messages),
+        "key_exprs": key_exprs,
+    }
 
 
 def publishers(namespace: str, ros_namespace: str = "", robot: bool = False) -> dict[str, tuple[str, ...]]:
@@ -79,9 +105,7 @@ def publishers(namespace: str, ros_namespace: str = "", robot: bool = False) -> 
         ros("cmd_vel"): ("ros2_adapter",),
         ros("api/sport/request"): ("ros2_adapter",),
     }
-    if robot:
-        table = {key: tuple(who for who in allowed if who != "sim") for key, allowed in table.items()}
-    return {key: allowed for key, allowed in table.items() if allowed}
+    return _without_sim(table) if robot else table
 
 
 def servers(namespace: str, robot: bool = False) -> dict[str, tuple[str, ...]]:
@@ -94,9 +118,7 @@ def servers(namespace: str, robot: bool = False) -> dict[str, tuple[str, ...]]:
         **{f"{namespace}/latched/*/{who}": (who,) for who in LATCH_HOLDERS},
         "@/**": IDENTITIES,
     }
-    if robot:
-        table = {key: tuple(who for who in allowed if who != "sim") for key, allowed in table.items()}
-    return {key: allowed for key, allowed in table.items() if allowed}
+    return _without_sim(table) if robot else table
 
 
 def askers(namespace: str) -> dict[str, tuple[str, ...]]:
@@ -130,53 +152,19 @@ def access_control(namespace: str, ros_namespace: str = "", robot: bool = False)
     ]
     subjects: list[dict[str, Any]] = [{"id": "anyone", "usernames": list(IDENTITIES)}]
     policies: list[dict[str, Any]] = [{"rules": ["everyone", "deliver"], "subjects": ["anyone"]}]
-    roles: dict[str, list[str]] = {who: [] for who in IDENTITIES}
-    for key, allowed in publishers(namespace, ros_namespace, robot).items():
-        for who in allowed:
-            roles[who].append(key)
-    answers: dict[str, list[str]] = {who: [] for who in IDENTITIES}
-    for key, allowed in servers(namespace, robot).items():
-        for who in allowed:
-            answers[who].append(key)
-    asks: dict[str, list[str]] = {who: [] for who in IDENTITIES}
-    for key, allowed in askers(namespace).items():
-        for who in allowed:
-            asks[who].append(key)
+    roles = _by_identity(publishers(namespace, ros_namespace, robot))
+    answers, asks = _by_identity(servers(namespace, robot)), _by_identity(askers(namespace))
     for who, keys in roles.items():
         own = [f"{namespace}/{pattern.format(who=who)}" for pattern in _OWN_KEYS]
-        rules.append(
-            {
-                "id": f"put-{who}",
-                "permission": "allow",
-                "flows": ["ingress"],
-                "messages": ["put"],
-                "key_exprs": own + keys,
-            }
-        )
-        rules.append(
-            {
-                "id": f"alive-{who}",
-                "permission": "allow",
-                "flows": ["ingress"],
-                "messages": ["liveliness_token"],
-                "key_exprs": [f"{namespace}/alive/{who}"],
-            }
-        )
+        rules.append(_ingress(f"put-{who}", ("put",), own + keys))
+        rules.append(_ingress(f"alive-{who}", ("liveliness_token",), [f"{namespace}/alive/{who}"]))
         own_rules = [f"put-{who}", f"alive-{who}"]
         for rule_id, messages, key_exprs in (
             (f"answer-{who}", _ANSWER, answers[who]),
             (f"ask-{who}", ("query",), asks[who]),
         ):
             if key_exprs:
-                rules.append(
-                    {
-                        "id": rule_id,
-                        "permission": "allow",
-                        "flows": ["ingress"],
-                        "messages": list(messages),
-                        "key_exprs": key_exprs,
-                    }
-                )
+                rules.append(_ingress(rule_id, messages, key_exprs))
                 own_rules.append(rule_id)
         subjects.append({"id": who, "usernames": [who]})
         policies.append({"rules": own_rules, "subjects": [who]})
