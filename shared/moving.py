@@ -29,7 +29,8 @@ bearing from its viewpoint, by ``free_margin_m``): what a static object shows of
 behind what was seen of it before, never in front. Then it stays one while it keeps moving.
 
 ``Movers.at(t)`` shifts the moving returns by v * min(t, ``predict_max_s``): a pedestrian
-does not walk straight on for ever.
+does not walk straight on for ever. ``Movers.ahead(lead)`` adds to each return the stretch it
+walks in the next ``lead`` seconds: the space a robot that gives way keeps out of.
 """
 
 from __future__ import annotations
@@ -130,6 +131,15 @@ class Movers:
     def horizon(self, t: ArrayLike) -> FloatArray:
         """The prediction times actually used, min(t, ``predict_max_s``), clipped at 0 [s]."""
         return np.clip(np.asarray(t, dtype=np.float64), 0.0, self.predict_max_s)
+
+    def ahead(self, lead_s: float, step_s: float = 0.25) -> Movers:
+        """The movers with, beside each return, where it will be up to ``lead_s`` [s] later (every
+        ``step_s``): a mover then also occupies the stretch it is about to walk."""
+        if lead_s <= 0.0 or self.empty:
+            return self
+        offsets = np.arange(0.0, lead_s + 1e-9, step_s)
+        points = (self.points[None] + self.velocities[None] * offsets[:, None, None]).reshape(-1, 2)
+        return Movers(points, np.tile(self.velocities, (len(offsets), 1)), self.predict_max_s, self.clusters)
 
     def at(self, t: ArrayLike) -> FloatArray:
         """The returns predicted at time(s) ``t`` [s] after the scan: (n, 2) for a scalar t,

@@ -86,6 +86,9 @@ class MpcParams(_Section):
     )
     v_tight: float = Field(0.25, gt=0.0, le=2.0, description="|vx| cap at a clearance of the margin [m/s]")
     vy_tight: float = Field(0.1, ge=0.0, le=2.0, description="|vy| cap at a clearance of the margin [m/s]")
+    mover_yield_s: float = Field(
+        1.0, ge=0.0, le=3.0, description="a moving return also holds the stretch it walks this long ahead [s]"
+    )
 
     @model_validator(mode="after")
     def _check_tunable_bounds(self) -> MpcParams:

@@ -141,6 +141,21 @@ def test_a_long_wall_is_never_a_cluster_and_time_going_back_restarts() -> None:
     assert tracker.update(np.zeros((0, 2)), 0.1, (0.0, 0.0)).empty
 
 
+def test_movers_ahead_hold_the_stretch_each_return_walks() -> None:
+    # Each return, and where it will be every 0.25 s up to the lead, with its own velocity, as
+    # written out one by one; the prediction of the copies is the original's, shifted.
+    points = np.array([[0.0, 0.0], [1.0, 2.0]])
+    velocities = np.array([[1.0, 0.0], [0.0, -0.5]])
+    movers = Movers(points, velocities, predict_max_s=2.0, clusters=2)
+    ahead = movers.ahead(1.0)
+    expected = [p + v * lead for lead in (0.0, 0.25, 0.5, 0.75, 1.0) for p, v in zip(points, velocities, strict=True)]
+    np.testing.assert_allclose(ahead.points, expected)
+    np.testing.assert_array_equal(ahead.velocities, np.tile(velocities, (5, 1)))
+    assert (ahead.clusters, ahead.predict_max_s) == (2, 2.0)
+    np.testing.assert_allclose(ahead.at(3.0)[:2], movers.at(3.0))
+    assert movers.ahead(0.0) is movers and Movers.none().ahead(1.0).empty
+
+
 def test_params_are_checked() -> None:
     with pytest.raises(ValueError, match="min_speed_mps"):
         MoverParams(min_speed_mps=0.0)

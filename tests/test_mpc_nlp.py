@@ -536,14 +536,44 @@ def test_an_episode_solves_alike_whatever_ran_before_it() -> None:
     assert np.array_equal(again, expected)
 
 
+@pytest.mark.parametrize(("start", "speed"), [((1.5, -3.0), 1.0), ((1.2, -1.5), 0.5)])
+def test_closed_loop_gives_way_to_a_crossing_pedestrian(start: tuple[float, float], speed: float) -> None:
+    # A pedestrian walks across the straight path, seen by the full horizon (N = 50). Where it
+    # will be only at each predicted state's time, the robot cuts in front of it (mover_yield_s =
+    # 0); holding also the stretch it walks in the next second, the robot passes behind it.
+    footprint = Footprint()
+
+    def robot_ahead_at_crossing(controller: MpcController) -> float:
+        controller.reset()
+        pose, u, centre, least, ahead = np.zeros(3), np.zeros(3), np.array(start), math.inf, math.nan
+        for _ in range(80):
+            walker = disc(*centre, radius=0.25, n=16)
+            movers = Movers(walker, np.repeat([[0.0, speed]], len(walker), axis=0))
+            sol = controller.solve(pose, STRAIGHT, np.empty((0, 2)), u, movers=movers)
+            assert sol.success
+            u = sol.controls[0]
+            pose = integrate(pose, u, 0.1)
+            centre = centre + np.array([0.0, speed * 0.1])
+            if math.isnan(ahead) and centre[1] >= 0.0:
+                ahead = pose[0] - centre[0]  # [m] > 0: the robot is past the walk when the pedestrian crosses
+            least = min(least, footprint.clearance(pose, disc(*centre, radius=0.25, n=16)))
+        assert pose[0] > 3.5, "it got past"
+        assert least >= footprint.margin_m
+        return ahead
+
+    assert MpcParams().mover_yield_s == 1.0
+    assert robot_ahead_at_crossing(MpcController(MpcParams(), LIMITS)) < 0.0
+    assert robot_ahead_at_crossing(MpcController(MpcParams(mover_yield_s=0.0), LIMITS)) > 0.0
+
+
 @pytest.mark.parametrize("start", [(1.5, -3.0), (2.0, -3.0)])
-def test_closed_loop_keeps_clear_of_a_crossing_pedestrian_only_with_its_velocity(
-    ipopt: MpcController, start: tuple[float, float]
-) -> None:
+def test_closed_loop_keeps_clear_of_a_crossing_pedestrian_only_with_its_velocity(start: tuple[float, float]) -> None:
     # A pedestrian walks across the straight path at 1 m/s, timed to meet the robot. Seen as
     # static (its returns where it is now), the robot drives into its walk; with its velocity
-    # (shared.moving: the NLP sees it where it will be), it keeps clear by the margin.
+    # (shared.moving: the NLP sees it where it will be, and nothing of its walk ahead), it keeps
+    # clear by the margin.
     footprint = Footprint()
+    ipopt = MpcController(MpcParams(horizon=N, mover_yield_s=0.0), LIMITS)
 
     def least_clearance(predict: bool) -> float:
         ipopt.reset()

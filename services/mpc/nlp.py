@@ -422,7 +422,10 @@ class MpcController:
         ``reverse``: back along the path, facing away from it (``reference_trajectory``);
         ``movers``: moving returns (not among the points), which predicted state k sees where they
         will be at k * dt (``shared.moving``: constant velocity) in its half-planes, clearance
-        returns and clearance. None, or no movers, is exactly the static problem.
+        returns and clearance, and also where they will be up to ``mover_yield_s`` later
+        (``Movers.ahead``): the robot gives way to a crossing person rather than cutting in front
+        of it (the robot cannot make it in time when the plant lags or the person is seen late,
+        and then stood in the person's way). None, or no movers, is exactly the static problem.
         Never raises on solver failure: check ``success``.
         """
         prm = self.params
@@ -434,8 +437,7 @@ class MpcController:
             reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0, reverse=reverse)
             guess = self._initial_guess(pose, reference)
             predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
-            if movers is None or movers.empty:
-                movers = None
+            movers = None if movers is None or movers.empty else movers.ahead(prm.mover_yield_s)
             times = np.arange(self.n + 1) * prm.dt
             obstacles = horizon_obstacles(
                 obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m, movers=movers, times=times

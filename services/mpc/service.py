@@ -122,9 +122,8 @@ class MpcNode:
             self._publish_stop(header, reason, scan_age, path_age)
             return
         scan = self.scans.latest  # the static returns, and the moving ones apart (shared.moving)
-        movers = scan.movers if scan.movers.clusters else None
         solution = self.controller.solve(
-            x0, np.array(path.points), scan.static, self._u_prev(pose, now), path.reverse, movers
+            x0, np.array(path.points), scan.static, self._u_prev(pose, now), path.reverse, scan.movers
         )
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)
