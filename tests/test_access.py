@@ -10,6 +10,7 @@ reach the robot's ``cmd_vel``. With auth off the services still refuse the Episo
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import os
 import subprocess
@@ -25,7 +26,7 @@ import zenoh
 
 from navstack.mission import request_episode
 from shared.params import load_params
-from shared.runtime.access import IDENTITIES, access_control, publishers
+from shared.runtime.access import IDENTITIES, LATCH_HOLDERS, access_control, publishers
 from shared.runtime.zenoh_config import open_session
 from shared.schemas import (
     EpisodeRequest,
@@ -68,6 +69,28 @@ def test_only_the_producers_may_put_the_keys_that_move_the_robot() -> None:
     assert set(puts) == {f"put-{who}" for who in IDENTITIES}
     assert not any(key.endswith("control/cmd_vel") for who in ("foxglove", "goal", "navstack", "sim")
                    for key in puts[f"put-{who}"])  # fmt: skip
+
+
+def test_the_latch_holders_are_the_services_with_a_latched_input() -> None:
+    # The router lets only LATCH_HOLDERS answer for a latched key, so every service that declares
+    # a latched input (ServiceShell.input(..., latched=True), read from its source) must be one,
+    # and each holder must have one; the name is the one the file gives main_for.
+    holders = set()
+    for path in sorted(Path(__file__).resolve().parents[1].glob("services/*/*.py")):
+        tree = ast.parse(path.read_text())
+        calls = [node for node in ast.walk(tree) if isinstance(node, ast.Call)]
+        latched = any(
+            isinstance(c.func, ast.Attribute) and c.func.attr == "input"
+            and any(k.arg == "latched" and isinstance(k.value, ast.Constant) and k.value.value is True
+                    for k in c.keywords)
+            for c in calls
+        )  # fmt: skip
+        names = [c.args[0].value for c in calls if isinstance(c.func, ast.Name) and c.func.id == "main_for"
+                 and c.args and isinstance(c.args[0], ast.Constant)]  # fmt: skip
+        if latched:
+            assert names, f"{path} declares a latched input but names no service (main_for)"
+            holders.update(names)
+    assert holders == set(LATCH_HOLDERS)
 
 
 @pytest.fixture(scope="module")

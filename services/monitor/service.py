@@ -49,6 +49,7 @@ from services.monitor.core import (
 from shared.moving import Movers, ScanTracker
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.tracking import track_scan
 from shared.runtime.watchdog import COMMAND_TIMEOUT_S, WATCHDOG_PERIOD_S, CommandWatchdog, stamp_fresh
 from shared.schemas import EpisodeStart, Header, PointCloud, Pose2D, VelocityCommand
 from shared.schemas.keys import STACK_SERVICES
@@ -90,14 +91,7 @@ class MonitorNode:
 
     def _track(self, cloud: PointCloud, pose: Pose2D) -> Movers:
         """Each usable cloud once, in order of use: its moving returns (``shared.moving``)."""
-        params = self.shell.params
-        where = (pose.x, pose.y, pose.psi)
-        if self.scans.see(cloud, cloud.points, where, cloud.header.stamp, params.grid, params.robot.footprint()) and (
-            clusters := self.scans.latest.movers.clusters
-        ):
-            self.shell.count("mover_scans")
-            self.shell.count("movers_seen", clusters)
-        return self.scans.latest.movers
+        return track_scan(self.shell, self.scans, cloud, pose, self.shell.params).movers
 
     # --- checking ---------------------------------------------------------------------------
 

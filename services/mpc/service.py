@@ -33,6 +33,7 @@ from shared.moving import ScanTracker
 from shared.params import TUNABLE_NAMES, StackParams
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
+from shared.runtime.tracking import track_scan
 from shared.schemas import EpisodeStart, Header, MpcPlan, PathMsg, PointCloud, Pose2D
 
 
@@ -109,13 +110,7 @@ class MpcNode:
         elif cloud is None or scan_age > self.params.tracker.stale_after_s:
             reason = "no fresh scan"
         if cloud is not None:  # every scan once, in order
-            where = (pose.x, pose.y, pose.psi)
-            grid, footprint = self.params.grid, self.params.robot.footprint()
-            if self.scans.see(cloud, cloud.points, where, cloud.header.stamp, grid, footprint) and (
-                clusters := self.scans.latest.movers.clusters
-            ):
-                self.shell.count("mover_scans")
-                self.shell.count("movers_seen", clusters)
+            track_scan(self.shell, self.scans, cloud, pose, self.params)
         if reason or path is None or cloud is None:
             self.policy.reset()
             self.controller.reset()
