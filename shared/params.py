@@ -178,6 +178,10 @@ class PlannerParams(_Section):
         4.0, ge=0.0, description="step cost added at the inscribed core, falling to 0 at the circumscribed radius"
     )
     unseen_w: float = Field(1.0, ge=0.0, description="step cost added to cells the robot cannot see past a hard cell")
+    keep_route_w: float = Field(
+        0.5, ge=0.0, description="step cost added to cells farther than keep_route_m from the current path"
+    )
+    keep_route_m: float = Field(0.5, ge=0.0, description="...the corridor round the current path that costs nothing [m]")
     recovery_after_s: float = Field(
         5.0, gt=0.0, description="recover when the robot has moved less than recovery_progress_m for this long [s]"
     )

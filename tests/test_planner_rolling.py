@@ -9,7 +9,7 @@ import pytest
 
 from services.mapper.grid import build_grid
 from services.planner.astar import path_blocked
-from services.planner.rolling import cell_costs, plan_step
+from services.planner.rolling import cell_costs, keep_route_costs, plan_step
 from shared.footprint import Footprint
 from shared.grid import OccupancyGrid, visible_cells
 from shared.params import GridParams, PlannerParams
@@ -223,3 +223,37 @@ def test_a_path_avoids_unseen_space_behind_a_wall_end() -> None:
         return float(np.mean([not seen[iy, ix] for ix, iy in cells]))
 
     assert unseen_share(careful.path) <= unseen_share(plain.path)
+
+
+def test_keep_route_costs_charge_cells_outside_the_corridor_of_the_path() -> None:
+    # Against brute force: a cell costs keep_route_w when its centre is farther than keep_route_m
+    # from the centre of every cell the path's on-grid points fall in; path points off the grid
+    # (or not finite) count for nothing.
+    grid = grid_of(walls((2.0, -1.5, 2.0, 1.5)))
+    path = np.array([[0.1, -0.05], [1.0, -1.0], [1.5, -2.0], [3.0, -2.2], [40.0, 0.0], [np.nan, 0.0]])
+    params = PLANNER.model_copy(update={"keep_route_m": 0.47})  # no two cell centres are this far apart
+    costs = keep_route_costs(grid, path, params)
+    route = grid.cell_centers(np.array([grid.world_to_cell(p) for p in path[:4]]))
+    centres = grid.cell_centers(np.argwhere(np.ones(grid.shape, dtype=bool))[:, ::-1])
+    nearest = np.min(np.hypot(*(centres[:, None, :] - route[None, :, :]).transpose(2, 0, 1)), axis=1)
+    expected = np.where(nearest > params.keep_route_m, params.keep_route_w, 0.0).reshape(grid.shape)
+    np.testing.assert_array_equal(costs, expected)
+    assert not keep_route_costs(grid, [[40.0, 0.0]], PLANNER).any()
+    assert not keep_route_costs(grid, path, PLANNER.model_copy(update={"keep_route_w": 0.0})).any()
+
+
+def test_a_route_round_the_other_side_of_a_post_is_kept_until_clearly_better() -> None:
+    # A post between the robot and the goal, the goal a little north of the line: A* alone goes
+    # round the north side. While the current path goes round the south, the plan keeps to the
+    # south; a current path far off any sensible route does not hold the plan.
+    grid = grid_of(walls(*box(1.6, 0.0, 0.3)))
+    goal = (3.2, 0.25)
+    costs = cell_costs(grid, ROBOT, GRID, Footprint(), PLANNER)
+    fresh = plan_step(grid, ROBOT, goal, None, PLANNER, P, costs)
+    assert fresh.path is not None and np.min(fresh.path[:, 1]) > -0.2  # north of the post
+    south = np.array([[0.1, -0.05], [0.8, -0.7], [1.6, -0.95], [2.4, -0.7], [3.2, 0.25]])
+    kept = plan_step(grid, ROBOT, goal, None, PLANNER, P, costs + keep_route_costs(grid, south, PLANNER))
+    assert kept.path is not None and np.max(kept.path[(kept.path[:, 0] > 1.3) & (kept.path[:, 0] < 1.9), 1]) < -0.3
+    detour = np.array([[0.1, -0.05], [0.1, -3.0], [3.2, -3.0], [3.2, 0.25]])
+    free = plan_step(grid, ROBOT, goal, None, PLANNER, P, costs + keep_route_costs(grid, detour, PLANNER))
+    assert free.path is not None and np.min(free.path[:, 1]) > -0.2

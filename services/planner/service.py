@@ -17,7 +17,7 @@ import numpy as np
 
 from services.planner.astar import path_blocked
 from services.planner.recovery import Recovery
-from services.planner.rolling import Source, cell_costs, plan_step
+from services.planner.rolling import Source, cell_costs, keep_route_costs, plan_step
 from shared.grid import OccupancyGrid
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -62,12 +62,12 @@ class PlannerNode:
         self.goal_id = -1
         self.recovery = Recovery(self.shell.params.planner)
 
-    def ahead_blocked(self, pose: Pose2D, grid: OccupancyGrid) -> bool:
-        """Whether the part of the current path still ahead of the robot runs into a blocked cell."""
+    def ahead(self, pose: Pose2D) -> np.ndarray:
+        """The part (K, 2) of the current path still ahead of the robot: from its point nearest to it."""
         assert self.path is not None
         points = np.array(self.path.points)
         nearest = int(np.argmin(np.hypot(points[:, 0] - pose.x, points[:, 1] - pose.y)))
-        return path_blocked(points[nearest:], grid, self.shell.params.grid.p_thresh)
+        return points[nearest:]
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")
@@ -120,11 +120,15 @@ class PlannerNode:
             return
         stale = now - self.planned_at >= params.planner.period_s - 1e-9
         changed = goal.goal_id != self.goal_id
-        blocked = self.path is not None and bool(self.path.points) and self.ahead_blocked(pose, grid)
+        current = self.ahead(pose) if self.path is not None and self.path.points else None
+        blocked = current is not None and path_blocked(current, grid, params.grid.p_thresh)
         if stale or changed or blocked or self.path is None or not self.path.points:
             self.shell.count("replans_blocked" if blocked and not stale else "replans")
             source = self.path.source if self.path is not None and self.path.points else None
             previous: Source | None = "goal" if source == "goal" else "graph" if source == "graph" else None
+            costs = cell_costs(grid, (pose.x, pose.y), params.grid, params.robot.footprint(), params.planner)
+            if current is not None and not changed:
+                costs = costs + keep_route_costs(grid, current, params.planner)
             result = plan_step(
                 grid,
                 (pose.x, pose.y),
@@ -132,7 +136,7 @@ class PlannerNode:
                 graph.route if graph else None,
                 params.planner,
                 params.grid.p_thresh,
-                cell_costs(grid, (pose.x, pose.y), params.grid, params.robot.footprint(), params.planner),
+                costs,
                 previous,
             )
             if result.path is None and not (changed or blocked) and self.path is not None and self.path.points:
