@@ -181,7 +181,7 @@ class PlannerParams(_Section):
     keep_route_w: float = Field(
         0.5, ge=0.0, description="step cost added to cells farther than keep_route_m from the current path"
     )
-    keep_route_m: float = Field(0.5, ge=0.0, description="...the corridor round the current path that costs nothing [m]")
+    keep_route_m: float = Field(0.5, ge=0.0, description="...the corridor round the current path, free of it [m]")
     recovery_after_s: float = Field(
         5.0, gt=0.0, description="recover when the robot has moved less than recovery_progress_m for this long [s]"
     )

@@ -3,8 +3,9 @@
 Checks every grid (10 Hz) and replans with ``plan_step`` once per ``planner.period_s`` (1 Hz),
 or at once when the goal changes, there is no path, or the current path runs into a cell the new
 grid shows blocked. Each replan for the same goal charges A* for leaving the corridor of the
-current path (``keep_route_costs``), so the route changes only for a clearly cheaper one. Between replans it republishes the current path, so every loop downstream
-always has a path of its tick. A republished path says "still valid on this grid", so a grid or
+current path (``keep_route_costs``), so the route changes only for a clearly cheaper one.
+Between replans it republishes the current path, so every loop downstream always has a path of
+its tick. A republished path says "still valid on this grid", so a grid or
 pose older than ``tracker.stale_after_s`` (a dead or frozen mapper, in real time) gives an empty
 path instead: the MPC must not drive on a map nobody is updating.
 """
