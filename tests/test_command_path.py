@@ -259,7 +259,17 @@ _SCANS = {  # kinds of scan a broken or masked sensor gives, from a good one
     "left masked": lambda points: points[points[:, 1] < 0.0],  # half the field of view: no returns
     "all max range": lambda points: 30.0 * points / np.linalg.norm(points, axis=1, keepdims=True).clip(1e-6),
     "all at the sensor": lambda points: np.tile([0.28, 0.0, 0.3], (len(points), 1)),  # zero-range no-returns
+    "walker": lambda points: np.vstack([points, _walker(time.monotonic())]),
 }
+
+
+def _walker(now: float) -> np.ndarray:
+    """A person 3 m ahead walking across at 0.6 m/s (from y = -2.4 to 2.4, then again)."""
+    y = -2.4 + 0.6 * (now % 8.0)
+    angle = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    return np.column_stack([3.0 + 0.25 * np.cos(angle), y + 0.25 * np.sin(angle), np.full(24, 0.8)])
+
+
 NAN_CLOUD = PointCloud.model_construct(
     header=Header(stamp=0.0), count=500, data=np.full((500, 3), np.nan, dtype="<f4").tobytes()
 )
@@ -422,6 +432,26 @@ def test_stale_future_or_replayed_commands_and_a_frozen_scan_never_pass_as_motio
     assert counts["stale_commands"] >= 20 and counts["unordered_cmd_raw"] >= 5 and counts["stale_stops"] >= 5
     back = _feed_stamped(session, keys, rng, 1.5, lambda now: [(now, 0.5)])
     assert passed(back + 0.5) == {0.5}, "fresh input again: commands pass again"
+
+
+def test_the_monitor_counts_the_moving_returns_it_tracks(
+    monitor: tuple[zenoh.Session, StackKeys, Bus, Path, dict[str, zenoh.LivelinessToken]],
+) -> None:
+    # A static scan has no movers; a person walking across it is tracked and counted in health
+    # (mover_scans: scans with any moving cluster, movers_seen: clusters summed over scans).
+    session, keys, bus, _, _ = monitor
+    rng = np.random.default_rng(4)
+
+    def counts() -> dict[str, int]:
+        assert _wait(lambda: bus.health.get("monitor") is not None, 3.0)
+        time.sleep(1.2)  # the next health report covers the feed
+        return bus.health["monitor"].counts
+
+    _feed(session, keys, rng, 2.0, "good")
+    assert counts().get("mover_scans", 0) == 0
+    _feed(session, keys, rng, 3.0, "walker")
+    after = counts()
+    assert after.get("mover_scans", 0) >= 5 and after.get("movers_seen", 0) >= after["mover_scans"]
 
 
 @pytest.mark.parametrize("kind", ["left masked", "all max range", "all at the sensor"])
