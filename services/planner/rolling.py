@@ -276,19 +276,21 @@ def keep_route_costs(grid: OccupancyGrid, path: ArrayLike, params: PlannerParams
     """Per-cell step cost (ny, nx) of leaving the current route: ``keep_route_w`` on cells whose
     centre is farther than ``keep_route_m`` from the part of ``path`` (K, 2) on the grid.
 
-    Route hysteresis: round a post or a cart, two routes often cost nearly the same, and which
-    one A* finds changed with every flicker of the grid; the robot turned from one side to the
-    other and back, and took 60 s to pass (E2 e2_dynamic on the perturbed plant, clutter). A new
-    route now wins only when it is cheaper by more than what its cells outside the old corridor
-    add. Zero everywhere when no point of the path is on the grid.
+    Route hysteresis: round a post, two routes often cost nearly the same, and which one A*
+    found changed with every flicker of the grid; the robot turned from one side to the other
+    and back until its time ran out (clutter-12 and clutter-22). A new route now wins only when
+    it is cheaper by more than what its cells outside the old corridor add. Zero everywhere
+    when ``keep_route_w`` is 0 or no point of the path is on the grid.
     """
+    if params.keep_route_w <= 0.0:
+        return np.zeros(grid.shape)
     points = np.asarray(path, dtype=np.float64).reshape(-1, 2)
     on_route = np.zeros(grid.shape, dtype=bool)
     for point in points[np.all(np.isfinite(points), axis=1)]:
         if grid.contains(point):
             ix, iy = grid.world_to_cell(point)
             on_route[iy, ix] = True
-    if params.keep_route_w <= 0.0 or not on_route.any():
+    if not on_route.any():
         return np.zeros(grid.shape)
     away = np.asarray(distance_transform_edt(~on_route), dtype=float) * grid.resolution
     return np.where(away > params.keep_route_m, params.keep_route_w, 0.0)
