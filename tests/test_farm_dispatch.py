@@ -94,6 +94,30 @@ def test_failed_attempts_retry_until_the_limit() -> None:
         Dispatcher(max_attempts=0)
 
 
+def test_a_failed_job_is_retried_on_another_slot_while_one_is_present() -> None:
+    # a SIGKILLed worker's dropped query fails its attempt while its token still shows its slot idle
+    d = Dispatcher()
+    d.add_slot(("doomed", 0))
+    d.add_slot(("survivor", 0))
+    d.submit(_job(0, "a"))
+    d.submit(_job(0, "b"))
+    lost, busy = d.assign()
+    assert lost.slot == ("doomed", 0)
+    assert d.fail(lost.attempt, "query dropped") is not None
+    assert d.assign() == [] and d.runnable_now == 0  # it waits for the busy survivor
+    d.submit(_job(1, "a"))
+    (other,) = d.assign()  # the idle slot takes work the failed job does not want
+    assert other.slot == ("doomed", 0) and other.job.key.trial == 1
+    d.complete(busy.attempt)
+    (retry,) = d.assign()
+    assert retry.job is lost.job and retry.slot == ("survivor", 0) and retry.job.attempts == 2
+    # where every present slot has failed it, the job runs again where it can
+    d.fail(retry.attempt, "boom")
+    d.complete(other.attempt)
+    (third,) = d.assign()
+    assert third.job is lost.job and third.job.attempts == 3 and third.slot == ("doomed", 0)
+
+
 def test_drop_trial_removes_queued_and_running_jobs_of_that_trial_only() -> None:
     d = Dispatcher()
     for trial, task in ((1, "a"), (2, "a"), (1, "b"), (1, "c")):

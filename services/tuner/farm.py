@@ -13,7 +13,9 @@ rules can be tested directly:
 * a slot whose token disappears (its worker was killed) gives its job back to the front of the
   queue, and a late answer of that attempt is ignored (the attempt is stale);
 * a failed attempt (error reply, stack failure, timeout) requeues the job until it has had
-  ``max_attempts`` attempts; then the job, and so its trial, has failed;
+  ``max_attempts`` attempts; then the job, and so its trial, has failed. The retry goes to a slot
+  it has not failed on while one is present, busy or idle: a SIGKILLed worker's dropped query
+  fails the attempt before its token vanishes, and its idle-looking slot must not take the job back;
 * a job may name workers that must not run it (``Job.exclude``: a re-run that checks a result
   goes to a different worker), and a *banned* worker (caught lying) gets no job at all: its
   slots are dropped, their jobs requeued, and its tokens ignored from then on.
@@ -117,6 +119,7 @@ class Job:
     attempts: int = 0  # hand-overs so far
     errors: list[str] = field(default_factory=list)
     exclude: frozenset[str] = frozenset()  # worker ids that must not run it (a check runs elsewhere)
+    failed_on: set[SlotId] = field(default_factory=set)  # slots it failed on; a retry prefers others
 
 
 @dataclass(frozen=True)
@@ -179,8 +182,15 @@ class Dispatcher:
         self._queue.append(job)
 
     def _runnable(self, slot: SlotId) -> Job | None:
-        """The oldest queued job that ``slot``'s worker may run."""
-        return next((job for job in self._queue if slot[0] not in job.exclude), None)
+        """The oldest queued job that ``slot`` may run."""
+        return next((job for job in self._queue if self._may_run(slot, job)), None)
+
+    def _may_run(self, slot: SlotId, job: Job) -> bool:
+        """``slot``'s worker is not excluded, and ``job`` has not failed there while another slot is
+        present (busy or idle) that the job has not failed on."""
+        if slot[0] in job.exclude:
+            return False
+        return slot not in job.failed_on or all(s in job.failed_on or s[0] in job.exclude for s in self._slots)
 
     def assign(self) -> list[Assignment]:
         """Pair idle slots with queued jobs, oldest job first; slots in sorted order (deterministic)."""
@@ -221,6 +231,7 @@ class Dispatcher:
             return None
         job = assignment.job
         job.errors.append(error)
+        job.failed_on.add(assignment.slot)
         if job.attempts >= self.max_attempts:
             return Failure(job, retried=False)
         self._queue.appendleft(job)
@@ -256,7 +267,7 @@ class Dispatcher:
     def runnable_now(self) -> int:
         """Queued jobs that an idle slot could take (0 right after :meth:`assign`)."""
         idle = [s for s, attempt in self._slots.items() if attempt is None]
-        return sum(any(s[0] not in job.exclude for s in idle) for job in self._queue)
+        return sum(any(self._may_run(s, job) for s in idle) for job in self._queue)
 
     def withdraw(self, job: Job) -> None:
         """Take a queued job out of the queue (it will not run)."""
