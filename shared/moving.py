@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -99,15 +100,31 @@ class MoverParams:
             raise ValueError(f"MoverParams.predict_max_s must be finite and >= 0, got {self.predict_max_s!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Cluster:
-    """One candidate cluster of a scan: its centroid [m], principal axis (unit) and whether it is a
-    line, and the indices of the scan's returns in it."""
+    """One candidate cluster of a scan: its centroid [m], its cells (one return per voxel) and the
+    indices of the scan's returns in it. Its shape (principal axis, whether it is a line) is worked
+    out on first use: most clusters are static, their centroids barely move, and never need it."""
 
     centroid: FloatArray  # (2,)
-    axis: FloatArray  # (2,) unit major axis
-    line: bool
+    cells: FloatArray  # (k, 2)
     members: NDArray[np.intp]
+
+    @cached_property
+    def _principal(self) -> tuple[FloatArray, FloatArray]:
+        """Eigenvalues (ascending) and unit eigenvectors (columns) of the cells' covariance."""
+        eigen, vectors = np.linalg.eigh(np.cov((self.cells - self.centroid).T) + 1e-12 * np.eye(2))
+        return eigen, vectors
+
+    @property
+    def axis(self) -> FloatArray:
+        """The unit major axis (2,)."""
+        return self._principal[1][:, 1]
+
+    def line(self, ratio: float) -> bool:
+        """Whether the major axis's std is more than ``ratio`` times the minor's (a wall fragment)."""
+        eigen = self._principal[0]
+        return bool(eigen[1] > ratio**2 * max(eigen[0], 1e-12))
 
 
 @dataclass(frozen=True)
@@ -191,25 +208,21 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seeds), len(seeds)))
     _, labels = connected_components(graph, directed=False)
-    order = np.argsort(labels, kind="stable")
-    bounds = np.flatnonzero(np.diff(labels[order])) + 1
-    found: list[Cluster] = []
+    order = np.argsort(labels, kind="stable")  # cells by cluster (labels run 0, 1, ...), in index order
+    cell_starts = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+    ordered = seeds[order]
+    low = np.minimum.reduceat(ordered, cell_starts[:-1], axis=0)
+    high = np.maximum.reduceat(ordered, cell_starts[:-1], axis=0)
     point_label = labels[inverse]
     by_label = np.argsort(point_label, kind="stable")
     starts = np.searchsorted(point_label[by_label], np.arange(labels.max() + 2))
-    for group in np.split(order, bounds):
-        if len(group) < params.min_cells:
+    found: list[Cluster] = []
+    for label in np.flatnonzero(np.diff(cell_starts) >= params.min_cells):
+        if math.hypot(*(high[label] - low[label])) >= params.max_extent_m:
             continue
-        cell_xy = seeds[group]
-        low, high = cell_xy.min(axis=0), cell_xy.max(axis=0)
-        if math.hypot(*(high - low)) >= params.max_extent_m:
-            continue
-        centroid = cell_xy.mean(axis=0)
-        eigen, vectors = np.linalg.eigh(np.cov((cell_xy - centroid).T) + 1e-12 * np.eye(2))
-        line = bool(eigen[1] > params.line_ratio**2 * max(eigen[0], 1e-12))
-        label = labels[group[0]]
-        members = np.sort(by_label[starts[label] : starts[label + 1]])
-        found.append(Cluster(centroid, vectors[:, 1], line, members))
+        cell_xy = ordered[cell_starts[label] : cell_starts[label + 1]]
+        members = by_label[starts[label] : starts[label + 1]]  # ascending: the argsort is stable
+        found.append(Cluster(cell_xy.mean(axis=0), cell_xy, members))
     return found
 
 
@@ -338,13 +351,14 @@ class MoverTracker:
             return None
         centroids = np.array(track.centroids)
         stamps = np.array(track.stamps)
-        steps = np.diff(centroids, axis=0)
-        if cluster.line:  # only the motion across a straight cluster is observable
-            normal = np.array([-cluster.axis[1], cluster.axis[0]])
-            steps = (steps @ normal)[:, None] * normal[None, :]
         t = stamps - stamps.mean()
         v = (t @ (centroids - centroids.mean(axis=0))) / float(t @ t)  # least-squares slope
-        if cluster.line:
+        if math.hypot(*v) < prm.min_speed_mps * (1.0 - 1e-9):  # so is its part across a line: static
+            return None
+        steps = np.diff(centroids, axis=0)
+        if cluster.line(prm.line_ratio):  # only the motion across a straight cluster is observable
+            normal = np.array([-cluster.axis[1], cluster.axis[0]])
+            steps = (steps @ normal)[:, None] * normal[None, :]
             v = (v @ normal) * normal
         speed = float(np.hypot(*v))
         if not (prm.min_speed_mps <= speed <= prm.max_speed_mps):
