@@ -1,12 +1,13 @@
 """The service shell's one way with bad input, on a real mpc process through a real Zenoh router:
 malformed payloads are counted in health and logged once per stretch, an episode whose handler
 fails (params the MPC cannot be built with) is answered ``Ready(error=...)``, and the process
-keeps serving the next episode."""
+keeps serving the next episode. A stop whose close hangs is cut off."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ import tomli_w
 import zenoh
 
 from shared.params import StackParams
+from shared.runtime.service import CLOSE_LIMIT_S
 from shared.schemas import EpisodeStart, Health, Ready, StackKeys, decode, encode
 from tests.conftest import REPO, peer
 from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
@@ -115,3 +117,36 @@ def test_a_failing_episode_answers_ready_with_the_error_and_the_service_goes_on(
     assert answer(mpc, 3).error == ""
     assert newest_health(mpc).counts["episode_errors"] == 1
     assert mpc.process.poll() is None
+
+
+HANGING_CLOSE = """
+import logging, sys, time
+from shared.runtime.service import ServiceShell, parse_service_args, service_parser
+logging.basicConfig(level=logging.INFO, stream=sys.stderr)
+shell = ServiceShell("planner", parse_service_args(service_parser("planner", ""), sys.argv[1:]))
+shell.on_close(lambda: time.sleep(3600))  # a last word that never returns, as a hung zenoh teardown
+shell.run()
+"""
+
+
+def test_a_stop_whose_close_hangs_is_cut_off_with_every_stack_printed(
+    endpoint: str, router: zenoh.Session, tmp_path: Path
+) -> None:
+    log = tmp_path / "hang.log"
+    argv = [sys.executable, "-c", HANGING_CLOSE, "--namespace", "hangtest", "--connect", endpoint]
+    with log.open("wb") as out:
+        process = subprocess.Popen(argv, cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60.0
+        while "up under" not in log.read_text() and time.monotonic() < deadline:
+            assert process.poll() is None, log.read_text()
+            time.sleep(0.1)
+        process.terminate()
+        stopped = time.monotonic()
+        assert process.wait(CLOSE_LIMIT_S + 10.0) == 1
+        assert time.monotonic() - stopped >= CLOSE_LIMIT_S - 0.5  # it was given its time to close
+        assert "most recent call first" in log.read_text() and "<lambda>" in log.read_text()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()

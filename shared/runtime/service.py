@@ -30,7 +30,9 @@ everything that is not the algorithm:
   message, and a (re)started service asks for it once, so it need not wait for the next change.
 - Liveliness is declared last, in ``run``, when every subscriber and queryable is: a token means
   the service is reachable.
-- SIGINT/SIGTERM stop the loop; the session closes within the 2 s budget.
+- SIGINT/SIGTERM stop the loop; the session closes within the 2 s budget. A close that hangs
+  (zenoh's teardown has, now and then, past a test's 10 s) is cut off after ``CLOSE_LIMIT_S``:
+  faulthandler's watchdog, a C thread that needs no GIL, prints every thread's stack and exits 1.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import cProfile
+import faulthandler
 import logging
 import math
 import os
@@ -74,6 +77,7 @@ M = TypeVar("M", bound=Message)
 HEALTH_PERIOD_S = 1.0
 REPORT_EVERY_S = 10.0  # a recurring report (bad input on one key, a failing handler) is logged this often at most
 TICK_HISTORY = 64  # ticks of each input kept for lock-step lookups
+CLOSE_LIMIT_S = 5.0  # [s] a stop that has not closed the session by then is cut off (exit 1, stacks on stderr)
 
 
 @dataclass(frozen=True)
@@ -528,6 +532,8 @@ class ServiceShell:
         return callback
 
     def request_stop(self, *_: object) -> None:
+        if not self._stop.is_set():
+            faulthandler.dump_traceback_later(CLOSE_LIMIT_S, exit=True)  # cancelled once closed
         self._stop.set()
 
     @property
@@ -554,7 +560,7 @@ class ServiceShell:
             self.close()
 
     def close(self) -> None:
-        self._stop.set()
+        self.request_stop()
         for handler in self._close_handlers:
             try:
                 handler()
@@ -567,6 +573,7 @@ class ServiceShell:
             self.session.close()
         except Exception as error:  # closing twice or after a router loss is harmless
             self.log.debug("close: %s", error)
+        faulthandler.cancel_dump_traceback_later()
 
 
 def _stamp(message: Any) -> float:
