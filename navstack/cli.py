@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from navstack.errors import NoStackError, UsageError
+from navstack.eval_journal import JOURNAL_NAME
 from services.tuner.farm import FarmError
 from shared.geometry import parse_pose
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT
@@ -390,6 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-config", type=_existing_file, help="Zenoh JSON5 config of the farm link (with --connect)"
     )
     evaluate.add_argument("--log-dir", type=Path, default=Path("logs/eval"), help="local workers' logs")
+    evaluate.add_argument(
+        "--fresh",
+        action="store_true",
+        help=f"run every episode, also those in the journal OUT/{JOURNAL_NAME} (default: a stopped eval "
+        "resumes, running only the episodes the same code has not finished)",
+    )
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)

@@ -54,6 +54,7 @@ import zenoh
 
 from deploy.stack import free_loopback_endpoint
 from navstack.errors import UsageError
+from navstack.eval_journal import JOURNAL_NAME, Journal, code_fingerprint, episode_keys
 from navstack.eval_plan import (
     NOMINAL,
     PERTURBED,
@@ -99,12 +100,16 @@ class FarmRun(FarmClient):
         study: str,
         poll: Callable[[], object] = lambda: None,
         stream: Any = None,
+        journal: Journal | None = None,
+        done: dict[int, Outcome] | None = None,
     ) -> None:
         super().__init__(session, Dispatcher(), Progress(stream), poll)
         self.episodes = {e.index: e for e in episodes}
         self.sets = {s.name: (s.params.mpc.theta(), s.toml) for s in sets}
         self.study = study
-        self.outcomes: dict[int, Outcome] = {}
+        self.journal = journal
+        self.keys = episode_keys(episodes, sets)
+        self.outcomes: dict[int, Outcome] = dict(done or {})  # journaled ones are not run again
 
     def job_for(self, assignment: Assignment) -> tuple[TuningJob, float]:
         episode = self.episodes[assignment.job.key.trial]
@@ -132,6 +137,8 @@ class FarmRun(FarmClient):
 
     def _done(self, outcome: Outcome) -> None:
         self.outcomes[outcome.episode.index] = outcome
+        if self.journal is not None:
+            self.journal.add(self.keys[outcome.episode.index], outcome)
         e, r = outcome.episode, outcome.result
         if r is None:
             verdict = f"NOT RUN ({outcome.error})"
@@ -157,7 +164,8 @@ class FarmRun(FarmClient):
     def run(self) -> list[Outcome]:
         """Until every episode has an outcome; a :class:`UsageError` when no slot shows up."""
         for index, episode in self.episodes.items():
-            self.dispatcher.submit(Job(JobKey(index, episode.world_ref, episode.task)))
+            if index not in self.outcomes:
+                self.dispatcher.submit(Job(JobKey(index, episode.world_ref, episode.task)))
         started = last_slot = time.monotonic()
         try:
             while len(self.outcomes) < len(self.episodes):
@@ -297,6 +305,36 @@ def _check_study(study: str, storage: str) -> None:
         raise UsageError(f"no study {study!r} in {storage}")
 
 
+def _run_on_farm(
+    args: argparse.Namespace,
+    episodes: Sequence[Episode],
+    sets: Sequence[ParamsSet],
+    study: str,
+    journal: Journal,
+    done: dict[int, Outcome],
+) -> list[Outcome]:
+    """The episodes not ``done`` through the farm (``--connect``'s, or local workers'), journaled."""
+    endpoint = args.connect or free_loopback_endpoint()
+    try:
+        session = open_farm_session_at(endpoint, serve=not args.connect, config_file=args.zenoh_config)
+    except FarmError as error:
+        raise UsageError(str(error)) from None
+    workers = None
+    if not args.connect:
+        workers = local_workers(args.workers, endpoint, 1, None, args.log_dir)
+        workers.start()
+    poll = workers.poll if workers else lambda: None
+    run = FarmRun(session, episodes, sets, study, poll=poll, journal=journal, done=done)
+    previous = signal.signal(signal.SIGTERM, lambda *_: run.stop.set())
+    try:
+        return run.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if workers is not None:
+            workers.stop()
+        session.close()
+
+
 def eval_command(args: argparse.Namespace) -> int:
     """``navstack eval``: run the episodes, write results.json, report.md and the figures."""
     sets = parse_params_sets(args.params)
@@ -313,26 +351,19 @@ def eval_command(args: argparse.Namespace) -> int:
     command = shlex.join(["navstack", *args.argv])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-
-    endpoint = args.connect or free_loopback_endpoint()
-    try:
-        session = open_farm_session_at(endpoint, serve=not args.connect, config_file=args.zenoh_config)
-    except FarmError as error:
-        raise UsageError(str(error)) from None
-    workers = None
-    if not args.connect:
-        workers = local_workers(args.workers, endpoint, 1, None, args.log_dir)
-        workers.start()
-    run = FarmRun(session, episodes, sets, f"eval:{out.name}", poll=workers.poll if workers else lambda: None)
-    previous = signal.signal(signal.SIGTERM, lambda *_: run.stop.set())
+    journal = Journal(out / JOURNAL_NAME, code_fingerprint())
+    if args.fresh:
+        journal.start_afresh()
+        done = {}
+    else:
+        done = journal.load(episodes, episode_keys(episodes, sets))
+    if done:
+        print(f"resuming: {len(done)} of {len(episodes)} episodes from {journal.path}", file=sys.stderr)
     started = time.monotonic()
-    try:
-        outcomes = run.run()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if workers is not None:
-            workers.stop()
-        session.close()
+    if len(done) == len(episodes):
+        outcomes = [done[i] for i in sorted(done)]
+    else:
+        outcomes = _run_on_farm(args, episodes, sets, f"eval:{out.name}", journal, done)
     config = {
         "command": command,
         "worlds": [c.name for c in worlds],

@@ -101,14 +101,7 @@ def test_tiny_eval_through_the_farm(tmp_path: Path, other_params: Path) -> None:
         "--log-dir",
         str(tmp_path / "logs"),
     ]
-    run = subprocess.run(
-        [sys.executable, "-m", "navstack.cli", *argv],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=240,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+    run = _navstack(argv)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "eval 4/4 episodes" in run.stderr  # the progress line
 
@@ -166,3 +159,27 @@ def test_tiny_eval_through_the_farm(tmp_path: Path, other_params: Path) -> None:
         assert png in report
     assert "No sensitivity chart" in report  # three trials are too few for the GP
     assert np.isfinite(results["config"]["wall_s"])
+
+    # stopped after two episodes: run again, it runs the other two only, with the same results
+    journal = out / "episodes.jsonl"
+    lines = journal.read_text().splitlines()
+    assert len(lines) == 5  # the code's fingerprint, then the four episodes
+    journal.write_text("\n".join(lines[:3]) + "\n")
+    again = _navstack(argv)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming: 2 of 4 episodes" in again.stderr and again.stderr.count("wall ") == 2
+    redone = json.loads((out / "results.json").read_text())["episodes"]
+    assert [(e["trajectory_digest"], e["command_digest"]) for e in redone] == [
+        (e["trajectory_digest"], e["command_digest"]) for e in episodes
+    ]
+
+
+def _navstack(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "navstack.cli", *argv],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )

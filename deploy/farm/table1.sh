@@ -16,7 +16,8 @@
 #   2. navstack tune report: best_params.toml of the study on the IPOPT baseline -> TUNED.
 #   3. navstack eval: baseline and tuned on E1, E2, E3 (suite all), the clutter evaluation seeds
 #      0-99 and E2 under the perturbed plant, 3 seeds each, with the study's convergence and
-#      sensitivity. Not resumable: it runs all its episodes again (lock-step: the same results).
+#      sensitivity. Resumable: episodes finished by the same code are in OUT/episodes.jsonl and
+#      do not run again (lock-step: a re-run would give the same result).
 #
 # Environment: SLOTS (default 2), WORKERS (evaluation workers, default 2), NICE (default 10),
 # STORAGE (default the study file in reports/table1), OUT (default reports/table1), TUNED (default
