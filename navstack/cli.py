@@ -371,6 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--worlds", default="E1,E2,E3", help="comma-separated worlds (default E1,E2,E3)")
     evaluate.add_argument("--suite", default="all", help="task suite of every world (default all)")
     evaluate.add_argument("--repeats", type=_slot_count, default=1, help="seeds per task: seed, seed+1, ...")
+    evaluate.add_argument(
+        "--family-repeats",
+        type=_slot_count,
+        help="seeds per task in a family of generated worlds such as clutter (default --repeats: its "
+        "worlds already vary what seeds would)",
+    )
     evaluate.add_argument("--seed", type=_positive_int, default=0, help="first episode seed (default 0)")
     evaluate.add_argument("--out", type=Path, required=True, help="report folder (results.json, report.md, PNGs)")
     evaluate.add_argument(

@@ -122,11 +122,14 @@ def plan_episodes(
     seeds: Sequence[int],
     perturbed: Column | None,
     trace_world: str | None,
+    family_seeds: Sequence[int] | None = None,
 ) -> list[Episode]:
     """Every (world, task, seed, params set) nominal, then the perturbed world's; traces of the first seed.
 
-    Trajectories are recorded on ``trace_world`` (nominal) and the perturbed world, first seed
-    only: they feed the trajectory figures and cost a few hundred kB per episode.
+    A family's worlds (clutter) run with ``family_seeds`` (default ``seeds``): a hundred generated
+    worlds already vary what one world's seeds would. Trajectories are recorded on ``trace_world``
+    (nominal) and the perturbed world, first seed only: they feed the trajectory figures and cost
+    a few hundred kB per episode.
     """
     runs = [(NOMINAL, column) for column in worlds]
     if perturbed is not None:
@@ -134,7 +137,7 @@ def plan_episodes(
     episodes: list[Episode] = []
     for plant, column in runs:
         for ref, world, task in column.runs:
-            for seed in seeds:
+            for seed in family_seeds if column.family and family_seeds is not None else seeds:
                 for params_set in sets:
                     trace = seed == seeds[0] and (plant == PERTURBED or column.name == trace_world)
                     episodes.append(

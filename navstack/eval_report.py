@@ -631,6 +631,14 @@ def score_terms(terms: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def _family_seeds(config: dict[str, Any]) -> str:
+    """`` (clutter: seed 0)`` where a family ran other seeds than the single worlds."""
+    families, seeds = config.get("families") or [], config.get("family_seeds")
+    if not families or seeds is None or seeds == config["seeds"]:
+        return ""
+    return f" ({', '.join(families)}: seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+
+
 def write_report(
     out: Path,
     results: dict[str, Any],
@@ -673,7 +681,7 @@ def write_report(
         "```",
         "",
         f"Worlds {', '.join(config['worlds'])}, suite `{config['suite']}`, "
-        f"seeds {', '.join(map(str, config['seeds']))}; "
+        f"seeds {', '.join(map(str, config['seeds']))}{_family_seeds(config)}; "
         f"params files: {', '.join(f'{n} = `{p}`' for n, p in config['params_files'].items())}; "
         f"farm: {config['farm']}; {len(results['episodes'])} episodes in "
         f"{config['wall_s'] / 60.0:.1f} min of wall clock.",

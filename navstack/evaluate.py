@@ -345,9 +345,10 @@ def eval_command(args: argparse.Namespace) -> int:
     if args.study:
         _check_study(args.study, args.storage)
     seeds = [args.seed + k for k in range(args.repeats)]
+    family_seeds = seeds if args.family_repeats is None else [args.seed + k for k in range(args.family_repeats)]
     singles = [c.name for c in worlds if not c.family]
     trace_world = "E3" if "E3" in singles else (singles[-1] if singles else None)  # families: no figures
-    episodes = plan_episodes(sets, worlds, seeds, perturbed, trace_world)
+    episodes = plan_episodes(sets, worlds, seeds, perturbed, trace_world, family_seeds)
     command = shlex.join(["navstack", *args.argv])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -370,6 +371,7 @@ def eval_command(args: argparse.Namespace) -> int:
         "families": [c.name for c in worlds if c.family],
         "suite": args.suite,
         "seeds": seeds,
+        "family_seeds": family_seeds,
         "params_files": {s.name: str(s.path) for s in sets},
         "perturbed_world": perturbed.name if perturbed else None,
         "trajectory_world": trace_world,

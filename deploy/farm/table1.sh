@@ -14,15 +14,16 @@
 #      one host two honest slots' runs of an episode have been seen to differ in the last bits of
 #      the path length and, once, in the commands, which fails the trial (deploy/farm/README.md).
 #   2. navstack tune report: best_params.toml of the study on the IPOPT baseline -> TUNED.
-#   3. navstack eval: baseline and tuned on E1, E2, E3 (suite all), the clutter evaluation seeds
-#      0-99 and E2 under the perturbed plant, 3 seeds each, with the study's convergence and
+#   3. navstack eval: baseline and tuned on E1, E2, E3 (suite all) and E2 under the perturbed
+#      plant, 3 seeds each, and the clutter evaluation worlds 0-99, 1 seed each (a hundred worlds
+#      already vary what seeds would; FAMILY_REPEATS), with the study's convergence and
 #      sensitivity. Resumable: episodes finished by the same code are in OUT/episodes.jsonl and
 #      do not run again (lock-step: a re-run would give the same result).
 #
 # Environment: SLOTS (default 2), WORKERS (evaluation workers, default 2), NICE (default 10),
 # STORAGE (default the study file in reports/table1), OUT (default reports/table1), TUNED (default
 # params/tuned.toml), STUDY (default table1v2), TRIALS (default 120), WORLDS (default
-# E1,E2,E3,clutter), SUITE (default all), REPEATS (default 3), STEPS (default "tune report eval":
+# E1,E2,E3,clutter), SUITE (default all), REPEATS (default 3), FAMILY_REPEATS (default 1), STEPS (default "tune report eval":
 # the steps to run). A small trial of the whole chain: TRIALS=3 WORLDS=E2,clutter SUITE=smoke with
 # STUDY, STORAGE, OUT and TUNED of its own.
 set -euo pipefail
@@ -39,6 +40,7 @@ TRIALS=${TRIALS:-120}
 WORLDS=${WORLDS:-E1,E2,E3,clutter}
 SUITE=${SUITE:-all}
 REPEATS=${REPEATS:-3}
+FAMILY_REPEATS=${FAMILY_REPEATS:-1}
 STEPS=${STEPS:-tune report eval}
 NAVSTACK=(nice -n "$NICE" python3 -m navstack.cli)
 
@@ -62,6 +64,6 @@ fi
 
 if step eval; then
     "${NAVSTACK[@]}" eval --params baseline=params/baseline.toml --params tuned="$TUNED" \
-        --worlds "$WORLDS" --suite "$SUITE" --perturbed E2 --repeats "$REPEATS" --study "$STUDY" --storage "$STORAGE" \
+        --worlds "$WORLDS" --suite "$SUITE" --perturbed E2 --repeats "$REPEATS" --family-repeats "$FAMILY_REPEATS" --study "$STUDY" --storage "$STORAGE" \
         --workers "$WORKERS" --out "$OUT" --log-dir runs/eval-logs
 fi
