@@ -7,6 +7,7 @@ import base64
 import json
 import math
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -98,29 +99,30 @@ def test_goal_wait_drives_the_live_sim_to_the_goal(live: str) -> None:
 
 
 def test_cancel_stops_the_robot_and_fails_the_waiting_goal(live: str) -> None:
+    # 10 m ahead along the south lane, and cancelled on the waiting command's own progress line:
+    # with 6 m and a fresh `navstack echo` process per poll, a slow host let the robot arrive first
     waiting = subprocess.Popen(
-        [sys.executable, "-m", "navstack.cli", "goal", "0,-8", "--wait", *PATIENT, "--zenoh-connect", live],
+        [sys.executable, "-m", "navstack.cli", "goal", "4,-8", "--wait", *PATIENT, "--zenoh-connect", live],
         cwd=REPO,
-        stdout=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        wait_for(
-            lambda: (
-                json.loads(navstack("echo", "odom/pose", "--count", "1", "--json", "--zenoh-connect", live).stdout)[
-                    "vx"
-                ]
-                > 0.2
-            ),
-            180.0,
-            "the robot to drive",
-        )
+        assert waiting.stderr is not None
+        deadline = time.monotonic() + 180.0
+        for line in waiting.stderr:  # "distance left D m  speed S m/s  T s" once a second
+            speed = re.search(r"speed\s+([0-9.]+) m/s", line)
+            if speed is not None and float(speed.group(1)) > 0.2:
+                break
+            assert time.monotonic() < deadline, "the robot did not drive"
+        else:
+            pytest.fail(f"navstack goal --wait ended before the robot drove (exit {waiting.wait()})")
         cancel = navstack("cancel", "--zenoh-connect", live)
         assert cancel.returncode == 0, cancel.stdout + cancel.stderr
         assert "stopped" in cancel.stdout
-        _, err = waiting.communicate(timeout=120)
-        assert waiting.returncode == 1 and "goal cancelled" in err
+        assert waiting.wait(120) == 1
+        assert "goal cancelled" in waiting.stderr.read()
     finally:
         waiting.kill()
         waiting.wait()
