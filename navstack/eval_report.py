@@ -639,6 +639,12 @@ def _family_seeds(config: dict[str, Any]) -> str:
     return f" ({', '.join(families)}: seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
 
 
+def _journaled(config: dict[str, Any]) -> str:
+    """`` (K of them ran before, taken from the journal)`` for a resumed evaluation."""
+    journaled = config.get("journaled") or 0
+    return f" ({journaled} of them ran before, taken from the journal)" if journaled else ""
+
+
 def write_report(
     out: Path,
     results: dict[str, Any],
@@ -684,7 +690,7 @@ def write_report(
         f"seeds {', '.join(map(str, config['seeds']))}{_family_seeds(config)}; "
         f"params files: {', '.join(f'{n} = `{p}`' for n, p in config['params_files'].items())}; "
         f"farm: {config['farm']}; {len(results['episodes'])} episodes in "
-        f"{config['wall_s'] / 60.0:.1f} min of wall clock.",
+        f"{config['wall_s'] / 60.0:.1f} min of wall clock{_journaled(config)}.",
         "",
         "## Table I",
         "",

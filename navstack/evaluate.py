@@ -378,7 +378,8 @@ def eval_command(args: argparse.Namespace) -> int:
         "farm": args.connect or f"{args.workers} local worker(s)",
         "study": args.study,
         "storage": args.storage if args.study else None,
-        "wall_s": time.monotonic() - started,
+        "wall_s": time.monotonic() - started,  # of this run: journaled episodes took theirs before
+        "journaled": len(done),
     }
     results = build_results(sets, [c.name for c in worlds], outcomes, perturbed.name if perturbed else None, config)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")

@@ -168,6 +168,7 @@ def test_tiny_eval_through_the_farm(tmp_path: Path, other_params: Path) -> None:
     again = _navstack(argv)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming: 2 of 4 episodes" in again.stderr and again.stderr.count("wall ") == 2
+    assert "(2 of them ran before, taken from the journal)" in (out / "report.md").read_text()
     redone = json.loads((out / "results.json").read_text())["episodes"]
     assert [(e["trajectory_digest"], e["command_digest"]) for e in redone] == [
         (e["trajectory_digest"], e["command_digest"]) for e in episodes
