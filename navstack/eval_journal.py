@@ -47,13 +47,15 @@ def episode_keys(episodes: Sequence[Episode], sets: Sequence[ParamsSet]) -> dict
 
 
 class Journal:
-    """``OUT/episodes.jsonl`` of one code fingerprint: read back on start, appended to as episodes end."""
+    """``OUT/episodes.jsonl`` of one code fingerprint: read back on start, appended to as episodes
+    end. ``keys``: each planned episode's identity by index (``episode_keys``)."""
 
-    def __init__(self, path: Path, fingerprint: str) -> None:
+    def __init__(self, path: Path, fingerprint: str, keys: dict[int, str]) -> None:
         self.path = path
         self.fingerprint = fingerprint
+        self.keys = keys
 
-    def load(self, episodes: Sequence[Episode], keys: dict[int, str]) -> dict[int, Outcome]:
+    def load(self, episodes: Sequence[Episode]) -> dict[int, Outcome]:
         """The outcomes already journaled for ``episodes`` (by index). A missing journal, or one of
         other code (then moved aside to ``*.old``), gives none, and a fresh journal is begun."""
         lines = self.path.read_text().splitlines() if self.path.exists() else []
@@ -65,7 +67,7 @@ class Journal:
             return {}
         by_key: dict[str, list[Episode]] = {}
         for episode in episodes:
-            by_key.setdefault(keys[episode.index], []).append(episode)
+            by_key.setdefault(self.keys[episode.index], []).append(episode)
         found: dict[int, Outcome] = {}
         for line in lines[1:]:
             entry = _parse(line)
@@ -90,12 +92,12 @@ class Journal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.path.write_text(json.dumps({"code": self.fingerprint}) + "\n")
 
-    def add(self, key: str, outcome: Outcome) -> None:
+    def add(self, outcome: Outcome) -> None:
         """Append a finished episode (one with a result); flushed at once, a kill may come any time."""
         if outcome.result is None:
             return
         entry = {
-            "key": key,
+            "key": self.keys[outcome.episode.index],
             "worker": outcome.worker,
             "attempts": outcome.attempts,
             "result": outcome.result.model_dump(mode="json"),

@@ -108,7 +108,6 @@ class FarmRun(FarmClient):
         self.sets = {s.name: (s.params.mpc.theta(), s.toml) for s in sets}
         self.study = study
         self.journal = journal
-        self.keys = episode_keys(episodes, sets)
         self.outcomes: dict[int, Outcome] = dict(done or {})  # journaled ones are not run again
 
     def job_for(self, assignment: Assignment) -> tuple[TuningJob, float]:
@@ -138,7 +137,7 @@ class FarmRun(FarmClient):
     def _done(self, outcome: Outcome) -> None:
         self.outcomes[outcome.episode.index] = outcome
         if self.journal is not None:
-            self.journal.add(self.keys[outcome.episode.index], outcome)
+            self.journal.add(outcome)
         e, r = outcome.episode, outcome.result
         if r is None:
             verdict = f"NOT RUN ({outcome.error})"
@@ -352,12 +351,12 @@ def eval_command(args: argparse.Namespace) -> int:
     command = shlex.join(["navstack", *args.argv])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    journal = Journal(out / JOURNAL_NAME, code_fingerprint())
+    journal = Journal(out / JOURNAL_NAME, code_fingerprint(), episode_keys(episodes, sets))
     if args.fresh:
         journal.start_afresh()
         done = {}
     else:
-        done = journal.load(episodes, episode_keys(episodes, sets))
+        done = journal.load(episodes)
     if done:
         print(f"resuming: {len(done)} of {len(episodes)} episodes from {journal.path}", file=sys.stderr)
     started = time.monotonic()

@@ -192,6 +192,13 @@ def sensor_position(pose: ArrayLike) -> FloatArray:
     return np.array([x + math.cos(yaw) * dx - math.sin(yaw) * dy, y + math.sin(yaw) * dx + math.cos(yaw) * dy])
 
 
+def _by_label(labels: NDArray[np.intp], count: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Indices grouped by label 0..count-1, each group in ascending order (a stable sort), and
+    where each group starts (count + 1 bounds)."""
+    order = np.argsort(labels, kind="stable")
+    return order, np.searchsorted(labels[order], np.arange(count + 1))
+
+
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
     points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
@@ -208,14 +215,12 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seeds), len(seeds)))
     _, labels = connected_components(graph, directed=False)
-    order = np.argsort(labels, kind="stable")  # cells by cluster (labels run 0, 1, ...), in index order
-    cell_starts = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+    count = int(labels.max()) + 1
+    order, cell_starts = _by_label(labels, count)  # cells by cluster
     ordered = seeds[order]
     low = np.minimum.reduceat(ordered, cell_starts[:-1], axis=0)
     high = np.maximum.reduceat(ordered, cell_starts[:-1], axis=0)
-    point_label = labels[inverse]
-    by_label = np.argsort(point_label, kind="stable")
-    starts = np.searchsorted(point_label[by_label], np.arange(labels.max() + 2))
+    by_label, starts = _by_label(labels[inverse], count)  # the returns by cluster
     found: list[Cluster] = []
     for label in np.flatnonzero(np.diff(cell_starts) >= params.min_cells):
         if math.hypot(*(high[label] - low[label])) >= params.max_extent_m:

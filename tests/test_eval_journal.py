@@ -28,25 +28,25 @@ def test_finished_episodes_come_back_for_the_same_code_and_episode_only(tmp_path
     episodes, path = _episodes(), tmp_path / "episodes.jsonl"
     keys = episode_keys(episodes, SETS)
     assert len(set(keys.values())) == 4  # the sets differ in theta only, and that tells them apart
-    journal = Journal(path, "code-a")
-    assert journal.load(episodes, keys) == {}
+    journal = Journal(path, "code-a", keys)
+    assert journal.load(episodes) == {}
     results = {e.index: successful_result(e.task, "E2", path_length_m=5.0 + e.index) for e in episodes}
-    journal.add(keys[0], Outcome(episodes[0], results[0], worker="w/0", attempts=2))
-    journal.add(keys[1], Outcome(episodes[1], None, error="4 attempts"))  # not run: tried again on resume
-    journal.add(keys[2], Outcome(episodes[2], results[2], worker="w/1", attempts=1))
+    journal.add(Outcome(episodes[0], results[0], worker="w/0", attempts=2))
+    journal.add(Outcome(episodes[1], None, error="4 attempts"))  # not run: tried again on resume
+    journal.add(Outcome(episodes[2], results[2], worker="w/1", attempts=1))
     with path.open("a") as cut:
         cut.write('{"key": "[\\"abc')  # a kill in the middle of a line
 
-    back = Journal(path, "code-a").load(episodes, keys)
+    back = Journal(path, "code-a", keys).load(episodes)
     assert sorted(back) == [0, 2]
     assert back[0].result == results[0] and (back[0].worker, back[0].attempts) == ("w/0", 2)
     assert back[2].episode is episodes[2] and back[2].result == results[2]
 
     # other code: the journal is set aside whole and a fresh one begun
-    assert Journal(path, "code-b").load(episodes, keys) == {}
+    assert Journal(path, "code-b", keys).load(episodes) == {}
     assert len(path.read_text().splitlines()) == 1
     assert len((tmp_path / "episodes.jsonl.old").read_text().splitlines()) == 4
-    assert Journal(path, "code-a").load(episodes, keys) == {}
+    assert Journal(path, "code-a", keys).load(episodes) == {}
 
 
 def test_the_code_fingerprint_follows_every_source_of_the_stack(tmp_path: Path) -> None:
