@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.special import ndtr
 
+import shared.grid
 from services.mapper.grid import RecentReturns, build_grid, densify, nearest_return_distance
 from services.planner.astar import astar
 from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, occupancy_from_distance, visible_cells
@@ -327,7 +328,10 @@ def brute_force_visible(grid: OccupancyGrid, origin: tuple[float, float]) -> np.
 
 
 @pytest.mark.parametrize("resolution", [0.25, 0.1])
-def test_visible_cells_equals_a_ray_per_cell(resolution: float) -> None:
+@pytest.mark.parametrize("chunk", [1, 7, shared.grid.VISIBILITY_CHUNK])
+def test_visible_cells_equals_a_ray_per_cell(resolution: float, chunk: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same mask however many samples are judged at once (rays leave when decided)."""
+    monkeypatch.setattr(shared.grid, "VISIBILITY_CHUNK", chunk)
     rng = np.random.default_rng(7)
     n = round(4.0 / resolution)
     for _ in range(3):
