@@ -106,8 +106,9 @@ def densify(
     lengths = distance[rows, cols + 1]
     t = np.arange(1, math.ceil(reach / step))[None, :] * (step / lengths[:, None])  # (pairs, S) along each segment
     inside = t < 1.0
-    filled = a[:, None, :] + t[..., None] * (b - a)[:, None, :]
-    return np.vstack([points_xy, filled[inside]])
+    pair, _ = np.nonzero(inside)  # only the points inside their segment are made, pair by pair in order
+    filled = a[pair] + t[inside][:, None] * (b - a)[pair]
+    return np.vstack([points_xy, filled])
 
 
 class RecentReturns:
