@@ -28,7 +28,7 @@ def bench(args: argparse.Namespace) -> int:
             raise UsageError(str(error)) from None
         figures = bench_grid(world.name, scripted_scans(world))
     elif args.bench == "stack":
-        figures = bench_stack(args.world, args.suite, args.solver, args.params)
+        figures = bench_stack(args.world, args.suite, args.solver, args.params, log_dir=args.log_dir)
         print(print_summary(figures), file=sys.stderr)
     elif args.bench == "foxglove":
         figures = bench_foxglove(args.world, args.task, args.rounds)

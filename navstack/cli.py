@@ -422,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench_stack.add_argument("--solver", choices=("ipopt", "rti"), help="MPC solver (default: the params file's)")
     bench_stack.add_argument("--params", type=_existing_file, help="stack params TOML (default params/baseline.toml)")
     bench_stack.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    bench_stack.add_argument(
+        "--log-dir", type=Path, default=Path("logs"), help="LOG_DIR/bench/<start>-<pid>/<service>.log"
+    )
     bench_fox = bench_sub.add_parser(
         "foxglove", help="a lock-step episode without, with a client-less server, recording"
     )

@@ -40,7 +40,14 @@ import numpy as np
 import tomli_w
 import zenoh
 
-from deploy.stack import AliveWatcher, free_loopback_endpoint, launch_variables, make_supervisor, wait_for_queryable
+from deploy.stack import (
+    AliveWatcher,
+    free_loopback_endpoint,
+    launch_variables,
+    make_supervisor,
+    run_log_dir,
+    wait_for_queryable,
+)
 from deploy.supervisor import Supervisor
 from navstack.errors import UsageError
 from navstack.mission import episode_timeout_s, params_toml, request_episode
@@ -217,7 +224,11 @@ def bench_stack(
     solver: str | None = None,
     params_file: Path | None = None,
     seed: int = 0,
+    log_dir: Path = Path("logs"),
 ) -> dict[str, Any]:
+    """The figures of one suite (module docstring). The services log to
+    ``log_dir/bench/<start>-<pid>/`` (as ``navstack run``'s do), kept so that a stalled or failed
+    episode can be looked into; the figures name the folder (``logs``)."""
     try:
         world = load_world(world_ref)
         tasks = world.suite(suite)
@@ -229,17 +240,20 @@ def bench_stack(
     keys = StackKeys(NAMESPACE)
     listen = free_loopback_endpoint()
     load_before = os.getloadavg()
+    logs = run_log_dir(log_dir, NAMESPACE)
     with tempfile.TemporaryDirectory(prefix="navstack-bench-stack-") as tmp:
         params_path = Path(tmp) / "params.toml"
         params_path.write_text(tomli_w.dumps(params.model_dump()))  # the services build this NLP at start
         variables = launch_variables(keys.namespace, listen, params_path, False, world_ref)
-        supervisor = make_supervisor("sim", variables, Path(tmp) / "logs")
+        supervisor = make_supervisor("sim", variables, logs)
         supervisor.start()
         session = monitor_session(listen)
         try:
             missing = AliveWatcher(session, keys).wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
             if missing or not wait_for_queryable(session, keys.episode_run, STARTUP_TIMEOUT_S):
-                raise UsageError(f"services not up after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))}")
+                raise UsageError(
+                    f"services not up after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))} (logs in {logs})"
+                )
             recorder = StampRecorder(session, keys)
             graph = stage_graph(params)
             episodes: list[dict[str, Any]] = []
@@ -294,6 +308,7 @@ def bench_stack(
         "bench_cpu_ms_per_sim_s": round(own_cpu * 1e3 / sim_s, 2),
         "tick_ms": {stage: _stats([s[stage] for s in splits], len(splits)) for stage in (*STAGES, "total")},
         "ticks_timed": len(splits),
+        "logs": str(logs),
         "load_average": {"before": [round(v, 2) for v in load_before], "after": [round(v, 2) for v in os.getloadavg()]},
         "episodes": episodes,
     }
@@ -311,4 +326,8 @@ def print_summary(figures: dict[str, Any]) -> str:
             f"{stage} {s['mean']:.2f}/{s['median']:.2f}/{s['p90']:.2f}" for stage, s in figures["tick_ms"].items()
         ),
     ]
+    failed = [f"{e['task']} ({e['stack_failure'] or 'no success'})" for e in figures["episodes"] if not e["success"]]
+    if failed:
+        lines.append(f"not successful: {', '.join(failed)}")
+    lines.append(f"logs in {figures['logs']}")
     return "\n".join(lines)

@@ -1,8 +1,13 @@
-"""navstack bench stack: the tick's critical path from message stamps, and the stamps on the wire."""
+"""navstack bench stack: the tick's critical path from message stamps, the stamps on the wire, and one real
+run of the command (its JSON fields and its kept logs)."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -92,3 +97,27 @@ def test_process_cpu_of_this_process() -> None:
     second = process_cpu_s(os.getpid())
     assert second is not None and second >= first
     assert process_cpu_s(2**22 + 12345) is None  # no such process
+
+
+def test_bench_stack_runs_the_real_stack_and_keeps_its_logs(tmp_path: Path) -> None:
+    """The smoke suite through the real processes: the JSON fields users read (issue 17), every
+    service's CPU, the digests of the episode, and the services' logs kept under --log-dir."""
+    out = tmp_path / "bench.json"
+    argv = [sys.executable, "-m", "navstack.cli", "bench", "stack", "--world", "E2", "--suite", "smoke"]
+    argv += ["--solver", "rti", "--json", str(out), "--log-dir", str(tmp_path / "logs")]
+    run = subprocess.run(argv, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-2000:]
+    figures = json.loads(out.read_text())
+    assert figures["solver"] == "rti" and figures["tasks"] == 1
+    assert figures["rtf"] > 0 and figures["sim_s_per_cpu_s"] > 0
+    services = {"sim", "odom_bridge", "mapper", "planner", "mpc", "tracker", "monitor", "router"}
+    assert services <= set(figures["cpu_ms_per_sim_s"])
+    assert set(figures["tick_ms"]) == {*STAGES, "total"}
+    assert all({"median", "p90"} <= set(stage) for stage in figures["tick_ms"].values())
+    (episode,) = figures["episodes"]
+    assert episode["success"] and not episode["stack_failure"]
+    assert len(episode["trajectory_digest"]) == 64 and len(episode["command_digest"]) == 64
+    logs = Path(figures["logs"])
+    assert logs.parent == tmp_path / "logs" / "bench"
+    assert {f"{name}.log" for name in services} <= {p.name for p in logs.iterdir()}
+    assert f"logs in {logs}" in run.stderr
