@@ -98,9 +98,9 @@ class FarmRun(FarmClient):
         episodes: Sequence[Episode],
         sets: Sequence[ParamsSet],
         study: str,
+        journal: Journal,
         poll: Callable[[], object] = lambda: None,
         stream: Any = None,
-        journal: Journal | None = None,
         done: dict[int, Outcome] | None = None,
     ) -> None:
         super().__init__(session, Dispatcher(), Progress(stream), poll)
@@ -136,8 +136,7 @@ class FarmRun(FarmClient):
 
     def _done(self, outcome: Outcome) -> None:
         self.outcomes[outcome.episode.index] = outcome
-        if self.journal is not None:
-            self.journal.add(outcome)
+        self.journal.add(outcome)
         e, r = outcome.episode, outcome.result
         if r is None:
             verdict = f"NOT RUN ({outcome.error})"
@@ -323,7 +322,7 @@ def _run_on_farm(
         workers = local_workers(args.workers, endpoint, 1, None, args.log_dir)
         workers.start()
     poll = workers.poll if workers else lambda: None
-    run = FarmRun(session, episodes, sets, study, poll=poll, journal=journal, done=done)
+    run = FarmRun(session, episodes, sets, study, journal, poll=poll, done=done)
     previous = signal.signal(signal.SIGTERM, lambda *_: run.stop.set())
     try:
         return run.run()
