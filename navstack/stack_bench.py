@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -227,8 +226,9 @@ def bench_stack(
     log_dir: Path = Path("logs"),
 ) -> dict[str, Any]:
     """The figures of one suite (module docstring). The services log to
-    ``log_dir/bench/<start>-<pid>/`` (as ``navstack run``'s do), kept so that a stalled or failed
-    episode can be looked into; the figures name the folder (``logs``)."""
+    ``log_dir/bench/<start>-<pid>/`` (as ``navstack run``'s do), beside the params file they ran,
+    kept so that a stalled or failed episode can be looked into; the figures name the folder
+    (``logs``)."""
     try:
         world = load_world(world_ref)
         tasks = world.suite(suite)
@@ -241,56 +241,56 @@ def bench_stack(
     listen = free_loopback_endpoint()
     load_before = os.getloadavg()
     logs = run_log_dir(log_dir, NAMESPACE)
-    with tempfile.TemporaryDirectory(prefix="navstack-bench-stack-") as tmp:
-        params_path = Path(tmp) / "params.toml"
-        params_path.write_text(tomli_w.dumps(params.model_dump()))  # the services build this NLP at start
-        variables = launch_variables(keys.namespace, listen, params_path, False, world_ref)
-        supervisor = make_supervisor("sim", variables, logs)
-        supervisor.start()
-        session = monitor_session(listen)
-        try:
-            missing = AliveWatcher(session, keys).wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
-            if missing or not wait_for_queryable(session, keys.episode_run, STARTUP_TIMEOUT_S):
-                raise UsageError(
-                    f"services not up after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))} (logs in {logs})"
-                )
-            recorder = StampRecorder(session, keys)
-            graph = stage_graph(params)
-            episodes: list[dict[str, Any]] = []
-            splits: list[dict[str, float]] = []
-            cpu: dict[str, float] = defaultdict(float)
-            own_cpu = 0.0
-            episode_no = 0
-            for task in tasks:
-                request = EpisodeRequest(world=world_ref, task=task.name, seed=seed, params_toml=params_toml(params))
-                before = cpu_by_process(supervisor)
-                own_before = sum(os.times()[:2])
-                wall0 = time.monotonic()
-                result = request_episode(session, keys, request, episode_timeout_s(task, False))
-                wall = time.monotonic() - wall0
-                own_cpu += sum(os.times()[:2]) - own_before
-                after = cpu_by_process(supervisor)
-                for name, (pid, used) in after.items():
-                    if name in before and before[name][0] == pid:
-                        cpu[name] += used - before[name][1]
-                episode_no = result.episode
-                time.sleep(0.05)  # the last stamps of the episode are on their way
-                splits.extend(critical_path(recorder.take(episode_no), graph))
-                episodes.append(
-                    {
-                        "task": task.name,
-                        "success": result.success,
-                        "stack_failure": result.stack_failure,
-                        "sim_s": result.elapsed_s,
-                        "wall_s": round(wall, 3),
-                        "rtf": round(result.elapsed_s / wall, 3) if wall > 0 else None,
-                        "trajectory_digest": result.trajectory_digest,
-                        "command_digest": result.command_digest,
-                    }
-                )
-        finally:
-            session.close()
-            supervisor.stop()
+    logs.mkdir(parents=True, exist_ok=True)
+    params_path = logs / "params.toml"  # beside the logs: what the services ran with
+    params_path.write_text(tomli_w.dumps(params.model_dump()))  # the services build this NLP at start
+    variables = launch_variables(keys.namespace, listen, params_path, False, world_ref)
+    supervisor = make_supervisor("sim", variables, logs)
+    supervisor.start()
+    session = monitor_session(listen)
+    try:
+        missing = AliveWatcher(session, keys).wait_for(SERVICES, STARTUP_TIMEOUT_S, supervisor)
+        if missing or not wait_for_queryable(session, keys.episode_run, STARTUP_TIMEOUT_S):
+            raise UsageError(
+                f"services not up after {STARTUP_TIMEOUT_S:.0f} s: {', '.join(sorted(missing))} (logs in {logs})"
+            )
+        recorder = StampRecorder(session, keys)
+        graph = stage_graph(params)
+        episodes: list[dict[str, Any]] = []
+        splits: list[dict[str, float]] = []
+        cpu: dict[str, float] = defaultdict(float)
+        own_cpu = 0.0
+        episode_no = 0
+        for task in tasks:
+            request = EpisodeRequest(world=world_ref, task=task.name, seed=seed, params_toml=params_toml(params))
+            before = cpu_by_process(supervisor)
+            own_before = sum(os.times()[:2])
+            wall0 = time.monotonic()
+            result = request_episode(session, keys, request, episode_timeout_s(task, False))
+            wall = time.monotonic() - wall0
+            own_cpu += sum(os.times()[:2]) - own_before
+            after = cpu_by_process(supervisor)
+            for name, (pid, used) in after.items():
+                if name in before and before[name][0] == pid:
+                    cpu[name] += used - before[name][1]
+            episode_no = result.episode
+            time.sleep(0.05)  # the last stamps of the episode are on their way
+            splits.extend(critical_path(recorder.take(episode_no), graph))
+            episodes.append(
+                {
+                    "task": task.name,
+                    "success": result.success,
+                    "stack_failure": result.stack_failure,
+                    "sim_s": result.elapsed_s,
+                    "wall_s": round(wall, 3),
+                    "rtf": round(result.elapsed_s / wall, 3) if wall > 0 else None,
+                    "trajectory_digest": result.trajectory_digest,
+                    "command_digest": result.command_digest,
+                }
+            )
+    finally:
+        session.close()
+        supervisor.stop()
     sim_s = sum(e["sim_s"] for e in episodes)
     wall_s = sum(e["wall_s"] for e in episodes)
     cpu_s = sum(cpu.values())

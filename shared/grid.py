@@ -259,14 +259,15 @@ def visible_cells(grid: OccupancyGrid, origin: tuple[float, float]) -> NDArray[n
         for start in range(0, samples.size, VISIBILITY_CHUNK):
             along = samples[start : start + VISIBILITY_CHUNK]
             length = distance[alive]
-            judged = along[None, :] < length[:, None] - 0.75 * res
+            judged_to = length - 0.75 * res  # [m] where each ray's judged part ends
+            judged = along[None, :] < judged_to[:, None]
             fractions = along[None, :] / np.maximum(length, 1e-9)[:, None]
             sx = np.floor((local[0] + fractions * vectors[alive, 0:1]) / res).astype(np.intp)
             sy = np.floor((local[1] + fractions * vectors[alive, 1:2]) / res).astype(np.intp)
             flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
             hit = (blocked[flat] & judged).any(axis=1)
             seen[alive[hit]] = False
-            alive = alive[~hit & (length - 0.75 * res > along[-1])]
+            alive = alive[~hit & (judged_to > along[-1])]
             if alive.size == 0:
                 break
     return seen.reshape(ny, nx)
