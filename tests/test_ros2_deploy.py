@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from shared.runtime.zenoh_config import session_config
+
 GO2 = Path(__file__).resolve().parents[1] / "deploy" / "go2"
 BRIDGE = GO2 / "zenoh-bridge-ros2dds.json5"
 ROUTER = GO2 / "stack-router.json5"
@@ -120,3 +122,8 @@ def test_bridge_connects_to_the_stack_router() -> None:
     assert get(bridge, "listen/endpoints") == []
     assert get(bridge, "transport/auth/usrpwd/user") == "bridge"
     assert get(router, "plugins") == {}
+
+
+def test_bridge_queues_are_the_stack_sessions_queues() -> None:
+    key = "transport/link/tx/queue/size"
+    assert get(load(BRIDGE), key) == get(session_config("client"), key)

@@ -6,6 +6,11 @@ listen on nothing and all their traffic passes the router, where authentication 
 control apply (``shared.runtime.access``). A service's client keeps dialling a router that is not
 up yet for ``CONNECT_TIMEOUT_S``; every client redials a router that restarts. The lease is set
 explicitly (3 s) because a frozen (not dead) peer is only noticed when it expires.
+
+Every transmit queue holds ``TX_QUEUE_BATCHES`` batches instead of zenoh's 2: our publishers drop
+a message that finds its queue full for 1 ms, and on a loaded host (the sending thread starved)
+two queued batches were too few for a burst of commands; a dropped command or a lock-step message
+costs a stall or a stop. The queues only fill when the link is not drained, so latency is the same.
 """
 
 from __future__ import annotations
@@ -20,6 +25,17 @@ import zenoh
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LEASE_MS = 3000
 CONNECT_TIMEOUT_S = 60.0  # a router starting on a loaded machine
+TX_QUEUE_BATCHES = 16  # zenoh's largest queue
+PRIORITIES = (
+    "control",
+    "real_time",
+    "interactive_high",
+    "interactive_low",
+    "data_high",
+    "data",
+    "data_low",
+    "background",
+)
 
 Mode = Literal["router", "peer", "client"]
 
@@ -53,6 +69,8 @@ def session_config(
         config = zenoh.Config()
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    for priority in PRIORITIES:
+        config.insert_json5(f"transport/link/tx/queue/size/{priority}", str(TX_QUEUE_BATCHES))
     config.insert_json5("mode", json.dumps(mode))
     if mode == "client" and connect_timeout_s is not None:  # else zenoh's: fail at once
         config.insert_json5("connect/timeout_ms", str(int(connect_timeout_s * 1000)))
