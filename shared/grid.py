@@ -114,10 +114,11 @@ class OccupancyGrid:
         return mask
 
     def contains(self, xy: ArrayLike) -> bool:
-        """Whether a world point lies inside the grid (lower and left edges included)."""
-        x, y = as_xy(xy, "xy")
-        x_min, y_min, x_max, y_max = self.bounds
-        return x_min <= x < x_max and y_min <= y < y_max
+        """Whether a world point lies inside the grid (lower and left edges included).
+
+        Judged by the cell it falls in, so that ``world_to_cell`` of a contained point is always a
+        valid index: at the upper edge ``x0 + nx * res`` and ``(x - x0) / res`` can round apart."""
+        return self.in_bounds(self.world_to_cell(xy))
 
     def in_bounds(self, cell: Cell) -> bool:
         ny, nx = self.shape

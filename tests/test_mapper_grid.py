@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.special import ndtr
@@ -289,6 +289,9 @@ def test_densify_keeps_a_scan_thinned_to_one_point() -> None:
     duplicates=st.integers(0, 3),
     center=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
 )
+# Found by this test in CI: a hair below the upper edge 6.0 the point was contained, but
+# (x - (-4.0)) / 0.1 rounds to 100.0, a column past the last.
+@example(cloud=np.array([[np.nextafter(6.0, 0.0), 0.0]]), duplicates=0, center=(1.0, 0.0))
 def test_the_grid_builds_from_any_sparse_cloud(cloud: np.ndarray, duplicates: int, center: tuple[float, float]) -> None:
     """Random sparse clouds, with returns repeated (stacked rings) or a hair apart: never a crash, and
     the cell under each return is blocked (thinning moves a return by less than the contact radius)."""
