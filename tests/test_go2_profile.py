@@ -20,6 +20,7 @@ import zenoh
 
 from navstack.mission import request_episode
 from shared.params import load_params
+from shared.runtime.watchdog import STOP_WITHIN_S
 from shared.schemas import EpisodeRequest, EpisodeResult, Health, StackKeys, decode
 from shared.schemas.cdr import TwistFrame, decode_twist
 from tests.conftest import REPO, free_port, peer
@@ -29,7 +30,8 @@ pytestmark = pytest.mark.integration
 
 KEYS = StackKeys("go2p")
 STACK = ["ros2_adapter", "odom_bridge", "mapper", "planner", "mpc", "tracker", "monitor"]
-LIMITS = load_params(REPO / "params" / "go2.toml").limits
+GO2_PARAMS = load_params(REPO / "params" / "go2.toml")
+LIMITS = GO2_PARAMS.limits
 
 
 @dataclass
@@ -94,14 +96,19 @@ def test_e2_task_through_bridge_bytes_then_zero_and_silence_after_inputs_stop(st
         assert result.goals_reached == result.goal_count == 1
         assert result.d_remaining <= 0.5
 
-        # Inputs stop with the episode: one zero Twist after them, then silence or zeros.
+        # Inputs stop with the episode. Until the last pose is stale_after_s old the stack may still
+        # command (a zero, say for a plan drifting past max_offset_m, and then a fresh plan's
+        # command); from then on, with a loop period and transport to spare, zeros or silence only,
+        # and the last Twist is a zero.
         last_odometry = odometry.samples[-1][0]
+        stale_from = last_odometry + GO2_PARAMS.tracker.stale_after_s + STOP_WITHIN_S
         twists.wait(lambda payloads: any(is_zero(decode_twist(p)) for p in payloads), 10.0, last_odometry)
-        time.sleep(1.5)
-        after = [decode_twist(p) for p in twists.payloads(last_odometry)]
-        zeros = [i for i, t in enumerate(after) if is_zero(t)]
-        assert zeros, "no zero Twist after the inputs stopped"
-        assert all(is_zero(t) for t in after[zeros[0] :])
+        time.sleep(max(0.0, stale_from - time.monotonic()) + 1.5)
+        with twists.lock:
+            timeline = [(at, decode_twist(p)) for at, p in twists.samples if at >= last_odometry]
+        shown = [(round(at - last_odometry, 3), (t.vx, t.vy, t.omega)) for at, t in timeline]
+        assert timeline and is_zero(timeline[-1][1]), f"the last Twist is not a zero: {shown}"
+        assert all(is_zero(t) for at, t in timeline if at >= stale_from), f"a command on stale inputs: {shown}"
 
         # Inputs return (a second, short episode): commands resume and the robot gets there again.
         resumed_from = time.monotonic()
