@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--verify-tolerance",
         type=_share,
         default=0.02,
-        help="score difference a re-run on another host may show (default 0.02; same host: exact)",
+        help="score difference a re-run on another host may show (default 0.02; same host: every field, to 1e-9)",
     )
     tune.add_argument(
         "--storage-retry",

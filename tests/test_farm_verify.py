@@ -79,11 +79,13 @@ def _record(result: EpisodeResult, host: str = "h1", worker: str = "w/0") -> dic
     }
 
 
-def test_a_rerun_on_the_same_host_must_repeat_exactly_but_not_its_wall_clock() -> None:
+def test_a_rerun_on_the_same_host_must_repeat_to_1e9_but_not_its_wall_clock() -> None:
     honest = _record(_result())
     again = _record(_result(episode=9, wall_s=3.0, mpc_solve_ms=[9.0]))  # another slot, slower
     assert disagreement(honest, again, 0.02) is None
-    nudged = _record(_result(path_length_m=4.0 + 1e-12))
+    last_bits = _record(_result(path_length_m=4.0 + 4e-14))  # seen between two slots of one host
+    assert disagreement(honest, last_bits, 0.02) is None
+    nudged = _record(_result(path_length_m=4.0 + 1e-8))
     assert "path_length_m" in str(disagreement(honest, nudged, 0.02))
     other_command = _record(_result(commands=[(0.1, 0.0, 0.0), (0.2, 0.0, 0.1), (0.3, 0.0, 1e-6)]))
     assert "command_digest" in str(disagreement(honest, other_command, 0.02))

@@ -10,7 +10,8 @@ A fingerprint holds the episode's outcome, the scored quantities, the sim's
 ``trajectory_digest``, and the digests (:func:`shared.digest.series_digest`) of the command series
 and the per-scan clearances that the tuner computes over the arrays it scores:
 
-* same host: every field must be equal;
+* same host: every field must be equal, numbers to the digests' 1e-9 (two slots of one host have
+  given path lengths 4e-14 apart for the same episode, with equal digests);
 * different hosts: the outcome (success, collision, goals reached) must be equal and the
   scenario scores within ``tolerance`` (the metrics differ in the last digits across CPUs).
 """
@@ -22,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from shared.digest import series_digest
+from shared.digest import DIGEST_DECIMALS, series_digest
 from shared.schemas.messages import EpisodeResult
 
 DEFAULT_VERIFY_FRACTION = 0.1  # share of jobs re-run on another worker (the best trial's always are)
@@ -53,7 +54,7 @@ def disagreement(a: dict[str, Any], b: dict[str, Any], tolerance: float) -> str 
     fa, fb = a["fingerprint"], b["fingerprint"]
     if a.get("host") and a.get("host") == b.get("host"):
         for name in sorted(set(fa) | set(fb)):
-            if fa.get(name) != fb.get(name):
+            if not _equal(fa.get(name), fb.get(name)):
                 return f"{name} {fa.get(name)!r} vs {fb.get(name)!r}"
         return None
     for name in OUTCOME_FIELDS:
@@ -62,6 +63,13 @@ def disagreement(a: dict[str, Any], b: dict[str, Any], tolerance: float) -> str 
     if abs(float(a["score"]) - float(b["score"])) > tolerance:
         return f"score {a['score']:.6f} vs {b['score']:.6f} (tolerance {tolerance:g} across hosts)"
     return None
+
+
+def _equal(a: Any, b: Any) -> bool:
+    """Equal, and for two floats: equal when rounded as the digests round (``DIGEST_DECIMALS``)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return round(a, DIGEST_DECIMALS) == round(b, DIGEST_DECIMALS)
+    return bool(a == b)
 
 
 @dataclass(frozen=True)
