@@ -26,16 +26,6 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LEASE_MS = 3000
 CONNECT_TIMEOUT_S = 60.0  # a router starting on a loaded machine
 TX_QUEUE_BATCHES = 16  # zenoh's largest queue
-PRIORITIES = (
-    "control",
-    "real_time",
-    "interactive_high",
-    "interactive_low",
-    "data_high",
-    "data",
-    "data_low",
-    "background",
-)
 
 Mode = Literal["router", "peer", "client"]
 
@@ -69,7 +59,7 @@ def session_config(
         config = zenoh.Config()
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
-    for priority in PRIORITIES:
+    for priority in json.loads(config.get_json("transport/link/tx/queue/size")):  # zenoh's priorities
         config.insert_json5(f"transport/link/tx/queue/size/{priority}", str(TX_QUEUE_BATCHES))
     config.insert_json5("mode", json.dumps(mode))
     if mode == "client" and connect_timeout_s is not None:  # else zenoh's: fail at once
