@@ -521,17 +521,21 @@ def test_a_post_dead_ahead_is_passed_with_the_margin(solver: str) -> None:
     assert least >= footprint.margin_m
 
 
-def test_an_episode_solves_alike_whatever_ran_before_it() -> None:
-    """start_episode gives the solvers fresh memory: a closed loop after another one solves bit for
-    bit as on a new controller (osqp keeps its workspace between calls; reset alone let the last
-    bits of an RTI step depend on the previous episode)."""
-    params = MpcParams(horizon=N, solver="rti")
+@pytest.mark.parametrize("solver", ["ipopt", "rti"])
+def test_an_episode_solves_alike_whatever_ran_before_it(solver: str) -> None:
+    """start_episode gives the solvers fresh memory: a closed loop after two others solves bit for
+    bit as on a new controller. osqp keeps its workspace between calls, so reset alone let the last
+    bits of an RTI step depend on the previous episodes; and a new buffer of the same function got
+    the memory that an earlier one released, so the third episode ran on the first one's workspace
+    (1e-14 apart after 30 ticks, where one episode before it showed nothing)."""
+    params = MpcParams(horizon=N, solver=solver)
     fresh = MpcController(params, LIMITS)
     fresh.start_episode()
     expected, _ = closed_loop(fresh, disc(2.5, 0.3), ticks=30)
     used = MpcController(params, LIMITS)
-    closed_loop(used, np.vstack([disc(1.5, -0.3), disc(3.0, 0.4)]), ticks=30)
-    used.start_episode()
+    for before in (np.vstack([disc(1.5, -0.3), disc(3.0, 0.4)]), np.vstack([disc(1.2, -0.2), disc(2.0, 0.5)])):
+        closed_loop(used, before, ticks=30)
+        used.start_episode()
     again, _ = closed_loop(used, disc(2.5, 0.3), ticks=30)
     assert np.array_equal(again, expected)
 

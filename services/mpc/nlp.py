@@ -174,9 +174,11 @@ class _BufferedCall:
     every call (the buffer would otherwise keep pointing at the previous call's arrays).
     """
 
-    def __init__(self, function: ca.Function, outputs: tuple[str, ...]) -> None:
+    def __init__(self, function: ca.Function, outputs: tuple[str, ...], serialized: str | None = None) -> None:
         self._function = function
         self._names = outputs
+        self._serialized = serialized  # the function's serialization, made by the first ``fresh``
+        self._used = False
         self._buffer: Any  # casadi's stubs lack the one-argument (memoryview) form of set_arg
         self._buffer, self._trigger = function.buffer()
         self._inputs = {function.name_in(i): (i, function.nnz_in(i)) for i in range(function.n_in())}
@@ -194,6 +196,7 @@ class _BufferedCall:
         results = {name: np.empty(size) for _, name, size in self._outputs}
         for index, name, _ in self._outputs:
             self._buffer.set_res(index, results[name].data)
+        self._used = True
         self._trigger()
         return results
 
@@ -202,8 +205,15 @@ class _BufferedCall:
         return dict(self._buffer.stats())
 
     def fresh(self) -> _BufferedCall:
-        """The same function with memory of its own, untouched by any call."""
-        return _BufferedCall(self._function, self._names)
+        """The same function with memory untouched by any call: ``self`` while it has not been
+        called, else a private copy deserialized from the function's serialization. A new buffer of
+        the same function would not do: CasADi hands it a memory that an earlier buffer released,
+        with that buffer's state (osqp's workspace, its step size rho among it) still in it."""
+        if not self._used:
+            return self
+        if self._serialized is None:
+            self._serialized = self._function.serialize()
+        return _BufferedCall(ca.Function.deserialize(self._serialized), self._names, self._serialized)
 
 
 def _rollout(x0: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
@@ -329,15 +339,15 @@ class MpcController:
         self._expected = None
 
     def start_episode(self) -> None:
-        """``reset``, and fresh solver memory: osqp keeps its workspace (its step size rho among
+        """``reset``, and fresh RTI solver memory: osqp keeps its workspace (its step size rho among
         it) from one call to the next, so without this an episode's RTI steps differed in the last
-        bits with what ran before it in the process (2e-15 at the first step, a different command
-        digest after a few hundred ticks), and two farm workers disagreed on the same job."""
+        bits with what ran before it in the process (1e-14 within 30 ticks, a different command
+        digest after a few hundred), and two farm workers disagreed on the same job. IPOPT builds
+        its algorithm afresh on every call and the cost is a plain SX function: neither keeps
+        anything between calls (a closed loop after two others repeats a fresh one's bit for bit)."""
         self.reset()
-        self._ipopt = self._ipopt.fresh()
         if self._rti is not None:
             self._rti = self._rti.fresh()
-        self._cost = self._cost.fresh()
 
     # -- numeric helpers -------------------------------------------------------------------
 
