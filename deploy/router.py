@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import zenoh
 
 from shared.runtime.access import access_control
+from shared.runtime.signals import stop_on_signals
 from shared.runtime.zenoh_config import DEFAULT_ENDPOINT, ConfigError, open_session, session_config
 from shared.schemas.keys import DEFAULT_NAMESPACE
 
@@ -47,8 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     try:
         if args.secrets is None:
             session = open_session("router", connect=args.connect, listen=listen, config_file=args.zenoh_config)

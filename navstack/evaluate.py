@@ -73,6 +73,7 @@ from services.tuner.farm import Assignment, Dispatcher, FarmError, Job, JobKey
 from services.tuner.farm_client import FarmClient, Progress
 from services.tuner.score import ScoreInputError, episode_metrics, scenario_score
 from services.tuner.tuner import format_duration, local_workers, open_farm_session_at
+from shared.runtime.signals import stop_on_signals
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
 
@@ -323,11 +324,11 @@ def _run_on_farm(
         workers.start()
     poll = workers.poll if workers else lambda: None
     run = FarmRun(session, episodes, sets, study, journal, poll=poll, done=done)
-    previous = signal.signal(signal.SIGTERM, lambda *_: run.stop.set())
+    restore_signals = stop_on_signals(run.stop.set, (signal.SIGTERM,))
     try:
         return run.run()
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        restore_signals()
         if workers is not None:
             workers.stop()
         session.close()

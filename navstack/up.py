@@ -7,7 +7,6 @@ services that hang (:class:`deploy.stack.HealthWatch`).
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from deploy.supervisor import LaunchError, load_launch
 from navstack.errors import NoStackError, UsageError
 from navstack.stack import monitor_session
 from shared.params import ParamsError, load_params
+from shared.runtime.signals import stop_on_signals
 from shared.schemas import StackKeys
 from shared.worlds import WorldError, load_world
 
@@ -54,8 +54,7 @@ def up(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     expected = [p.name for p in launch.process if not p.router]
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     supervisor.start()
     try:
         session = monitor_session(args.zenoh_listen, args.secrets)

@@ -47,7 +47,6 @@ import argparse
 import importlib.util
 import math
 import os
-import signal
 import sys
 import time
 from collections.abc import Callable, Collection, Sequence
@@ -92,6 +91,7 @@ from services.tuner.verify import (
     judge,
 )
 from shared.params import TUNABLE_NAMES, ParamsError, StackParams, TimeReference, load_params
+from shared.runtime.signals import stop_on_signals
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeResult
 from shared.schemas.messages import TuningJob
@@ -783,8 +783,7 @@ def _run_study(args: argparse.Namespace) -> int:
         v_max=base.limits.vx_max,
     )
     tuner = FarmTuner(study, session, config, progress, poll=workers.poll if workers else lambda: None)
-    signal.signal(signal.SIGTERM, lambda *_: tuner.stop.set())
-    signal.signal(signal.SIGINT, lambda *_: tuner.stop.set())
+    stop_on_signals(tuner.stop.set)
     try:
         finished = tuner.run()
     finally:

@@ -34,7 +34,6 @@ import argparse
 import json
 import logging
 import os
-import signal
 import socket
 import sys
 import threading
@@ -58,6 +57,7 @@ from services.tuner.farm import (
     worker_token,
 )
 from shared.params import ParamsError, StackParams, parse_params
+from shared.runtime.signals import stop_on_signals
 from shared.runtime.zenoh_config import ConfigError, open_session
 from shared.schemas import EpisodeRequest, EpisodeResult, JobResult, MessageError, StackKeys, decode, encode
 from shared.schemas.messages import TuningJob
@@ -370,7 +370,6 @@ def worker_command(args: argparse.Namespace) -> int:
         args.connect_timeout,
         args.fault_lie,
     )
-    signal.signal(signal.SIGTERM, worker.stop)
-    signal.signal(signal.SIGINT, worker.stop)
+    stop_on_signals(worker.stop)
     worker.run()
     return 0

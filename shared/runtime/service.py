@@ -45,7 +45,6 @@ import logging
 import math
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -60,6 +59,7 @@ import zenoh
 
 from shared.params import ParamsError, StackParams, load_params, parse_params
 from shared.runtime.access import LATCH_HOLDERS
+from shared.runtime.signals import stop_on_signals
 from shared.runtime.zenoh_config import CONNECT_TIMEOUT_S, DEFAULT_ENDPOINT, ConfigError, open_session
 from shared.schemas import (
     EpisodeStart,
@@ -542,8 +542,7 @@ class ServiceShell:
 
     def run(self) -> None:
         """Serve until SIGINT/SIGTERM."""
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
+        stop_on_signals(self.request_stop)
         for name, restore in self._latched.items():
             self.session.get(self.keys.latched_all(name), self._queue_replies(restore), timeout=2.0)
         # Liveliness last: whoever takes the token for "ready" finds every subscriber and
