@@ -101,3 +101,20 @@ def test_at_another_nice_level_with_another_machines_environment(alone: tuple[st
 @pytest.mark.parametrize("workers", [1, 2])
 def test_through_the_farm(alone: tuple[str, str], tmp_path: Path, workers: int) -> None:
     assert eval_digests(tmp_path, workers) == alone
+
+
+def test_an_rti_episode_repeats_to_the_last_bit_after_others_in_the_same_stack(tmp_path: Path) -> None:
+    """The smoke episode three times in one stack with the RTI solver: each is the first one's to
+    the last bit. With the solver memory of an earlier episode reused, the third one's path length
+    differed in the 15th digit (3.010463888757876 vs ...8834 m), and longer episodes in the digests."""
+    world = tmp_path / "E2_thrice.toml"
+    text = (REPO / "shared" / "worlds" / "E2.toml").read_text()
+    world.write_text(text[: text.index("[suites]")] + '[suites]\nthrice = ["e2_smoke", "e2_smoke", "e2_smoke"]\n')
+    out = tmp_path / "r.json"
+    argv = ["run", "--world", str(world), "--suite", "thrice", "--params", str(REPO / "params" / "baseline_rti.toml")]
+    navstack(argv + ["--json", str(out), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--log-dir", str(tmp_path)])
+    tasks = json.loads(out.read_text())["tasks"]
+    assert len(tasks) == 3 and all(task["success"] for task in tasks)
+    fields = ("trajectory_digest", "command_digest", "path_length_m", "time_to_goal_s")
+    first = {name: tasks[0][name] for name in fields}
+    assert all({name: task[name] for name in fields} == first for task in tasks[1:])
