@@ -11,11 +11,20 @@ Every transmit queue holds ``TX_QUEUE_BATCHES`` batches instead of zenoh's 2: ou
 a message that finds its queue full for 1 ms, and on a loaded host (the sending thread starved)
 two queued batches were too few for a burst of commands; a dropped command or a lock-step message
 costs a stall or a stop. The queues only fill when the link is not drained, so latency is the same.
+
+Zenoh's receive, accept and network tasks run on its application runtime's one thread
+(``RUNTIME_THREADS``, zenoh's ``ZENOH_RUNTIME`` variable; a value already in the environment wins)
+instead of three runtimes of their own with four more threads: on 2 cores with the eight processes
+of a stack, fewer threads to wake and switch per message. Side by side on E2 ``train``
+(RTI, lock-step, 2-3 rounds): 1.81 -> 2.10 simulated s per CPU s, the router's CPU 31 -> 21 ms per
+simulated s, the same digests. Sending keeps its own thread, so a callback that waits for the GIL
+does not hold up what the process sends.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
@@ -26,6 +35,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LEASE_MS = 3000
 CONNECT_TIMEOUT_S = 60.0  # a router starting on a loaded machine
 TX_QUEUE_BATCHES = 16  # zenoh's largest queue
+RUNTIME_THREADS = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"  # RON, see above
 
 Mode = Literal["router", "peer", "client"]
 
@@ -49,7 +59,9 @@ def session_config(
     config_file: str | Path | None = None,
     connect_timeout_s: float | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: from a JSON5 file when given, then mode, endpoints and our fixed settings."""
+    """A Zenoh config: from a JSON5 file when given, then mode, endpoints and our fixed settings.
+    Also sets this process's zenoh runtime threads (``RUNTIME_THREADS``) unless the environment has."""
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_THREADS)  # read once, when zenoh first runs a task
     if config_file is not None:
         try:
             config = zenoh.Config.from_file(str(config_file))
