@@ -44,8 +44,6 @@ Cell = tuple[int, int]
 """A grid cell as (ix, iy): column along x, row along y."""
 
 FloatArray = NDArray[np.float64]
-VISIBILITY_RINGS = 16  # distance rings of visible_cells: each samples only out to its own reach
-VISIBILITY_CHUNK = 32  # samples per ray that visible_cells judges at once before it drops the rays already decided
 
 
 def as_xy(value: ArrayLike, name: str) -> tuple[float, float]:
@@ -152,26 +150,19 @@ class OccupancyGrid:
         res = self.resolution
         ua, va = (ax - self.origin_xy[0]) / res, (ay - self.origin_xy[1]) / res
         du, dv = (bx - ax) / res, (by - ay) / res
-        cuts = {0.0, 1.0}
+        cuts = [np.array([0.0, 1.0])]
         for start, step in ((ua, du), (va, dv)):
             if step != 0.0:
                 low, high = sorted((start, start + step))
-                cuts.update((k - start) / step for k in range(math.ceil(low), math.floor(high) + 1))
-        t = sorted(c for c in cuts if 0.0 <= c <= 1.0)
-        length = math.hypot(du, dv) * res
+                cuts.append((np.arange(math.ceil(low), math.floor(high) + 1, dtype=float) - start) / step)
+        t = np.concatenate(cuts)
+        t = np.unique(t[(t >= 0.0) & (t <= 1.0)])
         ny, nx = self.shape
-        cells: list[tuple[int, int]] = []
-        lengths: list[float] = []
-        for t0, t1 in zip(t, t[1:], strict=False):
-            mid = 0.5 * (t0 + t1)
-            ix, iy = math.floor(ua + mid * du), math.floor(va + mid * dv)
-            if 0 <= ix < nx and 0 <= iy < ny:
-                cells.append((ix, iy))
-                lengths.append((t1 - t0) * length)
-        if len(t) < 2:  # a == b: the single cell holding the point
-            cell = (math.floor(ua), math.floor(va))
-            cells, lengths = ([cell], [0.0]) if self.in_bounds(cell) else ([], [])
-        return np.asarray(cells, dtype=np.intp).reshape(-1, 2), np.asarray(lengths, dtype=float)
+        mid = 0.5 * (t[:-1] + t[1:])
+        ix, iy = np.floor(ua + mid * du).astype(np.intp), np.floor(va + mid * dv).astype(np.intp)
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        lengths = np.diff(t) * (math.hypot(du, dv) * res)
+        return np.column_stack([ix[inside], iy[inside]]), lengths[inside]
 
 
 def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> FloatArray:
@@ -229,46 +220,3 @@ def distance_from_occupancy(prob: ArrayLike, params: GridParams) -> FloatArray:
     with np.errstate(divide="ignore"):
         excess = -params.sigma_m * ndtri(np.clip(p, 0.0, 1.0) / 2.0)  # P = 2 Phi(-x/sigma)
     return np.where(p <= 0.0, np.inf, contact + np.maximum(excess, 0.0))
-
-
-def visible_cells(grid: OccupancyGrid, origin: tuple[float, float]) -> NDArray[np.bool_]:
-    """(ny, nx) mask of the cells whose centre a ray from ``origin`` reaches unobstructed.
-
-    Rays are sampled every half cell; samples within 0.75 cell of either end are not judged
-    (the robot may stand in an inflated cell, and an obstacle cell is itself seen). Cells are
-    taken in rings of distance, each sampled only out to its own farthest cell (the same
-    samples, a prefix of the full ray's): on a 0.1 m grid that is a third of the work. Within a
-    ring the samples are judged ``VISIBILITY_CHUNK`` at a time, and a ray leaves once it is blocked
-    or its judged part has ended: the same samples decide, so the mask is the same, and in
-    recorded E2 and clutter grids, where many rays end early, it takes 0.70 of the time.
-    """
-    ny, nx = grid.shape
-    blocked = grid.blocked.ravel()
-    if not blocked.any():
-        return np.ones((ny, nx), dtype=bool)
-    cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
-    cells = np.column_stack([cols.ravel(), rows.ravel()])
-    vectors = grid.cell_centers(cells) - np.asarray(origin)
-    distance = np.hypot(vectors[:, 0], vectors[:, 1])
-    res = grid.resolution
-    local = np.asarray(origin) - np.asarray(grid.origin_xy)
-    seen = np.ones(ny * nx, dtype=bool)
-    order = np.argsort(distance, kind="stable")
-    for ring in np.array_split(order, min(VISIBILITY_RINGS, len(order))):
-        samples = np.arange(0.75 * res, float(distance[ring].max()), 0.5 * res)  # [m] from the origin
-        alive = ring
-        for start in range(0, samples.size, VISIBILITY_CHUNK):
-            along = samples[start : start + VISIBILITY_CHUNK]
-            length = distance[alive]
-            judged_to = length - 0.75 * res  # [m] where each ray's judged part ends
-            judged = along[None, :] < judged_to[:, None]
-            fractions = along[None, :] / np.maximum(length, 1e-9)[:, None]
-            sx = np.floor((local[0] + fractions * vectors[alive, 0:1]) / res).astype(np.intp)
-            sy = np.floor((local[1] + fractions * vectors[alive, 1:2]) / res).astype(np.intp)
-            flat = np.clip(sy, 0, ny - 1) * nx + np.clip(sx, 0, nx - 1)
-            hit = (blocked[flat] & judged).any(axis=1)
-            seen[alive[hit]] = False
-            alive = alive[~hit & (judged_to > along[-1])]
-            if alive.size == 0:
-                break
-    return seen.reshape(ny, nx)

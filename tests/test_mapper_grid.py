@@ -9,13 +9,14 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
-import shared.grid
 from services.mapper.grid import RecentReturns, build_grid, densify, nearest_return_distance
 from services.planner.astar import astar
-from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, occupancy_from_distance, visible_cells
+from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, grid_cell_centers, occupancy_from_distance
 from shared.params import GridParams
+from shared.visibility import visible_cells
 
 PARAMS = GridParams()
 NO_BRIDGES = GridParams(bridge_gap_m=0.0, bridge_max_m=0.0)  # the raw eq. 6 mapping, returns as they are
@@ -107,14 +108,24 @@ def test_world_cell_round_trip_and_edges() -> None:
         grid.prob[0, 0] = 1.0  # read-only
 
 
-def test_kdtree_distances_equal_brute_force() -> None:
+@pytest.mark.parametrize("bound", [0.05, 0.605, 2.0])
+def test_nearest_return_distance_equals_a_kdtree(bound: float) -> None:
+    """The compiled per-point loop gives scipy's KD-tree distances from every centre, bit for bit,
+    inf at and past the bound; points off the grid still count for the cells near them."""
     rng = np.random.default_rng(3)
-    points = rng.uniform(-6.0, 6.0, size=(700, 2))
-    centers = rng.uniform(-5.0, 5.0, size=(500, 2))
+    origin, resolution, n = (-5.0, -4.9), 0.1, 100
+    points = rng.uniform((-6.0, -6.0), (6.0, 1.0), size=(700, 2))  # the grid's top rows 4 m from any
+    index = np.arange(n)
+    ix, iy = np.meshgrid(index, index)
+    centers = grid_cell_centers(origin, resolution, np.column_stack([ix.ravel(), iy.ravel()]))
+    expected, _ = cKDTree(points).query(centers, k=1, distance_upper_bound=bound)
+    got = nearest_return_distance(origin, resolution, n, points, bound)
+    np.testing.assert_array_equal(got, expected)
+    assert np.isfinite(got).any() and np.isinf(got).any()
     np.testing.assert_allclose(
-        nearest_return_distance(centers, points), brute_force_distance(centers, points), rtol=0, atol=1e-12
+        got[np.isfinite(got)], brute_force_distance(centers, points)[np.isfinite(got)], atol=1e-12
     )
-    assert np.all(np.isinf(nearest_return_distance(centers, np.zeros((0, 2)))))
+    assert np.all(np.isinf(nearest_return_distance(origin, resolution, n, np.zeros((0, 2)), bound)))
 
 
 def test_grid_probability_equals_brute_force_mapping() -> None:
@@ -172,7 +183,7 @@ def test_paper_mapping_as_printed_lets_astar_through_a_thin_wall() -> None:
     ny, nx = grid.shape
     cols, rows = np.meshgrid(np.arange(nx), np.arange(ny))
     centers = grid.cell_centers(np.column_stack([cols.ravel(), rows.ravel()]))
-    distance = nearest_return_distance(centers, wall_points(angle, offset)[:, :2])
+    distance = brute_force_distance(centers, wall_points(angle, offset)[:, :2])
     paper = (1.0 - ndtr(distance / PARAMS.sigma_m)).reshape(ny, nx).astype(np.float32)
     paper_grid = OccupancyGrid(grid.origin_xy, grid.resolution, paper, PARAMS.p_thresh)
     left, right = sides_of_wall(paper_grid, angle, offset)
@@ -331,14 +342,12 @@ def brute_force_visible(grid: OccupancyGrid, origin: tuple[float, float]) -> np.
 
 
 @pytest.mark.parametrize("resolution", [0.25, 0.1])
-@pytest.mark.parametrize("chunk", [1, 7, shared.grid.VISIBILITY_CHUNK])
-def test_visible_cells_equals_a_ray_per_cell(resolution: float, chunk: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The same mask however many samples are judged at once (rays leave when decided)."""
-    monkeypatch.setattr(shared.grid, "VISIBILITY_CHUNK", chunk)
+def test_visible_cells_equals_a_ray_per_cell(resolution: float) -> None:
+    """The compiled rays give the brute force's mask on random grids, the robot anywhere in them."""
     rng = np.random.default_rng(7)
     n = round(4.0 / resolution)
-    for _ in range(3):
-        prob = (rng.random((n, n)) < 0.06).astype(float)
+    for density in (0.02, 0.06, 0.2):
+        prob = (rng.random((n, n)) < density).astype(float)
         grid = OccupancyGrid((-2.0, -2.0), resolution, prob, PARAMS.p_thresh)
         origin = (float(rng.uniform(-1.5, 1.5)), float(rng.uniform(-1.5, 1.5)))
         expected = brute_force_visible(grid, origin)

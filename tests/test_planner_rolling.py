@@ -11,8 +11,9 @@ from services.mapper.grid import build_grid
 from services.planner.astar import path_blocked
 from services.planner.rolling import cell_costs, keep_route_costs, plan_step
 from shared.footprint import Footprint
-from shared.grid import OccupancyGrid, visible_cells
+from shared.grid import OccupancyGrid
 from shared.params import GridParams, PlannerParams
+from shared.visibility import visible_cells
 
 GRID = GridParams()
 PLANNER = PlannerParams()

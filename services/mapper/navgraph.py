@@ -46,8 +46,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from shared.grid import OccupancyGrid, visible_cells
+from shared.grid import OccupancyGrid
 from shared.params import GraphParams
+from shared.visibility import visible_cells
 
 XY = tuple[float, float]
 

@@ -59,8 +59,9 @@ from scipy.ndimage import distance_transform_edt, map_coordinates
 
 from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
 from shared.footprint import Footprint
-from shared.grid import OccupancyGrid, distance_from_occupancy, visible_cells
+from shared.grid import OccupancyGrid, distance_from_occupancy
 from shared.params import GridParams, PlannerParams
+from shared.visibility import visible_cells
 
 Source = Literal["goal", "graph", "none"]
 CLEARANCE_SLACK_M = 0.02  # smoothing may take this much of the raw path's least clearance [m]
