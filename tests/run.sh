@@ -6,4 +6,4 @@ python3 -m pip install --quiet --disable-pip-version-check -e ".[test]"
 if [ -f deploy/postgres/ensure.sh ]; then bash deploy/postgres/ensure.sh; fi
 python3 -m ruff check .
 python3 -m mypy
-python3 -m pytest -q "$@"
+python3 -m pytest -q --durations=15 "$@"
