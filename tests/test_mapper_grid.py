@@ -126,6 +126,9 @@ def test_nearest_return_distance_equals_a_kdtree(bound: float) -> None:
         got[np.isfinite(got)], brute_force_distance(centers, points)[np.isfinite(got)], atol=1e-12
     )
     assert np.all(np.isinf(nearest_return_distance(origin, resolution, n, np.zeros((0, 2)), bound)))
+    for bad in (math.inf, math.nan, 0.0):
+        with pytest.raises(ValueError, match="upper_bound"):
+            nearest_return_distance(origin, resolution, n, points, bad)
 
 
 def test_grid_probability_equals_brute_force_mapping() -> None:

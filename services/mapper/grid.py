@@ -64,11 +64,11 @@ def nearest_return_distance(
     took about 4.9 ms. The distance is the tree's arithmetic, sqrt(dx^2 + dy^2) from the same
     centres, so the grid is the same to the last bit.
     """
+    if not (math.isfinite(upper_bound) and upper_bound > 0.0):
+        raise ValueError(f"upper_bound must be finite and > 0, got {upper_bound}")
     index = np.arange(n)
     ix, iy = np.meshgrid(index, index)  # (ny, nx) each, row = iy
     centers = grid_cell_centers(origin_xy, resolution, np.column_stack([ix.ravel(), iy.ravel()]))
-    if not (math.isfinite(upper_bound) and upper_bound > 0.0):
-        raise ValueError(f"upper_bound must be finite and > 0, got {upper_bound}")
     points = np.ascontiguousarray(points_xy, dtype=np.float64).reshape(-1, 2)
     return np.asarray(_nearest_within(centers, n, origin_xy[0], origin_xy[1], resolution, points, upper_bound))
 
