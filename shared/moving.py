@@ -40,11 +40,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from shared.footprint import Footprint
 from shared.grid import filter_cloud
@@ -199,6 +197,67 @@ def _by_label(labels: NDArray[np.intp], count: int) -> tuple[NDArray[np.intp], N
     return order, np.searchsorted(labels[order], np.arange(count + 1))
 
 
+# Bucket indices are capped here (a bucket then holds everything beyond): the keys stay within
+# int64 for any finite cloud, and the pairs are still judged by their distance.
+_MAX_BUCKET = 1 << 30
+
+
+@numba.njit("int64[::1](float64[:, ::1], float64)", cache=True, nogil=True)
+def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
+    """Single-linkage labels of (n, 2) ``points``: two points within ``link`` [m] (inclusive) are
+    in one component. Components are numbered in the order of their first point, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them on the pairs that
+    ``cKDTree.query_pairs`` finds (the earlier method; the same squared-distance test).
+
+    Compiled (numba: when the module is imported, once per machine, then from its cache): the
+    points go into square buckets 1.5 ``link`` wide (so that two points within ``link`` lie in the
+    same or bordering buckets even when the division rounds: with buckets exactly ``link`` wide, two
+    returns on a 0.1 m lattice landed two buckets apart), each is compared with those of its own
+    and the eight bordering buckets, and a union-find joins them with the smaller index as the root.
+    """
+    n = points.shape[0]
+    root = np.arange(n)
+    if n == 0:
+        return root
+    low_x, low_y = np.min(points[:, 0]), np.min(points[:, 1])
+    bucket_x, bucket_y = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    width = 1.5 * link
+    for i in range(n):
+        bucket_x[i] = int(min((points[i, 0] - low_x) / width, _MAX_BUCKET))
+        bucket_y[i] = int(min((points[i, 1] - low_y) / width, _MAX_BUCKET))
+    keys = bucket_x * (_MAX_BUCKET + 2) + bucket_y
+    order = np.argsort(keys, kind="mergesort")
+    sorted_keys = keys[order]
+    link_sq = link * link
+    for i in range(n):
+        for step_x in range(-1, 2):
+            for step_y in range(-1, 2):
+                key = (bucket_x[i] + step_x) * (_MAX_BUCKET + 2) + bucket_y[i] + step_y
+                for s in range(np.searchsorted(sorted_keys, key), n):
+                    if sorted_keys[s] != key:
+                        break
+                    j = order[s]
+                    dx, dy = points[i, 0] - points[j, 0], points[i, 1] - points[j, 1]
+                    if j > i and dx * dx + dy * dy <= link_sq:
+                        a, b = i, j
+                        while root[a] != a:  # path halving: a parent's index is below its child's
+                            root[a] = root[root[a]]
+                            a = root[a]
+                        while root[b] != b:
+                            root[b] = root[root[b]]
+                            b = root[b]
+                        root[max(a, b)] = min(a, b)
+    labels = np.empty(n, dtype=np.int64)
+    count = 0
+    for i in range(n):  # a root is its component's smallest index, so it comes first
+        if root[i] == i:
+            labels[i] = count
+            count += 1
+        else:
+            labels[i] = labels[root[i]]
+    return labels
+
+
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
     points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
@@ -212,9 +271,7 @@ def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
         _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     seeds = points[first]  # one return per cell
-    pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seeds), len(seeds)))
-    _, labels = connected_components(graph, directed=False)
+    labels = _linked_components(np.ascontiguousarray(seeds), params.link_m)
     count = int(labels.max()) + 1
     order, cell_starts = _by_label(labels, count)  # cells by cluster
     ordered = seeds[order]

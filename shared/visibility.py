@@ -11,8 +11,8 @@ signature given, so it is compiled when this module is imported: once per machin
 ``__pycache__`` after, at a process's start rather than at its first scan). Vectorised in numpy the
 same rule judged every sample of every ray, about 12 ms per 100 x 100 grid on E2; the loop takes
 about 3 ms with the same samples (``numpy.arange`` values, passed in), the same arithmetic and
-so the same mask, bit for bit. It lives here, not in ``shared.grid``, so that only the two
-services that cast rays load numba (about 1 s of CPU when a process starts).
+so the same mask, bit for bit. It lives here, not in ``shared.grid``, so that only the services
+that cast rays load it (loading numba and a kernel takes about 1 s of CPU when a process starts).
 """
 
 from __future__ import annotations

@@ -6,9 +6,14 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from shared.footprint import Footprint
-from shared.moving import MoverParams, Movers, MoverTracker, ScanTracker, clusters, sensor_position
+from shared.moving import MoverParams, Movers, MoverTracker, ScanTracker, _linked_components, clusters, sensor_position
 from shared.params import GridParams
 
 SCAN_DT = 0.1  # [s]
@@ -139,6 +144,35 @@ def test_a_long_wall_is_never_a_cluster_and_time_going_back_restarts() -> None:
         feed(tracker, k * SCAN_DT, (0.0, 0.0), [(2.0 + 1.0 * k * SCAN_DT, 1.0, 0.25)], [], rng)
     assert feed(tracker, 0.0, (0.0, 0.0), [(2.6, 1.0, 0.25)], [], rng).empty, "a new episode starts afresh"
     assert tracker.update(np.zeros((0, 2)), 0.1, (0.0, 0.0)).empty
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    seed=st.integers(0, 100_000),
+    n=st.integers(1, 500),
+    decimals=st.sampled_from([None, 1, 2]),
+    link=st.sampled_from([0.05, 0.1, 0.3, 1.0]),
+)
+def test_linked_components_are_scipy_s_on_the_kd_tree_pairs(
+    seed: int, n: int, decimals: int | None, link: float
+) -> None:
+    """The labels of the single linkage are scipy's connected components of the pairs within
+    ``link`` (``cKDTree.query_pairs``, inclusive), numbered the same way; rounded coordinates put
+    many pairs exactly ``link`` apart."""
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, rng.uniform(0.1, 5.0), (n, 2))
+    if decimals is not None:
+        points = points.round(decimals)
+    pairs = cKDTree(points).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    assert np.array_equal(_linked_components(points, link), connected_components(graph, directed=False)[1])
+
+
+def test_linked_components_of_points_far_apart_are_judged_by_distance() -> None:
+    """Coordinates near the float range (beyond any bucket index): still only the close pairs join."""
+    points = np.array([[1e308, 0.0], [-1e308, 0.0], [0.0, 0.0], [0.2, 0.0], [5e307, 1e308], [1e308, 0.1]])
+    assert _linked_components(points, 0.3).tolist() == [0, 1, 2, 2, 3, 0]
+    assert _linked_components(np.zeros((0, 2)), 0.3).tolist() == []
 
 
 def test_movers_ahead_hold_the_stretch_each_return_walks() -> None:

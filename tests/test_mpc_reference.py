@@ -8,14 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial import cKDTree
 
 from services.mpc.reference import (
     FAR_SENTINEL_M,
     advancing_start,
     closest_arc_length,
     horizon_obstacles,
-    nearest_within,
     reference_trajectory,
     wrap_angle,
 )
@@ -86,8 +84,12 @@ def brute_force_half_planes(
     for x, y in cloud[:, :2]:
         if math.isfinite(x) and math.isfinite(y):
             cells.setdefault((math.floor(x / voxel_m), math.floor(y / voxel_m)), (x, y))
-    ranked = sorted((math.dist(p, position), p) for p in cells.values())
-    alive = [p for dist, p in ranked if dist <= radius][:candidates]
+
+    def distance(p: tuple[float, float]) -> float:
+        return math.sqrt((position[0] - p[0]) ** 2 + (position[1] - p[1]) ** 2)
+
+    ranked = sorted(cells.values(), key=distance)  # a stable sort: equal distances in input order
+    alive = [p for p in ranked if distance(p) < radius][:candidates]
     planes: list[tuple[float, float, float, float]] = []
     while alive and len(planes) < M:
         px, py = alive.pop(0)  # the nearest one left
@@ -103,12 +105,21 @@ def is_sentinel(plane: np.ndarray, position: np.ndarray) -> bool:
     return bool(np.isclose(np.hypot(*plane[2:]), 1.0) and plane[2:] @ (position - plane[:2]) >= FAR_SENTINEL_M)
 
 
-@pytest.mark.parametrize(("candidates", "voxel_m"), [(128, 0.1), (30, 0.1), (10_000, 0.02)])
-def test_horizon_obstacles_match_a_brute_force_greedy_search_per_position(candidates: int, voxel_m: float) -> None:
+@pytest.mark.parametrize(
+    ("candidates", "voxel_m", "decimals"), [(128, 0.1, None), (30, 0.1, None), (10_000, 0.02, None), (30, 0.02, 1)]
+)
+def test_horizon_obstacles_match_a_brute_force_greedy_search_per_position(
+    candidates: int, voxel_m: float, decimals: int | None
+) -> None:
+    """Also on a 0.1 m lattice (``decimals``=1, positions on it too), where many returns lie at
+    equal distances: the nearest at a tie is the first in the returns' order, and the
+    ``candidates`` cut keeps the first ones."""
     rng = np.random.default_rng(3)
     cloud = np.vstack((rng.uniform(-4, 4, size=(300, 3)), rng.normal(0.0, 0.4, size=(200, 3))))
     cloud[[5, 17]] = np.nan  # invalid returns are ignored
     positions = rng.uniform(-1.5, 1.5, size=(8, 2))
+    if decimals is not None:
+        cloud, positions = cloud.round(decimals), positions.round(decimals)
     got = horizon_obstacles(cloud, positions, M=4, radius=3.0, candidates=candidates, voxel_m=voxel_m)
     assert got.shape == (8, 4, 4)
     used = []
@@ -170,27 +181,6 @@ def test_horizon_obstacles_keep_both_corridor_walls_for_every_state() -> None:
 def test_bad_input_raises_value_error(call: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         call()  # type: ignore[operator]
-
-
-@settings(max_examples=150, deadline=None)
-@given(
-    seed=st.integers(0, 100_000),
-    n=st.integers(1, 400),
-    m=st.integers(1, 60),
-    decimals=st.integers(1, 6),
-    radius=st.floats(0.3, 3.0),
-)
-def test_nearest_within_is_the_kd_tree_query(seed: int, n: int, m: int, decimals: int, radius: float) -> None:
-    """The brute-force neighbours are cKDTree's, distances and order (ties included: rounded
-    coordinates make many), inf and P past the radius."""
-    rng = np.random.default_rng(seed)
-    points = np.unique(rng.normal(0.0, rng.uniform(0.2, 4.0), (n, 2)).round(decimals), axis=0)
-    where = rng.normal(0.0, 2.0, (m, 2))
-    k = min(128, len(points))
-    dist, index = cKDTree(points).query(where, k=k, distance_upper_bound=radius)
-    got_dist, got_index = nearest_within(points, where, k, radius)
-    assert np.array_equal(got_dist, dist.reshape(m, k))
-    assert np.array_equal(got_index, index.reshape(m, k))
 
 
 def test_horizon_obstacles_see_movers_where_they_will_be_at_each_position_s_time() -> None:

@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from shared.geometry import first_per_cell, wrap_angle
 from shared.moving import Movers
@@ -150,9 +150,10 @@ def horizon_obstacles(
     a cell of the plane or behind it, so range noise does not split a wall into many planes), repeat with
     the nearest return left, at most M times. A straight wall thus gives one plane whose normal is
     the wall's, a corridor two, a pole one. Returns are thinned to one per ``voxel_m`` cell and the
-    search looks at the ``candidates`` nearest. Unused slots hold far sentinels.
+    search looks at the ``candidates`` nearest static ones (and every mover within ``radius``).
+    Unused slots hold far sentinels.
     """
-    where = np.asarray(positions, dtype=np.float64)
+    where = np.ascontiguousarray(positions, dtype=np.float64)
     if where.ndim != 2 or where.shape[1] != 2 or not np.all(np.isfinite(where)):
         raise ValueError(f"positions must be finite (K, 2), got shape {where.shape}")
     if M < 1 or candidates < 1 or not (radius > 0.0 and voxel_m > 0.0):
@@ -166,90 +167,95 @@ def horizon_obstacles(
     if cloud.ndim != 2 or cloud.shape[1] not in (2, 3):
         raise ValueError(f"obstacle points must have shape (P, 2) or (P, 3), got {cloud.shape}")
     xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
+    xy = np.ascontiguousarray(xy[first_per_cell(xy, voxel_m)]) if len(xy) else np.empty((0, 2))
     out = np.zeros((len(where), M, 4))
     out[:, :, :2] = (where - FAR_SENTINEL_M)[:, None, :]
     out[:, :, 2:] = math.sqrt(0.5)  # sentinel: a plane ~1.4 km away, facing the position
-    moving = movers is not None and not movers.empty
-    if len(xy) == 0 and not moving:
+    shifted = np.empty((len(where), 0, 2))
+    if movers is not None and not movers.empty:
+        shifted = _movers_at(where, movers, times, voxel_m)
+    elif len(xy) == 0:
         return out
-    if len(xy):
-        xy = xy[first_per_cell(xy, voxel_m)]
-        dist, index = nearest_within(xy, where, min(candidates, len(xy)), radius)
-        alive = np.isfinite(dist)
-        candidate = xy[np.where(alive, index, 0)]  # (K, C, 2)
-    else:
-        dist, candidate = np.zeros((len(where), 0)), np.zeros((len(where), 0, 2))
-    if movers is not None and moving:
-        dist, candidate = _with_movers(dist, candidate, where, movers, times, radius, voxel_m)
-        alive = np.isfinite(dist)
-    # (K, C) candidates not yet covered by a plane, nearest first (the tree returns them sorted), so
-    # the nearest one alive is the first alive. Each round works on the positions with candidates
-    # left and the columns up to the last one alive: the same arithmetic on a shrinking block.
-    active = np.arange(len(where))
-    here = where
-    for slot in range(M):
-        left = alive.any(axis=1)
-        if not left.all():
-            active, here, alive, candidate = active[left], here[left], alive[left], candidate[left]
-        if not len(active):
-            break
-        width = int(np.nonzero(alive.any(axis=0))[0][-1]) + 1
-        if width < alive.shape[1]:
-            alive, candidate = alive[:, :width], candidate[:, :width]
-        rows = np.arange(len(active))
-        nearest = np.argmax(alive, axis=1)
-        point = candidate[rows, nearest]
-        normal = here - point
-        normal /= np.maximum(np.hypot(normal[:, 0], normal[:, 1]), 1e-9)[:, None]
-        out[active, slot, :2] = point
-        out[active, slot, 2:] = normal
-        alive &= np.einsum("kcj,kj->kc", candidate - point[:, None, :], normal) > voxel_m
-        alive[rows, nearest] = False
+    _greedy_planes(xy, where, shifted, candidates, radius, voxel_m, out)
     return out
 
 
-def _with_movers(
-    dist: FloatArray,
-    candidate: FloatArray,
-    where: FloatArray,
-    movers: Movers,
-    times: object,
-    radius: float,
-    voxel_m: float,
-) -> tuple[FloatArray, FloatArray]:
-    """The candidates (K, C) and (K, C, 2) with the movers at each position's time added, all
-    nearest first again (inf past ``radius``)."""
+def _movers_at(where: FloatArray, movers: Movers, times: object, voxel_m: float) -> FloatArray:
+    """The movers, thinned to one per ``voxel_m`` cell, where they will be at each position's time
+    (K, Q, 2)."""
     at = np.asarray(times, dtype=np.float64).reshape(-1)
     if at.shape != (len(where),) or not np.all(np.isfinite(at)):
         raise ValueError(f"times must be {len(where)} finite numbers (one per position), got shape {at.shape}")
     keep = first_per_cell(movers.points, voxel_m)
     thinned = Movers(movers.points[keep], movers.velocities[keep], movers.predict_max_s)
-    shifted = thinned.at(at)  # (K, Q, 2)
-    away = np.hypot(shifted[..., 0] - where[:, None, 0], shifted[..., 1] - where[:, None, 1])
-    dist = np.concatenate([np.where(np.isfinite(dist), dist, np.inf), np.where(away < radius, away, np.inf)], axis=1)
-    candidate = np.concatenate([candidate, shifted], axis=1)
-    order = np.argsort(dist, axis=1, kind="stable")
-    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(candidate, order[..., None], axis=1)
+    return np.ascontiguousarray(thinned.at(at), dtype=np.float64)
 
 
-BRUTE_FORCE_PAIRS = 20_000  # nearest_within measures every pair up to this many, else builds a KD-tree
+@numba.njit(
+    "void(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64, float64, float64, float64[:, :, ::1])",
+    cache=True,
+    nogil=True,
+)
+def _greedy_planes(
+    xy: FloatArray,
+    where: FloatArray,
+    shifted: FloatArray,
+    candidates: int,
+    radius: float,
+    voxel_m: float,
+    out: FloatArray,
+) -> None:
+    """The search of ``horizon_obstacles``, position by position, writing ``out``'s slots in order
+    (compiled, numba: when the module is imported, once per machine, then from its cache).
 
-
-def nearest_within(points: FloatArray, where: FloatArray, k: int, radius: float) -> tuple[FloatArray, NDArray[np.intp]]:
-    """The ``k`` points (P, 2) nearest to each of ``where`` (K, 2), nearest first: distances (K, k),
-    inf past ``radius`` (exclusive), and indices (K, k), P there, as ``cKDTree.query`` returns them.
-
-    A few thousand pairs (the barrier's ~50 positions among the ~200 returns left after thinning)
-    are measured all at once, faster than building and querying a tree; the distances are the
-    tree's (sqrt of the summed squares) and equal distances keep the points' order.
+    Candidates: the static returns within ``radius`` (exclusive), at most ``candidates`` of them,
+    the nearest (at equal distances the first in the returns' order), then the position's movers
+    within ``radius``. Each slot takes the nearest candidate left (at equal distances the first
+    in that order: the result of a stable sort by distance) and drops those its plane covers.
+    Distances are sqrt(dx^2 + dy^2) for the returns and hypot for the movers, the normals'
+    lengths hypot: the arithmetic of the numpy version this replaced, so the same planes bit for bit.
     """
-    if len(points) * len(where) > BRUTE_FORCE_PAIRS:
-        dist, index = cKDTree(points).query(where, k=k, distance_upper_bound=radius)
-        return dist.reshape(len(where), k), index.reshape(len(where), k)
-    dx = where[:, None, 0] - points[None, :, 0]
-    dy = where[:, None, 1] - points[None, :, 1]
-    distance = np.sqrt(dx * dx + dy * dy)
-    order = np.argsort(distance, axis=1, kind="stable")[:, :k]
-    nearest = np.take_along_axis(distance, order, axis=1)
-    inside = nearest < radius
-    return np.where(inside, nearest, np.inf), np.where(inside, order, len(points))
+    n_static, n_movers = xy.shape[0], shifted.shape[1]
+    dist, cx, cy = np.empty(n_static + n_movers), np.empty(n_static + n_movers), np.empty(n_static + n_movers)
+    alive = np.empty(n_static + n_movers, dtype=np.bool_)
+    for k in range(where.shape[0]):
+        wx, wy = where[k, 0], where[k, 1]
+        total = 0
+        for j in range(n_static):
+            dx, dy = wx - xy[j, 0], wy - xy[j, 1]
+            d = math.sqrt(dx * dx + dy * dy)
+            if d < radius:
+                dist[total], cx[total], cy[total] = d, xy[j, 0], xy[j, 1]
+                total += 1
+        if total > candidates:  # keep the nearest: below the candidates-th distance, then ties in order
+            cut = np.partition(dist[:total], candidates - 1)[candidates - 1]
+            ties = candidates - int(np.sum(dist[:total] < cut))
+            kept = 0
+            for c in range(total):
+                if dist[c] < cut or (dist[c] == cut and ties > 0):
+                    ties -= dist[c] == cut
+                    dist[kept], cx[kept], cy[kept] = dist[c], cx[c], cy[c]
+                    kept += 1
+            total = kept
+        for q in range(n_movers):
+            d = math.hypot(shifted[k, q, 0] - wx, shifted[k, q, 1] - wy)
+            if d < radius:
+                dist[total], cx[total], cy[total] = d, shifted[k, q, 0], shifted[k, q, 1]
+                total += 1
+        alive[:total] = True
+        for slot in range(out.shape[1]):
+            best, best_d = -1, math.inf
+            for c in range(total):
+                if alive[c] and dist[c] < best_d:
+                    best, best_d = c, dist[c]
+            if best < 0:
+                break
+            px, py = cx[best], cy[best]
+            nx, ny = wx - px, wy - py
+            length = max(math.hypot(nx, ny), 1e-9)
+            nx, ny = nx / length, ny / length
+            out[k, slot, 0], out[k, slot, 1], out[k, slot, 2], out[k, slot, 3] = px, py, nx, ny
+            alive[best] = False
+            for c in range(total):
+                if alive[c] and not (cx[c] - px) * nx + (cy[c] - py) * ny > voxel_m:
+                    alive[c] = False
