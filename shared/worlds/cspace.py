@@ -31,7 +31,6 @@ from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
-from scipy.signal import fftconvolve
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
@@ -164,6 +163,10 @@ class Cspace:
         stamp = kernel[::-1, ::-1]
         cells = np.nonzero(group.at)
         if cells[0].size > STAMP_MAX:
+            # imported here: scipy.signal takes about 1 s to import, and every process that loads the
+            # worlds (each navstack command, the sim) paid it at start, most without building a c-space
+            from scipy.signal import fftconvolve
+
             return np.asarray(fftconvolve(group.at.astype(float), stamp.astype(float), mode="same") < 0.5)
         h, w = self.lattice.shape
         blocked = np.zeros((h + 2 * reach, w + 2 * reach), dtype=bool)  # padded by the kernel's reach
