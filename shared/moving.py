@@ -202,6 +202,16 @@ def _by_label(labels: NDArray[np.intp], count: int) -> tuple[NDArray[np.intp], N
 _MAX_BUCKET = 1 << 30
 
 
+@numba.njit("int64(int64[::1], int64)", cache=True, nogil=True)
+def _root_of(root: NDArray[np.int64], i: int) -> int:
+    """The union-find root of ``i``, halving the path on the way (a parent's index is below its
+    child's, so the root is the component's smallest index)."""
+    while root[i] != i:
+        root[i] = root[root[i]]
+        i = root[i]
+    return i
+
+
 @numba.njit("int64[::1](float64[:, ::1], float64)", cache=True, nogil=True)
 def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
     """Single-linkage labels of (n, 2) ``points``: two points within ``link`` [m] (inclusive) are
@@ -237,15 +247,11 @@ def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
                     if sorted_keys[s] != key:
                         break
                     j = order[s]
+                    if j <= i:  # each pair once
+                        continue
                     dx, dy = points[i, 0] - points[j, 0], points[i, 1] - points[j, 1]
-                    if j > i and dx * dx + dy * dy <= link_sq:
-                        a, b = i, j
-                        while root[a] != a:  # path halving: a parent's index is below its child's
-                            root[a] = root[root[a]]
-                            a = root[a]
-                        while root[b] != b:
-                            root[b] = root[root[b]]
-                            b = root[b]
+                    if dx * dx + dy * dy <= link_sq:
+                        a, b = _root_of(root, i), _root_of(root, j)
                         root[max(a, b)] = min(a, b)
     labels = np.empty(n, dtype=np.int64)
     count = 0
