@@ -603,3 +603,35 @@ def test_closed_loop_keeps_clear_of_a_crossing_pedestrian_only_with_its_velocity
     plain = ipopt.solve(np.zeros(3), STRAIGHT, disc(*start)).states
     ipopt.reset()
     assert np.array_equal(ipopt.solve(np.zeros(3), STRAIGHT, disc(*start), movers=Movers.none()).states, plain)
+
+
+def same_solution(a: MpcSolution, b: MpcSolution) -> bool:
+    """Equal to the bit, but for the solve time."""
+    return (
+        np.array_equal(a.states, b.states)
+        and np.array_equal(a.controls, b.controls)
+        and np.array_equal(a.reference, b.reference)
+        and (a.status, a.iterations, a.cost, a.success) == (b.status, b.iterations, b.cost, b.success)
+    )
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "rti"])
+def test_a_prepared_tick_solves_as_solve_does_and_an_overtaken_preparation_is_made_again(solver: str) -> None:
+    """The MPC service prepares each lock-step tick before its path is in (``prepare``): a closed
+    loop past a post and a crossing pedestrian, solved that way, is ``solve``'s bit for bit. A
+    preparation that a solve overtook (made from the warm start before it) is not used as it is."""
+    params = MpcParams(horizon=N, solver=solver)
+    whole, split = MpcController(params, LIMITS), MpcController(params, LIMITS)
+    pose, u, centre, post = np.zeros(3), np.zeros(3), np.array([2.0, -2.0]), disc(2.5, 0.6)
+    for _ in range(25):
+        walker = disc(*centre, radius=0.25, n=16)
+        movers = Movers(walker, np.repeat([[0.0, 1.0]], len(walker), axis=0))
+        expected = whole.solve(pose, STRAIGHT, post, u, movers=movers)
+        assert same_solution(split.solve_prepared(split.prepare(pose, post, movers), STRAIGHT, u), expected)
+        u = expected.controls[0]
+        pose = integrate(pose, u, 0.1)
+        centre = centre + np.array([0.0, 0.1])
+    overtaken = split.prepare(pose, post)
+    assert same_solution(split.solve(pose, STRAIGHT, post, u), whole.solve(pose, STRAIGHT, post, u))
+    assert not np.array_equal(overtaken.guess[0], split.prepare(pose, post).guess[0])  # it is stale
+    assert same_solution(split.solve_prepared(overtaken, STRAIGHT, u), whole.solve(pose, STRAIGHT, post, u))

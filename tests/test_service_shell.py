@@ -1,7 +1,8 @@
 """The service shell's one way with bad input, on a real mpc process through a real Zenoh router:
 malformed payloads are counted in health and logged once per stretch, an episode whose handler
 fails (params the MPC cannot be built with) is answered ``Ready(error=...)``, and the process
-keeps serving the next episode. A stop whose close hangs is cut off."""
+keeps serving the next episode. A stop whose close hangs is cut off. A tick_only loop runs first
+in lock-step, on its own inputs, and never on the wall clock."""
 
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ import tomli_w
 import zenoh
 
 from shared.params import StackParams
-from shared.runtime.service import CLOSE_LIMIT_S
-from shared.schemas import EpisodeStart, Health, Ready, StackKeys, decode, encode
+from shared.runtime.service import CLOSE_LIMIT_S, Loop, ServiceShell, parse_service_args, service_parser
+from shared.schemas import EpisodeStart, Header, Health, Pose2D, Ready, StackKeys, decode, encode
 from tests.conftest import REPO, peer
 from tests.test_go2_adapter import Collector, listen, stop_process, wait_healthy
 
@@ -150,3 +151,53 @@ def test_a_stop_whose_close_hangs_is_cut_off_with_every_stack_printed(
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+def test_a_tick_only_loop_runs_first_on_its_inputs_in_lock_step_and_never_in_real_time(
+    endpoint: str, router: zenoh.Session
+) -> None:
+    """A tick_only loop (the MPC's and the monitor's scan work) runs for a tick as soon as its own
+    inputs are in, before the loop that needs more (the path, the command) and while that one
+    still waits; on the wall clock it does not run at all."""
+    keys = StackKeys("ticktest")
+    options = parse_service_args(service_parser("mpc", ""), ["--namespace", keys.namespace, "--connect", endpoint])
+    shell = ServiceShell("mpc", options)
+    sender = peer(endpoint)
+    ran: list[tuple[str, int]] = []
+    try:
+        shell.input("pose", keys.pose, Pose2D)
+        shell.input("odom", keys.odom_raw, Pose2D)
+        shell.add_loop(Loop("early", 2, 0.1, {"pose": 1}, lambda tick, _: ran.append(("early", tick)), tick_only=True))
+        shell.add_loop(Loop("late", 2, 0.1, {"pose": 1, "odom": 2}, lambda tick, _: ran.append(("late", tick))))
+        time.sleep(1.0)  # the subscribers reach the router
+        sender.put(keys.episode_start, episode_start(7))
+
+        def send(key: str, tick: int) -> None:
+            header = Header(stamp=tick * 0.05, tick=tick, episode=7)
+            sender.put(key, encode(Pose2D(header=header, x=0.0, y=0.0, psi=0.0)))
+
+        def drain(until: Callable[[], bool]) -> None:
+            deadline = time.monotonic() + 10.0
+            while not until() and time.monotonic() < deadline:
+                shell.process_one(0.05)
+
+        drain(lambda: shell.episode == 7)
+        send(keys.pose, 0)
+        drain(lambda: len(ran) == 1)
+        assert ran == [("early", 0)]  # the odometry is not in: only the loop that does not need it
+        send(keys.odom_raw, 0)
+        drain(lambda: len(ran) == 2)
+        send(keys.pose, 1)
+        send(keys.pose, 2)
+        send(keys.odom_raw, 2)
+        drain(lambda: len(ran) == 4)
+        assert ran == [("early", 0), ("late", 0), ("early", 2), ("late", 2)]
+
+        shell.lockstep = False  # real time: loops run on the wall clock, the tick_only one never
+        for _ in range(3):
+            shell._run_due_wall_loops()
+            time.sleep(0.11)
+        assert ran[4:] == [("late", -1)] * 3
+    finally:
+        shell.close()
+        sender.close()

@@ -21,7 +21,9 @@ Every scan also updates the tracker of moving returns (``shared.moving``: counte
 ``mover_scans``, scans with any, and ``movers_seen``, moving clusters summed over scans), and the
 sweep checks the body against them in space-time (``moving_interventions``: a command slowed or
 stopped for a predicted contact that the scan alone did not give so soon).
-In lock-step the monitor runs on every tick (it needs the command, pose and cloud of that tick); in
+In lock-step the monitor runs on every tick (it needs the command, pose and cloud of that tick), and
+the work it does once per scan (blindness, tracking, height band) runs as soon as the scan and pose
+are in (loop ``scan``), while the rest of the stack works on the command; in
 real time it checks each command as it arrives, and a
 watchdog sends one zero when commands stop for ``COMMAND_TIMEOUT_S``, then stays silent.
 """
@@ -78,7 +80,10 @@ class MonitorNode:
         shell.input("cmd_raw", shell.keys.cmd_raw, VelocityCommand, on_message=self.on_command)
         shell.on_episode(self.on_episode)
         shell.on_close(self.stop_robot)
-        shell.add_loop(Loop("monitor", 1, TICK_S, {"cmd_raw": 1, "pose": 1, "cloud": ticks(0.1)}, self.step))
+        scan_ticks = ticks(0.1)
+        # Before "monitor": its inputs are a subset of that loop's, so it runs first on a scan's tick.
+        shell.add_loop(Loop("scan", scan_ticks, 0.1, {"pose": 1, "cloud": scan_ticks}, self.judge_scan, tick_only=True))
+        shell.add_loop(Loop("monitor", 1, TICK_S, {"cmd_raw": 1, "pose": 1, "cloud": scan_ticks}, self.step))
         shell.add_loop(Loop("watchdog", 1, WATCHDOG_PERIOD_S, {}, self.watch, wall_only=True))
 
     def on_episode(self, _: EpisodeStart) -> None:
@@ -164,10 +169,7 @@ class MonitorNode:
         if (self.blind_sectors & sectors_ahead(command, footprint)).any():
             self.shell.count("blind_sector_stops")  # no returns is no free space
             return stop, "monitor: blind sector ahead"
-        if cloud is not self.banded_cloud:  # once per cloud: its returns between ground and overhead
-            self.banded_cloud = cloud
-            self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
-        xy = within_reach(self.band, (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
+        xy = within_reach(self._band(cloud), (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
         decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor, movers)
         if decision.moving:  # the space-time check slowed or stopped it
             self.shell.count("moving_interventions")
@@ -203,6 +205,24 @@ class MonitorNode:
         )
 
     # --- scheduling -------------------------------------------------------------------------
+
+    def judge_scan(self, _tick: int, inputs: dict[str, Any]) -> None:
+        """Lock-step: what ``decide`` does once per scan (judge its blindness, track it, band its
+        heights), done as soon as the scan and pose of its tick are in, so that it runs while the
+        rest of the stack works on the tick's command, not after it. ``decide`` on the same tick
+        finds it done; on the wall clock ``decide`` does it itself."""
+        cloud, pose = inputs["cloud"], inputs["pose"]
+        if not self._blind(cloud, pose):
+            self._track(cloud, pose)
+            self._band(cloud)
+
+    def _band(self, cloud: PointCloud) -> np.ndarray:
+        """Each cloud's returns between ground and overhead, worked out once."""
+        if cloud is not self.banded_cloud:
+            params = self.shell.params
+            self.banded_cloud = cloud
+            self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
+        return self.band
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         """Lock-step: the command of this tick, checked on the pose and cloud of this tick."""

@@ -151,6 +151,21 @@ class MpcInputError(ValueError):
     """An input to the MPC (pose, path, obstacles, weights) with the wrong shape or value."""
 
 
+@dataclass(frozen=True, eq=False)
+class Preparation:
+    """A tick's solve up to its path (``MpcController.prepare``): its inputs, the warm start it
+    was shifted from, and what was made of them."""
+
+    pose: FloatArray  # (3,) x0
+    obstacle_points: object
+    movers: Movers | None
+    warm: tuple[FloatArray, FloatArray, FloatArray] | None  # the held warm start it was made from
+    guess: tuple[FloatArray, FloatArray, FloatArray]  # w, lam_x, lam_g: shifted to x0, within bounds
+    obstacles: FloatArray  # (N+1, M, 4) half-planes
+    clearance_points: FloatArray  # (kc, D, P, 2)
+    bounds: tuple[FloatArray, FloatArray]  # (lbw, ubw)
+
+
 @dataclass(frozen=True)
 class MpcSolution:
     """One tick's result. ``states``/``controls`` are the plan; garbage when ``success`` is false."""
@@ -399,7 +414,7 @@ class MpcController:
             np.concatenate((free, upper.reshape(-1), slack)),
         )
 
-    def _initial_guess(self, x0: FloatArray, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def _initial_guess(self, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Warm start shifted by one step, or (cold) standing still at x0.
 
         Standing still, not the reference: a reference that runs through a post is a guess deep
@@ -416,6 +431,28 @@ class MpcController:
         return w, lam_x, _shift_parts(lam_g, ((NX, self.n_eq), (rows, self.n_g - self.n_eq)))
 
     # -- solve -----------------------------------------------------------------------------
+
+    def prepare(self, x0: object, obstacle_points: object, movers: Movers | None = None) -> Preparation:
+        """The part of a tick that needs no path (``solve`` does it first): the warm start shifted
+        to ``x0``, the half-planes and clearance returns around its states, and the control box
+        scaled by its clearance. Done ahead (while the planner still works on the tick), it takes
+        the obstacle search off the critical path; see ``solve`` for the inputs."""
+        prm = self.params
+        try:
+            pose = np.asarray(x0, dtype=np.float64).reshape(-1)
+            guess = self._initial_guess(pose)
+            predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
+            ahead = None if movers is None or movers.empty else movers.ahead(prm.mover_yield_s)
+            times = np.arange(self.n + 1) * prm.dt
+            obstacles = horizon_obstacles(
+                obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m, movers=ahead, times=times
+            )
+            clearance_points, clearance = self._clearance_inputs(obstacle_points, predicted, ahead)
+        except ValueError as error:
+            raise MpcInputError(str(error)) from None
+        bounds = self.speed_box(clearance)
+        guess = (self._into_box(guess[0], bounds), *guess[1:])
+        return Preparation(pose, obstacle_points, movers, self._warm, guess, obstacles, clearance_points, bounds)
 
     def solve(
         self,
@@ -438,30 +475,30 @@ class MpcController:
         and then stood in the person's way). None, or no movers, is exactly the static problem.
         Never raises on solver failure: check ``success``.
         """
+        return self.solve_prepared(self.prepare(x0, obstacle_points, movers), path, u_prev, reverse)
+
+    def solve_prepared(
+        self, prepared: Preparation, path: object, u_prev: object = (0.0, 0.0, 0.0), reverse: bool = False
+    ) -> MpcSolution:
+        """``solve`` on a ``prepare``d tick. A preparation made from another warm start than the one
+        held now (a solve or reset came between) is made again from its inputs."""
+        if prepared.warm is not self._warm:
+            prepared = self.prepare(prepared.pose, prepared.obstacle_points, prepared.movers)
         prm = self.params
+        pose = prepared.pose
         try:
-            pose = np.asarray(x0, dtype=np.float64).reshape(-1)
             s0 = None
             if self._expected is not None and pose.shape == (NX,):
                 s0 = advancing_start(path, pose[:2], self._expected, prm.ref_max_lead_m)
             reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0, reverse=reverse)
-            guess = self._initial_guess(pose, reference)
-            predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
-            movers = None if movers is None or movers.empty else movers.ahead(prm.mover_yield_s)
-            times = np.arange(self.n + 1) * prm.dt
-            obstacles = horizon_obstacles(
-                obstacle_points, predicted[:, :2], self.m, prm.obstacle_radius_m, movers=movers, times=times
-            )
-            clearance_points, clearance = self._clearance_inputs(obstacle_points, predicted, movers)
         except ValueError as error:
             raise MpcInputError(str(error)) from None
         self._expected = reference[1, :2].copy()
         u_last = np.asarray(u_prev, dtype=np.float64).reshape(-1)
         if u_last.shape != (NU,) or not np.all(np.isfinite(u_last)):
             raise MpcInputError(f"u_prev must be 3 finite numbers, got {np.asarray(u_prev).tolist()!r}")
-        p = self.parameters(pose, reference, obstacles, u_last, clearance_points)
-        bounds = self.speed_box(clearance)
-        guess = (self._into_box(guess[0], bounds), *guess[1:])
+        p = self.parameters(pose, reference, prepared.obstacles, u_last, prepared.clearance_points)
+        guess, bounds = prepared.guess, prepared.bounds
 
         if self._rti is not None and self._warm is not None:
             result, elapsed, status = self._rti_step(guess, p, bounds)

@@ -16,6 +16,11 @@ Each scan goes through the tracker of moving returns once (``shared.moving``; he
 ``mover_scans`` and ``movers_seen``): the moving returns leave the static cloud, and the NLP sees
 them where they will be at each predicted state's time. With none, the NLP's inputs are exactly
 the static ones.
+
+In lock-step a tick's scan is tracked and its solve prepared (``MpcController.prepare``: the warm
+start shifted to the pose, the half-planes and clearance around it) as soon as the tick's pose and
+scan are in (loop ``prepare``), while the mapper and planner still work on its path; the ``mpc``
+loop then only solves. The result is the same to the bit, off the critical path.
 """
 
 from __future__ import annotations
@@ -27,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from services.mpc.nlp import MpcController, MpcPolicy
+from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, Preparation
 from services.mpc.tracker import sample_plan
-from shared.moving import ScanTracker
+from shared.moving import ScanTracker, TrackedScan
 from shared.params import TUNABLE_NAMES, StackParams
 from shared.runtime.clock import tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
@@ -52,6 +57,10 @@ class MpcNode:
         shell.input("path", shell.keys.path, PathMsg)
         shell.on_episode(self.on_episode)
         period = ticks(shell.params.mpc.dt)
+        # Before "mpc": its inputs are a subset of that loop's, so it runs first on each tick.
+        shell.add_loop(
+            Loop("prepare", period, shell.params.mpc.dt, {"pose": 1, "cloud": period}, self.prepare, tick_only=True)
+        )
         shell.add_loop(
             Loop("mpc", period, shell.params.mpc.dt, {"pose": 1, "cloud": period, "path": period}, self.step)
         )
@@ -63,6 +72,7 @@ class MpcNode:
         self.scans = ScanTracker()
         self.built_shape = _shape(params)
         self.last_plan: MpcPlan | None = None
+        self.prepared: tuple[int, Preparation] | None = None  # (tick, its preparation), lock-step
 
     def on_episode(self, _: EpisodeStart) -> None:
         params = self.shell.params
@@ -75,6 +85,7 @@ class MpcNode:
             self.scans.reset()
             self.params = params
             self.last_plan = None
+            self.prepared = None
 
     def _u_prev(self, pose: Pose2D, now: float) -> np.ndarray:
         """The command applied since the last tick: the last plan at this time, else the measured velocity."""
@@ -87,6 +98,23 @@ class MpcNode:
             )
             return control
         return np.array([pose.vx, pose.vy, pose.omega])
+
+    def prepare(self, tick: int, inputs: dict[str, Any]) -> None:
+        """Lock-step: the tick's scan tracked and its solve prepared (``MpcController.prepare``) as
+        soon as the pose and scan are in, while the mapper and planner still work on the path.
+        ``step`` then finds both done; a preparation that fails is left to ``step``, which makes it
+        again and reports the error."""
+        pose: Pose2D = inputs["pose"]
+        scan = track_scan(self.shell, self.scans, inputs["cloud"], pose, self.params)
+        try:
+            self.prepared = (tick, self.controller.prepare((pose.x, pose.y, pose.psi), scan.static, scan.movers))
+        except MpcInputError:
+            self.prepared = None
+
+    def _preparation(self, tick: int, x0: np.ndarray, scan: TrackedScan) -> Preparation:
+        if tick >= 0 and self.prepared is not None and self.prepared[0] == tick:
+            return self.prepared[1]
+        return self.controller.prepare(x0, scan.static, scan.movers)
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         pose: Pose2D | None = inputs.get("pose")
@@ -117,8 +145,8 @@ class MpcNode:
             self._publish_stop(header, reason, scan_age, path_age)
             return
         scan = self.scans.latest  # the static returns, and the moving ones apart (shared.moving)
-        solution = self.controller.solve(
-            x0, np.array(path.points), scan.static, self._u_prev(pose, now), path.reverse, scan.movers
+        solution = self.controller.solve_prepared(
+            self._preparation(tick, x0, scan), np.array(path.points), self._u_prev(pose, now), path.reverse
         )
         self.shell.count("solves" if solution.success else "solve_failures")
         plan = self.policy.update(solution, now)

@@ -143,6 +143,10 @@ class Loop:
     (-1 on the wall clock) and the inputs (in real time: whatever has arrived so far).
     A ``wall_only`` loop (a watchdog) runs on the wall clock in both modes and is never part of
     the tick schedule; in lock-step it must not change what the service computes.
+    A ``tick_only`` loop runs in lock-step only: work that a later loop of the same tick would do
+    anyway, started as soon as its own inputs are in, so that it runs while the service still
+    waits for the rest (another process's output) and leaves the critical path. In real time it
+    does not run, and the later loop does the work itself.
     """
 
     name: str
@@ -151,6 +155,7 @@ class Loop:
     needs: dict[str, int]
     step: Callable[[int, dict[str, Any]], None]
     wall_only: bool = False
+    tick_only: bool = False
     next_tick: int = 0
     next_wall: float = 0.0
 
@@ -489,7 +494,8 @@ class ServiceShell:
         now = time.monotonic()
         wait = 0.1
         for loop in self._loops:
-            if self.lockstep and not loop.wall_only:
+            on_ticks = self.lockstep and not loop.wall_only  # _run_ready_loops runs it
+            if on_ticks or (loop.tick_only and not self.lockstep):
                 continue
             if now >= loop.next_wall:
                 loop.next_wall = max(loop.next_wall + loop.period_s, now)
