@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr, ndtri
 
+from shared.geometry import finite_rows
 from shared.params import GridParams
 
 Cell = tuple[int, int]
@@ -176,8 +177,7 @@ def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> 
     if cloud.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {cloud.shape}")
     rx, ry = as_xy(robot_xy, "robot_xy")
-    finite = np.all(np.isfinite(cloud), axis=1)
-    cloud = cloud[finite]
+    cloud = finite_rows(cloud)
     z = cloud[:, 2]
     horizontal = np.hypot(cloud[:, 0] - rx, cloud[:, 1] - ry)
     keep = (
@@ -186,7 +186,7 @@ def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> 
         & (horizontal >= params.self_radius_m)
         & (horizontal <= params.max_range_m)
     )
-    return cloud[keep]
+    return np.compress(keep, cloud, axis=0)
 
 
 def grid_geometry(center_xy: ArrayLike, params: GridParams) -> tuple[tuple[float, float], int]:

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from shared.footprint import Footprint
+from shared.geometry import finite_rows
 from shared.grid import filter_cloud
 from shared.params import GridParams
 from shared.sensor_mount import GO2_L1_EXTRINSIC
@@ -267,7 +268,7 @@ def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
     points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    points = points[np.all(np.isfinite(points), axis=1)] if len(points) else points
+    points = finite_rows(points)
     if len(points) == 0:
         return []
     cells = np.floor(points / params.voxel_m).astype(np.int64)
@@ -360,7 +361,7 @@ class MoverTracker:
         new episode, or a clock that jumped back)."""
         prm = self.params
         points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        points = points[np.all(np.isfinite(points), axis=1)]
+        points = finite_rows(points)
         current = clusters(points, prm)
         dt = stamp - self._stamp
         if not (math.isfinite(dt) and dt > 0.0):

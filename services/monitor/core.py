@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from shared.footprint import Footprint, sweep_poses
+from shared.geometry import finite_rows
 from shared.moving import Movers
 from shared.params import MonitorParams
 
@@ -77,14 +78,14 @@ def height_band(points: ArrayLike, ground_z_m: float, max_z_m: float) -> FloatAr
     """The (M, 2) world-frame xy of the finite returns between the ground and overhead heights, in
     cloud order (once per cloud; ``within_reach`` then picks those near a pose)."""
     cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    cloud = cloud[np.all(np.isfinite(cloud), axis=1)]
-    return cloud[(cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m), :2]
+    cloud = finite_rows(cloud)
+    return np.compress((cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m), cloud[:, :2], axis=0)
 
 
 def within_reach(xy: FloatArray, pose: ArrayLike, reach_m: float) -> FloatArray:
     """The points of ``xy`` (M, 2) within ``reach_m`` [m] of the pose's position, in order."""
     x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
-    return xy[np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach_m]
+    return np.compress(np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach_m, xy, axis=0)
 
 
 def reach_m(command: Command, footprint: Footprint, params: MonitorParams) -> float:
@@ -215,7 +216,7 @@ def sector_returns(points: ArrayLike, pose: ArrayLike, footprint: Footprint, max
     reported as the maximum range is no return) horizontally, the ground included."""
     cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-    finite = cloud[np.all(np.isfinite(cloud), axis=1)]
+    finite = finite_rows(cloud)
     dx, dy = finite[:, 0] - x, finite[:, 1] - y
     distance = np.hypot(dx, dy)
     keep = distance < max_range_m

@@ -86,10 +86,16 @@ from services.mpc.cost import (
     symbols,
     term_function,
 )
-from services.mpc.reference import FAR_SENTINEL_M, advancing_start, horizon_obstacles, reference_trajectory
+from services.mpc.reference import (
+    FAR_SENTINEL_M,
+    advancing_start,
+    as_pose,
+    horizon_obstacles,
+    reference_trajectory,
+)
 from services.mpc.tracker import shift_plan
 from shared.footprint import Footprint
-from shared.geometry import first_per_cell
+from shared.geometry import finite_rows, first_per_cell
 from shared.moving import Movers
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 
@@ -439,7 +445,7 @@ class MpcController:
         the obstacle search off the critical path; see ``solve`` for the inputs."""
         prm = self.params
         try:
-            pose = np.asarray(x0, dtype=np.float64).reshape(-1)
+            pose = as_pose(x0)
             guess = self._initial_guess(pose)
             predicted = guess[0][: NX * (self.n + 1)].reshape(self.n + 1, NX)
             ahead = None if movers is None or movers.empty else movers.ahead(prm.mover_yield_s)
@@ -488,7 +494,7 @@ class MpcController:
         pose = prepared.pose
         try:
             s0 = None
-            if self._expected is not None and pose.shape == (NX,):
+            if self._expected is not None:
                 s0 = advancing_start(path, pose[:2], self._expected, prm.ref_max_lead_m)
             reference = reference_trajectory(path, pose, prm.v_ref, self.n, prm.dt, s0=s0, reverse=reverse)
         except ValueError as error:
@@ -558,9 +564,11 @@ class MpcController:
         are seen by state k where they will be at k * dt."""
         cloud = np.asarray(obstacle_points, dtype=np.float64)
         cloud = cloud.reshape(-1, cloud.shape[-1]) if cloud.size else np.empty((0, 2))
-        xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
+        xy = finite_rows(cloud[:, :2])
         reach = float(np.max(np.hypot(*(predicted[: self.kc + 1, :2] - predicted[0, :2]).T)))
-        near = xy[np.hypot(*(xy - predicted[0, :2]).T) <= reach + self.footprint.circumscribed_radius_m + 1.0]
+        near = np.compress(
+            np.hypot(*(xy - predicted[0, :2]).T) <= reach + self.footprint.circumscribed_radius_m + 1.0, xy, axis=0
+        )
         near = near[first_per_cell(near, CLEARANCE_VOXEL_M)]
         states = predicted[1 : self.kc + 1]
         c, s = np.cos(states[:, 2]), np.sin(states[:, 2])

@@ -32,7 +32,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.geometry import first_per_cell, wrap_angle
+from shared.geometry import finite_rows, first_per_cell, wrap_angle
 from shared.moving import Movers
 
 FloatArray = NDArray[np.float64]
@@ -41,7 +41,8 @@ FloatArray = NDArray[np.float64]
 FAR_SENTINEL_M = 1.0e3
 
 
-def _as_pose(x0: object) -> FloatArray:
+def as_pose(x0: object) -> FloatArray:
+    """``x0`` as a (3,) pose (x, y, psi); ValueError unless it is 3 finite numbers."""
     pose = np.asarray(x0, dtype=np.float64).reshape(-1)
     if pose.shape != (3,) or not np.all(np.isfinite(pose)):
         raise ValueError(f"x0 must be 3 finite numbers (x, y, psi), got {np.asarray(x0).tolist()!r}")
@@ -103,7 +104,7 @@ def reference_trajectory(
     path, facing away from it). A one-point path gives a constant reference at that point with the
     robot's own yaw (a point has no tangent).
     """
-    pose = _as_pose(x0)
+    pose = as_pose(x0)
     points = _as_path(path)
     if N < 1 or not (math.isfinite(v_ref) and v_ref >= 0.0) or not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"need N >= 1, v_ref >= 0 and dt > 0, got N={N}, v_ref={v_ref}, dt={dt}")
@@ -166,7 +167,7 @@ def horizon_obstacles(
         cloud = np.empty((0, 2))
     if cloud.ndim != 2 or cloud.shape[1] not in (2, 3):
         raise ValueError(f"obstacle points must have shape (P, 2) or (P, 3), got {cloud.shape}")
-    xy = cloud[:, :2][np.all(np.isfinite(cloud[:, :2]), axis=1)]
+    xy = finite_rows(cloud[:, :2])
     xy = np.ascontiguousarray(xy[first_per_cell(xy, voxel_m)]) if len(xy) else np.empty((0, 2))
     out = np.zeros((len(where), M, 4))
     out[:, :, :2] = (where - FAR_SENTINEL_M)[:, None, :]

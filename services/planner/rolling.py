@@ -59,6 +59,7 @@ from scipy.ndimage import distance_transform_edt, map_coordinates
 
 from services.planner.astar import astar, local_target, nearest_free, path_blocked, resample_and_smooth
 from shared.footprint import Footprint
+from shared.geometry import finite_rows
 from shared.grid import OccupancyGrid, distance_from_occupancy
 from shared.params import GridParams, PlannerParams
 from shared.visibility import visible_cells
@@ -287,7 +288,7 @@ def keep_route_costs(grid: OccupancyGrid, path: ArrayLike, params: PlannerParams
         return np.zeros(grid.shape)
     points = np.asarray(path, dtype=np.float64).reshape(-1, 2)
     on_route = np.zeros(grid.shape, dtype=bool)
-    for point in points[np.all(np.isfinite(points), axis=1)]:
+    for point in finite_rows(points):
         if grid.contains(point):
             ix, iy = grid.world_to_cell(point)
             on_route[iy, ix] = True
