@@ -39,20 +39,3 @@ def finite_rows(points: NDArray[np.float64]) -> NDArray[np.float64]:
     """The rows of (N, D) ``points`` finite in every coordinate, in order (a new C-contiguous
     array). ``np.compress`` picks rows about four times as fast as boolean indexing does."""
     return np.compress(finite_mask(points), points, axis=0)
-
-
-def first_per_cell(points_xy: NDArray[np.float64], step: float) -> NDArray[np.intp]:
-    """Indices, in increasing order, of the first point (in input order) in each ``step`` x
-    ``step`` cell that holds any (cell i = floor(p / step)).
-
-    The same indices as ``np.unique(cells, axis=0, return_index=True)`` sorted, from a 1-D sort of
-    one int64 key per cell instead of a sort of rows (about ten times faster on a scan).
-    """
-    cells = np.floor(np.asarray(points_xy, dtype=np.float64) / step).astype(np.int64)
-    if len(cells) == 0:
-        return np.zeros(0, dtype=np.intp)
-    if np.abs(cells).max() >= 1 << 30:  # a key per cell would overflow: sort the rows
-        _, first = np.unique(cells, axis=0, return_index=True)
-        return np.sort(first)
-    _, first = np.unique((cells[:, 0] << 32) + (cells[:, 1] + (1 << 31)), return_index=True)
-    return np.sort(first)

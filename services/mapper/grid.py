@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from shared.geometry import first_per_cell
+from shared.cells import first_per_cell
 from shared.grid import (
     FloatArray,
     OccupancyGrid,

@@ -94,8 +94,9 @@ from services.mpc.reference import (
     reference_trajectory,
 )
 from services.mpc.tracker import shift_plan
+from shared.cells import first_per_cell
 from shared.footprint import Footprint
-from shared.geometry import finite_rows, first_per_cell
+from shared.geometry import finite_rows
 from shared.moving import Movers
 from shared.params import TUNABLE_NAMES, MpcParams, RobotLimits
 

@@ -32,7 +32,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.geometry import finite_rows, first_per_cell, wrap_angle
+from shared.cells import first_per_cell
+from shared.geometry import finite_rows, wrap_angle
 from shared.moving import Movers
 
 FloatArray = NDArray[np.float64]

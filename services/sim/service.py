@@ -533,7 +533,6 @@ class SimNode:
                 scan_started = time.monotonic()
                 points = sim.scan()
                 scan_ms = (time.monotonic() - scan_started) * 1e3
-                scan_min = scan_min_distance(points, sim.state, sim.footprint)
                 if bridge is not None:
                     bridge.publish_cloud(points, sim.state, t)
                 else:
@@ -544,6 +543,7 @@ class SimNode:
                         ),
                         started,
                     )
+                scan_min = scan_min_distance(points, sim.state, sim.footprint)  # after: the stack has the scan
             if bridge is None:
                 clock = Clock(
                     tick=tick,

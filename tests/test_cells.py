@@ -1,4 +1,4 @@
-"""shared.geometry: first_per_cell picks what np.unique over the cell rows picks."""
+"""shared.cells: first_per_cell picks what np.unique over the cell rows picks."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.geometry import first_per_cell
+from shared.cells import first_per_cell
 
 
 @settings(max_examples=80, deadline=None)
@@ -19,7 +19,7 @@ def test_first_per_cell_equals_unique_rows(seed: int, n: int, spread: float, ste
     assert np.array_equal(first_per_cell(points, step), np.sort(first))
 
 
-def test_first_per_cell_far_out_falls_back_to_rows() -> None:
+def test_first_per_cell_of_cells_beyond_int32_and_of_no_points() -> None:
     points = np.array([[3.0e9, 1.0], [3.0e9, 1.01], [-2.0, 5.0]])
     assert first_per_cell(points, 0.5).tolist() == [0, 2]
     assert first_per_cell(np.zeros((0, 2)), 0.1).tolist() == []
