@@ -48,7 +48,7 @@ from services.monitor.core import (
     sectors_ahead,
     within_reach,
 )
-from shared.moving import Movers, ScanTracker
+from shared.moving import ScanTracker
 from shared.runtime.clock import TICK_S, tick_time, ticks
 from shared.runtime.service import Loop, ServiceShell, main_for
 from shared.runtime.tracking import track_scan
@@ -94,9 +94,18 @@ class MonitorNode:
         self.cloud_blind = False
         self.blind_sectors = np.ones(BLIND_SECTORS, bool)
 
-    def _track(self, cloud: PointCloud, pose: Pose2D) -> Movers:
-        """Each usable cloud once, in order of use: its moving returns (``shared.moving``)."""
-        return track_scan(self.shell, self.scans, cloud, pose, self.shell.params).movers
+    def _judge(self, cloud: PointCloud, pose: Pose2D) -> bool:
+        """The work done once per cloud, in order of use (so lock-step stays a function of the
+        inputs): whether it is blind and, when not, its moving returns (``shared.moving``) and its
+        returns between ground and overhead (``band``). True when blind."""
+        if self._blind(cloud, pose):
+            return True
+        track_scan(self.shell, self.scans, cloud, pose, self.shell.params)
+        if cloud is not self.banded_cloud:
+            params = self.shell.params
+            self.banded_cloud = cloud
+            self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
+        return False
 
     # --- checking ---------------------------------------------------------------------------
 
@@ -150,9 +159,9 @@ class MonitorNode:
         else:  # the tracker stamps on this host's clock; pose and scan come on the robot's
             pose_age, cloud_age = self.shell.age_s("pose"), self.shell.age_s("cloud")
             command_age, order_age = time.time() - raw.header.stamp, self.shell.age_s("cmd_raw")
-        if self._blind(cloud, pose):
+        if self._judge(cloud, pose):
             return stop, "monitor: blind scan"
-        movers = self._track(cloud, pose)
+        movers = self.scans.latest.movers
         if not self.shell.lockstep and (missing := self.chain_missing()):
             self.shell.count("chain_stops")
             return stop, f"monitor: {', '.join(missing)} not alive"
@@ -169,7 +178,7 @@ class MonitorNode:
         if (self.blind_sectors & sectors_ahead(command, footprint)).any():
             self.shell.count("blind_sector_stops")  # no returns is no free space
             return stop, "monitor: blind sector ahead"
-        xy = within_reach(self._band(cloud), (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
+        xy = within_reach(self.band, (pose.x, pose.y, pose.psi), reach_m(command, footprint, params.monitor))
         decision = check_command(command, (pose.x, pose.y, pose.psi), xy, footprint, params.monitor, movers)
         if decision.moving:  # the space-time check slowed or stopped it
             self.shell.count("moving_interventions")
@@ -207,22 +216,10 @@ class MonitorNode:
     # --- scheduling -------------------------------------------------------------------------
 
     def judge_scan(self, _tick: int, inputs: dict[str, Any]) -> None:
-        """Lock-step: what ``decide`` does once per scan (judge its blindness, track it, band its
-        heights), done as soon as the scan and pose of its tick are in, so that it runs while the
-        rest of the stack works on the tick's command, not after it. ``decide`` on the same tick
-        finds it done; on the wall clock ``decide`` does it itself."""
-        cloud, pose = inputs["cloud"], inputs["pose"]
-        if not self._blind(cloud, pose):
-            self._track(cloud, pose)
-            self._band(cloud)
-
-    def _band(self, cloud: PointCloud) -> np.ndarray:
-        """Each cloud's returns between ground and overhead, worked out once."""
-        if cloud is not self.banded_cloud:
-            params = self.shell.params
-            self.banded_cloud = cloud
-            self.band = height_band(cloud.points, params.grid.ground_z_m, params.grid.max_z_m)
-        return self.band
+        """Lock-step: ``_judge`` as soon as the scan and pose of its tick are in, so that it runs
+        while the rest of the stack works on the tick's command, not after it. ``decide`` on the
+        same tick finds it done; on the wall clock ``decide`` does it itself."""
+        self._judge(inputs["cloud"], inputs["pose"])
 
     def step(self, tick: int, inputs: dict[str, Any]) -> None:
         """Lock-step: the command of this tick, checked on the pose and cloud of this tick."""

@@ -112,7 +112,7 @@ class MpcNode:
             self.prepared = None
 
     def _preparation(self, tick: int, x0: np.ndarray, scan: TrackedScan) -> Preparation:
-        if tick >= 0 and self.prepared is not None and self.prepared[0] == tick:
+        if self.prepared is not None and self.prepared[0] == tick:  # lock-step: "prepare" ran
             return self.prepared[1]
         return self.controller.prepare(x0, scan.static, scan.movers)
 
