@@ -22,8 +22,10 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numba
 import numpy as np
 import pybullet as p
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.sim.raycast import MAX_BATCH, PybulletRays, RayEngine, mesh_chunks
@@ -183,4 +185,20 @@ class Lidar:
         noisy = ranges + self.rng.normal(0.0, cfg.noise_std_m, len(ranges)) if cfg.noise_std_m > 0 else ranges
         kept = self.rng.random(len(ranges)) >= cfg.dropout if cfg.dropout > 0 else np.ones(len(ranges), bool)
         valid = kept & (ranges <= cfg.range_max_m) & (noisy >= cfg.range_min_m)
-        return (origin + dirs[valid] * noisy[valid, None]).astype(np.float32)
+        return _returns(origin, dirs, noisy, valid)
+
+
+@numba.njit("float32[:, ::1](float64[::1], float64[:, ::1], float64[::1], bool_[::1])", cache=True, nogil=True)
+def _returns(
+    origin: NDArray[np.float64], dirs: NDArray[np.float64], ranges: NDArray[np.float64], valid: NDArray[np.bool_]
+) -> NDArray[np.float32]:
+    """The points ``origin + dirs * ranges`` (in float64, then float32) of the ``valid`` rays, in order:
+    compiled, because numpy's masked copies cost more than the arithmetic on a 5,760-ray scan."""
+    points = np.empty((np.count_nonzero(valid), 3), dtype=np.float32)
+    k = 0
+    for i in range(valid.shape[0]):
+        if valid[i]:
+            for c in range(3):
+                points[k, c] = np.float32(origin[c] + dirs[i, c] * ranges[i])
+            k += 1
+    return points

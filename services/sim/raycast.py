@@ -19,8 +19,10 @@ slab test of the box in its own frame, the quadratic of the upright cylinder cli
 planes. pybullet casts them as primitive bodies with a GJK-based convex cast, which stops within
 a small tolerance of the surface; the analytic hit is exact.
 
-Cost (``navstack bench sim``): the Embree cast of 5,760 rays on E2 is a fraction of a millisecond;
-``rayTestBatch`` spends most of its time building and reading Python lists.
+Cost (``navstack bench sim``, 5,760 rays on E2): Embree's cast, one ray at a time, is about
+0.65 ms; Bullet's tests on its candidates run compiled (numba), ray by ray, about 0.05 ms (as
+numpy array operations they took 1.3 ms: some 80 operations, most on the dozen rays near an
+edge). ``rayTestBatch`` spends most of its time building and reading Python lists.
 """
 
 from __future__ import annotations
@@ -29,10 +31,12 @@ import math
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+import numba
 import numpy as np
 import pybullet as p
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
+from numpy.typing import NDArray
 
 from shared.worlds import Box, Cylinder, Solid
 
@@ -92,9 +96,13 @@ def mesh_chunks(solids: Sequence[Solid]) -> list[tuple[np.ndarray, np.ndarray]]:
 class BulletBvh:
     """Which triangles Bullet's quantized BVH lets a ray reach (``btQuantizedBvh``, as built for a
     ``btBvhTriangleMeshShape``): each triangle's bounds, widened to 2 mm where flat, quantized
-    to 16 bits over the mesh's bounds (plus Bullet's margins), and the ray's slab test
-    (``btRayAabb2``) against them. A hit just outside a triangle's edge, within Bullet's
-    tolerance, is only taken when the ray also passes through those bounds."""
+    to 16 bits over the mesh's bounds (plus Bullet's margins); a ray reaches a triangle when it
+    passes Bullet's slab test (``btRayAabb2``) against them (:func:`_bvh_reaches`). A hit just
+    outside a triangle's edge, within Bullet's tolerance, is only taken when the ray also passes
+    through those bounds.
+
+    Per triangle (rows of (T, 3) arrays): ``low_q``, ``high_q`` the quantized bounds, ``low``,
+    ``high`` the same unquantized, and ``bvh_min``, ``bvh_max``, ``quantization`` of its mesh."""
 
     def __init__(self, chunks: list[tuple[np.ndarray, np.ndarray]]) -> None:
         lows, highs, origins, tops, scales = [], [], [], [], []
@@ -112,39 +120,11 @@ class BulletBvh:
         empty = np.zeros((0, 3))
         self.low_q = np.vstack(lows) if lows else empty.astype(np.uint16)
         self.high_q = np.vstack(highs) if highs else empty.astype(np.uint16)
-        self._bvh_min = np.vstack(origins) if origins else empty
-        self._bvh_max = np.vstack(tops) if tops else empty
-        self._quantization = np.vstack(scales) if scales else empty
-        self.low = self.low_q / self._quantization + self._bvh_min  # unQuantize
-        self.high = self.high_q / self._quantization + self._bvh_min
-
-    def reaches(self, triangle: np.ndarray, origin: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """Whether each ray (origin -> ends row) is handed triangle ``triangle`` (same rows) by the BVH."""
-        bvh_min, quantization, bvh_max = self._bvh_min[triangle], self._quantization[triangle], self._bvh_max[triangle]
-        ray_low = np.clip(np.minimum(origin, ends), bvh_min, bvh_max)
-        ray_high = np.clip(np.maximum(origin, ends), bvh_min, bvh_max)
-        q_low = _quantize(ray_low, bvh_min, quantization, False)
-        q_high = _quantize(ray_high, bvh_min, quantization, True)
-        boxes = np.all((q_low <= self.high_q[triangle]) & (q_high >= self.low_q[triangle]), axis=1)
-        delta = ends - origin
-        length = np.sqrt(_dot(delta, delta))
-        direction = delta / length[:, None]
-        lambda_max = _dot(direction, delta)
-        with np.errstate(divide="ignore"):
-            inverse = np.where(direction == 0.0, 1e30, 1.0 / direction)
-        negative = inverse < 0.0
-        low, high = self.low[triangle], self.high[triangle]
-        near = np.where(negative, high, low)
-        far = np.where(negative, low, high)
-        t_near = (near - origin) * inverse
-        t_far = (far - origin) * inverse
-        # btRayAabb2: x and y first, then z, with Bullet's comparisons
-        tmin, tmax = t_near[:, 0], t_far[:, 0]
-        ok = ~((tmin > t_far[:, 1]) | (t_near[:, 1] > tmax))
-        tmin, tmax = np.maximum(tmin, t_near[:, 1]), np.minimum(tmax, t_far[:, 1])
-        ok &= ~((tmin > t_far[:, 2]) | (t_near[:, 2] > tmax))
-        tmin, tmax = np.maximum(tmin, t_near[:, 2]), np.minimum(tmax, t_far[:, 2])
-        return boxes & ok & (tmin < lambda_max) & (tmax > 0.0)
+        self.bvh_min = np.ascontiguousarray(np.vstack(origins)) if origins else empty
+        self.bvh_max = np.ascontiguousarray(np.vstack(tops)) if tops else empty
+        self.quantization = np.ascontiguousarray(np.vstack(scales)) if scales else empty
+        self.low = self.low_q / self.quantization + self.bvh_min  # unQuantize
+        self.high = self.high_q / self.quantization + self.bvh_min
 
 
 def _quantization(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -182,7 +162,6 @@ EDGE_TOLERANCE = 1.0e-4  # Bullet's: a hit within this share of the triangle's s
 GROWN_SLACK_M = 1.0e-5  # grown triangles reach this much past Bullet's tolerance (Embree casts in float32)
 NEAR_EDGE = 3.0 * EDGE_TOLERANCE  # hits this close to an edge (same measure) are checked against the neighbours
 NEIGHBOUR_REACH_M = 1.0e-3  # neighbours: triangles whose grown bounds lie within this of the hit point [m]
-PAIRS_PER_BLOCK = 1 << 22  # (ray, triangle) pairs tested at once in the neighbour search
 
 
 class EmbreeRays:
@@ -198,6 +177,9 @@ class EmbreeRays:
     against every triangle whose grown bounds hold the hit point and against the nearest exact
     triangle. The nearest hit Bullet takes wins.
 
+    The tests after each Embree cast run compiled, ray by ray (:func:`_take_clear_hits`,
+    :func:`_settle_doubtful`): the same operations in the same order as Bullet's.
+
     ``dynamic`` holds the dynamic obstacles where they stand now (boxes and upright cylinders);
     the simulator sets it before each scan.
     """
@@ -205,16 +187,17 @@ class EmbreeRays:
     def __init__(self, solids: Sequence[Solid]) -> None:
         chunks = mesh_chunks(solids)
         self.vertices, self.triangles = merged_mesh(chunks)
-        self._bvh = BulletBvh(chunks)
         self.dynamic: list[Solid] = []
         self._exact: Any = None
         self._grown: Any = None
-        v0, v1, v2 = (self.vertices[self.triangles[:, i]] for i in range(3))
+        v0, v1, v2 = (np.ascontiguousarray(self.vertices[self.triangles[:, i]]) for i in range(3))
         # Bullet's per-triangle terms, in its order of operations (v10 x v20, then v0 . n).
-        self._v = (v0, v1, v2)
         self._normal = _cross(v1 - v0, v2 - v0)
         self._offset = _dot(v0, self._normal)
         self._length2 = _dot(self._normal, self._normal)
+        self._mesh = (v0, v1, v2, self._normal, self._offset, self._length2)
+        bvh = BulletBvh(chunks)
+        self._bvh = (bvh.low_q, bvh.high_q, bvh.low, bvh.high, bvh.bvh_min, bvh.bvh_max, bvh.quantization)
         if len(self.triangles):
             self._exact = _scene(self.vertices, self.triangles)
             grown, indices, self._scale, self._incentre = _grown_triangles(v0, v1, v2)
@@ -223,89 +206,24 @@ class EmbreeRays:
             self._low = corners.min(axis=1) - NEIGHBOUR_REACH_M
             self._high = corners.max(axis=1) + NEIGHBOUR_REACH_M
 
-    def _bullet_test(self, triangle: np.ndarray, origin: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bullet's hit fraction of each ray on its triangle and whether Bullet takes the hit
-        (``btTriangleRaycastCallback::processTriangle``, the same operations in the same order:
-        the ray straddles the plane, and the hit lies inside the triangle up to the edge tolerance;
-        and the BVH hands the triangle to the ray at all)."""
-        normal, offset = self._normal[triangle], self._offset[triangle]
-        dist_a = (normal[:, 0] * origin[0] + normal[:, 1] * origin[1] + normal[:, 2] * origin[2]) - offset
-        dist_b = _dot(normal, ends) - offset
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = dist_a / (dist_a - dist_b)
-        point = (1.0 - fraction)[:, None] * origin + fraction[:, None] * ends
-        v0p, v1p, v2p = (v[triangle] - point for v in self._v)
-        tolerance = -EDGE_TOLERANCE * self._length2[triangle]
-        taken = (dist_a * dist_b < 0.0) & (fraction < 1.0)
-        for a, b in ((v0p, v1p), (v1p, v2p), (v2p, v0p)):
-            taken &= _dot(_cross(a, b), normal) >= tolerance
-        taken &= self._bvh.reaches(triangle, origin, ends)
-        return fraction, taken
-
-    def _neighbours(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(row of ``points``, triangle) for every triangle whose grown bounds hold the point."""
-        rows, triangles = [], []
-        block = max(1, PAIRS_PER_BLOCK // max(len(self.triangles), 1))
-        low, high = self._low.T, self._high.T
-        for lo in range(0, len(points), block):
-            chunk = points[lo : lo + block]
-            inside = (chunk[:, 0, None] >= low[0]) & (chunk[:, 0, None] <= high[0])
-            for axis in (1, 2):
-                inside &= (chunk[:, axis, None] >= low[axis]) & (chunk[:, axis, None] <= high[axis])
-            r, t = np.nonzero(inside)
-            rows.append(r + lo)
-            triangles.append(t)
-        return np.concatenate(rows), np.concatenate(triangles)
-
-    def _cast(
-        self, scene: Any, origin: np.ndarray, directions: np.ndarray, index: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Cast rays ``index`` (None: all) at ``scene``: the rays that hit, the triangle hit and
-        Embree's barycentric (u, v) of the hit on it (float32)."""
-        unit = np.ascontiguousarray(directions if index is None else directions[index], dtype=np.float32)
-        starts = np.empty_like(unit)
-        starts[:] = origin
-        found = scene.run(starts, unit, output=1)
-        candidate = np.asarray(found["primID"])
-        hit = np.nonzero(candidate >= 0)[0]
-        rays = hit if index is None else index[hit]
-        return rays, candidate[hit], np.asarray(found["u"])[hit], np.asarray(found["v"])[hit]
-
     def static_fractions(self, origin: np.ndarray, directions: np.ndarray, range_m: float) -> np.ndarray:
         out = np.full(len(directions), math.inf)
         if self._grown is None or len(directions) == 0:
             return out
-        index, triangle, u, v = self._cast(self._grown, origin, directions, None)
-        # Bullet's fraction (its operations, its order) on the candidate triangle
-        normal, offset = self._normal[triangle], self._offset[triangle]
-        ends = origin + directions[index] * range_m  # pybullet's ray ends, to the bit
-        dist_a = (normal[:, 0] * origin[0] + normal[:, 1] * origin[1] + normal[:, 2] * origin[2]) - offset
-        dist_b = _dot(normal, ends) - offset
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = dist_a / (dist_a - dist_b)
-        # How far inside the exact triangle the hit lies: its barycentrics on the grown triangle
-        # mapped back (the growth is a scaling about the incentre), least of the three.
-        scale, incentre = self._scale[triangle], self._incentre[triangle]
-        u, v = u.astype(np.float64), v.astype(np.float64)
-        shrink = 1.0 - scale
-        inside = np.minimum(
-            np.minimum(scale * (1.0 - u - v) + shrink * incentre[:, 0], scale * u + shrink * incentre[:, 1]),
-            scale * v + shrink * incentre[:, 2],
-        )
-        clear = (dist_a * dist_b < 0.0) & (fraction < 1.0) & (inside >= NEAR_EDGE)
-        out[index[clear]] = fraction[clear]
-        if clear.all():
+        origin = np.ascontiguousarray(origin, dtype=np.float64)
+        directions = np.ascontiguousarray(directions, dtype=np.float64)
+        grown = _nearest(self._grown, origin, directions)
+        doubtful, fraction = _take_clear_hits(
+            grown["primID"], grown["u"], grown["v"], origin, directions, range_m,
+            self._normal, self._offset, self._scale, self._incentre, out,
+        )  # fmt: skip
+        if len(doubtful) == 0:
             return out
-        # Near an edge or outside it: Bullet's own test on the candidate, on every triangle whose
-        # grown bounds hold the hit point, and on the nearest exact triangle; the nearest it takes.
-        doubtful, candidate, ends, fraction = index[~clear], triangle[~clear], ends[~clear], fraction[~clear]
-        point = (1.0 - fraction)[:, None] * origin + fraction[:, None] * ends  # on the candidate's plane
-        rows, near = self._neighbours(point)
-        exact_rays, exact, _, _ = self._cast(self._exact, origin, directions, doubtful)
-        rays = np.concatenate((doubtful, doubtful[rows], exact_rays))
-        tested = np.concatenate((candidate, near, exact))
-        fraction, taken = self._bullet_test(tested, origin, origin + directions[rays] * range_m)
-        np.minimum.at(out, rays[taken], fraction[taken])
+        exact = _nearest(self._exact, origin, directions[doubtful])["primID"]
+        _settle_doubtful(
+            doubtful, grown["primID"][doubtful], fraction, exact, origin, directions, range_m,
+            self._mesh, self._bvh, self._low, self._high, out,
+        )  # fmt: skip
         return out
 
     def fractions(self, origin: np.ndarray, directions: np.ndarray, range_m: float) -> np.ndarray:
@@ -313,6 +231,219 @@ class EmbreeRays:
         for solid in self.dynamic:
             np.minimum(out, solid_fractions(solid, origin, directions * range_m), out=out)
         return out
+
+
+def _nearest(scene: Any, origin: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+    """Embree's nearest hit of each ray (float32) on ``scene``: ``primID`` (-1: none), ``u``, ``v``."""
+    unit = np.ascontiguousarray(directions, dtype=np.float32)
+    starts = np.empty_like(unit)
+    starts[:] = origin
+    found: dict[str, np.ndarray] = scene.run(starts, unit, output=1)
+    return found
+
+
+Mesh = tuple[NDArray[np.float64], ...]  # v0, v1, v2 (T, 3), normal (T, 3), offset (T,), length2 (T,)
+Bvh = tuple[NDArray[Any], ...]  # low_q, high_q (T, 3) uint16, low, high, bvh_min, bvh_max, quantization (T, 3)
+# numba signatures of the kernels' arguments (the arrays are C-contiguous; slices may not be)
+_C2 = "float64[:, ::1]"
+_MESH = f"Tuple(({_C2}, {_C2}, {_C2}, {_C2}, float64[::1], float64[::1]))"
+_BVH = f"Tuple((uint16[:, ::1], uint16[:, ::1], {_C2}, {_C2}, {_C2}, {_C2}, {_C2}))"
+
+
+@numba.njit(
+    f"Tuple((intp[:], float64[:]))(int32[::1], float32[::1], float32[::1], float64[::1], {_C2}, float64, {_C2},"
+    f" float64[::1], float64[::1], {_C2}, float64[::1])",
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def _take_clear_hits(
+    candidate: NDArray[np.int32],
+    u: NDArray[np.float32],
+    v: NDArray[np.float32],
+    origin: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    range_m: float,
+    normal: NDArray[np.float64],
+    offset: NDArray[np.float64],
+    scale: NDArray[np.float64],
+    incentre: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Bullet's fraction of each ray on its ``candidate`` (grown) triangle, written to ``out``
+    where Bullet surely takes it: the ray straddles the plane and the hit lies inside the exact
+    triangle, clear of its edges (Embree's barycentrics on the grown triangle mapped back: the
+    growth is a scaling about the incentre). Returns the other rays that hit (the doubtful ones)
+    and their fraction on the candidate's plane."""
+    n = candidate.shape[0]
+    doubtful = np.empty(n, dtype=np.intp)
+    fractions = np.empty(n)
+    count = 0
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    for i in range(n):
+        t = candidate[i]
+        if t < 0:
+            continue
+        n0, n1, n2 = normal[t, 0], normal[t, 1], normal[t, 2]
+        e0 = o0 + directions[i, 0] * range_m  # pybullet's ray ends, to the bit
+        e1 = o1 + directions[i, 1] * range_m
+        e2 = o2 + directions[i, 2] * range_m
+        dist_a = (n0 * o0 + n1 * o1 + n2 * o2) - offset[t]
+        dist_b = (n0 * e0 + n1 * e1 + n2 * e2) - offset[t]
+        fraction = dist_a / (dist_a - dist_b)
+        uu, vv = np.float64(u[i]), np.float64(v[i])
+        s = scale[t]
+        shrink = 1.0 - s
+        inside = min(
+            min(s * (1.0 - uu - vv) + shrink * incentre[t, 0], s * uu + shrink * incentre[t, 1]),
+            s * vv + shrink * incentre[t, 2],
+        )
+        if dist_a * dist_b < 0.0 and fraction < 1.0 and inside >= NEAR_EDGE:
+            out[i] = fraction
+        else:
+            doubtful[count] = i
+            fractions[count] = fraction
+            count += 1
+    return doubtful[:count], fractions[:count]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _bullet_fraction(
+    t: int,
+    origin_end: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    v1: NDArray[np.float64],
+    v2: NDArray[np.float64],
+    normal: NDArray[np.float64],
+    offset: NDArray[np.float64],
+    length2: NDArray[np.float64],
+) -> float:
+    """Bullet's hit fraction of the ray (origin, end) on triangle ``t``, inf where Bullet does not
+    take it (``btTriangleRaycastCallback::processTriangle``, the same operations in the same
+    order): the ray straddles the plane, and the hit lies inside the triangle up to the edge
+    tolerance."""
+    o0, o1, o2, e0, e1, e2 = origin_end[0], origin_end[1], origin_end[2], origin_end[3], origin_end[4], origin_end[5]
+    n0, n1, n2 = normal[t, 0], normal[t, 1], normal[t, 2]
+    dist_a = (n0 * o0 + n1 * o1 + n2 * o2) - offset[t]
+    dist_b = (n0 * e0 + n1 * e1 + n2 * e2) - offset[t]
+    fraction = dist_a / (dist_a - dist_b)
+    if not (dist_a * dist_b < 0.0 and fraction < 1.0):
+        return math.inf
+    p0 = (1.0 - fraction) * o0 + fraction * e0
+    p1 = (1.0 - fraction) * o1 + fraction * e1
+    p2 = (1.0 - fraction) * o2 + fraction * e2
+    a0, a1, a2 = v0[t, 0] - p0, v0[t, 1] - p1, v0[t, 2] - p2
+    b0, b1, b2 = v1[t, 0] - p0, v1[t, 1] - p1, v1[t, 2] - p2
+    c0, c1, c2 = v2[t, 0] - p0, v2[t, 1] - p1, v2[t, 2] - p2
+    tolerance = -EDGE_TOLERANCE * length2[t]
+    for x0, x1, x2, y0, y1, y2 in ((a0, a1, a2, b0, b1, b2), (b0, b1, b2, c0, c1, c2), (c0, c1, c2, a0, a1, a2)):
+        cross0 = x1 * y2 - x2 * y1
+        cross1 = x2 * y0 - x0 * y2
+        cross2 = x0 * y1 - x1 * y0
+        if not (cross0 * n0 + cross1 * n1 + cross2 * n2 >= tolerance):
+            return math.inf
+    return fraction
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _bvh_reaches(
+    t: int,
+    origin_end: NDArray[np.float64],
+    low_q: NDArray[np.uint16],
+    high_q: NDArray[np.uint16],
+    box_low: NDArray[np.float64],
+    box_high: NDArray[np.float64],
+    bvh_min: NDArray[np.float64],
+    bvh_max: NDArray[np.float64],
+    quantization: NDArray[np.float64],
+) -> bool:
+    """Whether Bullet's BVH hands triangle ``t`` to the ray (origin, end) (:class:`BulletBvh`):
+    the ray's quantized bounds overlap the triangle's, and the ray passes ``btRayAabb2``."""
+    for c in range(3):
+        o, e = origin_end[c], origin_end[3 + c]
+        ray_low = min(max(min(o, e), bvh_min[t, c]), bvh_max[t, c])
+        ray_high = min(max(max(o, e), bvh_min[t, c]), bvh_max[t, c])
+        q_low = np.uint16((ray_low - bvh_min[t, c]) * quantization[t, c]) & np.uint16(0xFFFE)
+        q_high = np.uint16((ray_high - bvh_min[t, c]) * quantization[t, c] + 1.0) | np.uint16(1)
+        if not (q_low <= high_q[t, c] and q_high >= low_q[t, c]):
+            return False
+    d0 = origin_end[3] - origin_end[0]
+    d1 = origin_end[4] - origin_end[1]
+    d2 = origin_end[5] - origin_end[2]
+    length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    direction = (d0 / length, d1 / length, d2 / length)
+    lambda_max = direction[0] * d0 + direction[1] * d1 + direction[2] * d2
+    t_near = np.empty(3)
+    t_far = np.empty(3)
+    for c in range(3):
+        inverse = 1e30 if direction[c] == 0.0 else 1.0 / direction[c]
+        near, far = (box_high[t, c], box_low[t, c]) if inverse < 0.0 else (box_low[t, c], box_high[t, c])
+        t_near[c] = (near - origin_end[c]) * inverse
+        t_far[c] = (far - origin_end[c]) * inverse
+    # btRayAabb2: x and y first, then z, with Bullet's comparisons
+    tmin, tmax = t_near[0], t_far[0]
+    if tmin > t_far[1] or t_near[1] > tmax:
+        return False
+    tmin, tmax = max(tmin, t_near[1]), min(tmax, t_far[1])
+    if tmin > t_far[2] or t_near[2] > tmax:
+        return False
+    tmin, tmax = max(tmin, t_near[2]), min(tmax, t_far[2])
+    return tmin < lambda_max and tmax > 0.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _taken_fraction(t: int, origin_end: NDArray[np.float64], mesh: Mesh, bvh: Bvh) -> float:
+    """Bullet's hit fraction of the ray (origin_end: origin, end) on triangle ``t`` where Bullet
+    takes the hit and its BVH hands it the triangle; inf where not."""
+    fraction = _bullet_fraction(t, origin_end, *mesh)
+    if fraction < math.inf and _bvh_reaches(t, origin_end, *bvh):
+        return fraction
+    return math.inf
+
+
+@numba.njit(
+    f"void(intp[:], int32[::1], float64[:], int32[::1], float64[::1], {_C2}, float64, {_MESH}, {_BVH}, {_C2}, {_C2},"
+    " float64[::1])",
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def _settle_doubtful(
+    doubtful: NDArray[np.intp],
+    candidate: NDArray[np.int32],
+    plane_fraction: NDArray[np.float64],
+    exact: NDArray[np.int32],
+    origin: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    range_m: float,
+    mesh: Mesh,
+    bvh: Bvh,
+    grown_low: NDArray[np.float64],
+    grown_high: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """The nearest hit Bullet takes of each doubtful ray, into ``out``: of its candidate, of every
+    triangle whose grown bounds hold the hit point on the candidate's plane, and of the nearest
+    exact triangle (``exact``, -1: none)."""
+    origin_end = np.empty(6)
+    origin_end[:3] = origin
+    point = np.empty(3)
+    for j in range(doubtful.shape[0]):
+        i = doubtful[j]
+        for c in range(3):
+            origin_end[3 + c] = origin[c] + directions[i, c] * range_m
+            point[c] = (1.0 - plane_fraction[j]) * origin[c] + plane_fraction[j] * origin_end[3 + c]
+        best = _taken_fraction(candidate[j], origin_end, mesh, bvh)
+        for t in range(grown_low.shape[0]):
+            if (
+                grown_low[t, 0] <= point[0] <= grown_high[t, 0]
+                and grown_low[t, 1] <= point[1] <= grown_high[t, 1]
+                and grown_low[t, 2] <= point[2] <= grown_high[t, 2]
+            ):
+                best = min(best, _taken_fraction(t, origin_end, mesh, bvh))
+        if exact[j] >= 0:
+            best = min(best, _taken_fraction(exact[j], origin_end, mesh, bvh))
+        out[i] = best
 
 
 def _scene(vertices: np.ndarray, triangles: np.ndarray) -> Any:
