@@ -34,7 +34,6 @@ FUNCTION_IMPORTS = {  # (module, function): why its imports wait until it runs
     ("navstack.up", "up"): "the Foxglove SDK with --foxglove",
     ("services.sim.tools", "world_show"): "matplotlib, for world show only",
     ("services.sim.tools", "_draw_dynamic"): "matplotlib, for world show only",
-    ("shared.worlds.cspace", "_clear_of"): "scipy.signal (about 1 s), only for a c-space with many solids",
 }
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy import fft as sp_fft
 from scipy import ndimage
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
@@ -105,6 +106,18 @@ def cell_solids(material: np.ndarray, res: float) -> Solids:
     return Solids(material, lambda fp, yaw, v: fp.distance((0.0, 0.0, yaw), v) - slack, slack)
 
 
+def _convolved_same(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """``scipy.signal.fftconvolve(image, kernel, mode="same")`` by ``scipy.fft`` itself: the sums of
+    0/1 stamps are whole numbers, so a threshold of 0.5 reads them the same. (scipy.signal takes
+    about 0.5 s of CPU to import, paid by each sim on its first episode's reference route.)"""
+    full = [a + b - 1 for a, b in zip(image.shape, kernel.shape, strict=True)]
+    shape = [sp_fft.next_fast_len(n, real=True) for n in full]
+    product = sp_fft.rfft2(image, shape) * sp_fft.rfft2(kernel, shape)
+    convolved = sp_fft.irfft2(product, shape)
+    top, left = ((n - m) // 2 for n, m in zip(full, image.shape, strict=True))
+    return convolved[top : top + image.shape[0], left : left + image.shape[1]]
+
+
 class Cspace:
     """Free poses of ``footprint`` keeping ``clearance_m`` from ``solids`` (and inside ``inside``).
 
@@ -163,11 +176,7 @@ class Cspace:
         stamp = kernel[::-1, ::-1]
         cells = np.nonzero(group.at)
         if cells[0].size > STAMP_MAX:
-            # imported here: scipy.signal takes about 1 s to import, and every process that loads the
-            # worlds (each navstack command, the sim) paid it at start, most without building a c-space
-            from scipy.signal import fftconvolve
-
-            return np.asarray(fftconvolve(group.at.astype(float), stamp.astype(float), mode="same") < 0.5)
+            return _convolved_same(group.at.astype(float), stamp.astype(float)) < 0.5
         h, w = self.lattice.shape
         blocked = np.zeros((h + 2 * reach, w + 2 * reach), dtype=bool)  # padded by the kernel's reach
         for i, j in zip(*cells, strict=True):
