@@ -12,7 +12,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
-from services.mapper.grid import RecentReturns, build_grid, densify, nearest_return_distance
+from services.mapper.grid import RecentReturns, build_grid, densify, k_nearest, nearest_return_distance
 from services.planner.astar import astar
 from shared.grid import OccupancyGrid, distance_from_occupancy, filter_cloud, grid_cell_centers, occupancy_from_distance
 from shared.params import GridParams
@@ -129,6 +129,32 @@ def test_nearest_return_distance_equals_a_kdtree(bound: float) -> None:
     for bad in (math.inf, math.nan, 0.0):
         with pytest.raises(ValueError, match="upper_bound"):
             nearest_return_distance(origin, resolution, n, points, bad)
+
+
+@pytest.mark.parametrize(
+    ("spread", "k", "reach"),
+    [((6.0, 4.0), 5, 1.2), ((6.0, 4.0), 1, 0.3), ((0.5, 0.5), 5, 1.2), ((3000.0, 2.0), 3, 0.7), ((6.0, 4.0), 8, 0.05)],
+)
+def test_k_nearest_equals_a_kdtree(spread: tuple[float, float], k: int, reach: float) -> None:
+    """The compiled square search gives scipy's KD-tree neighbours: the same distances bit for bit,
+    inf and n past the reach, the same indices (the points have no equal distances); a cloud
+    far wider than the reach (3 km) takes coarser squares, not a table of millions."""
+    rng = np.random.default_rng(11)
+    lone = np.column_stack([np.arange(5) * 10.0 + 40.0, np.full(5, -30.0)])  # fewer than k neighbours
+    points = np.vstack([rng.uniform((0.0, 0.0), spread, size=(900, 2)), rng.normal(2.0, 0.05, size=(100, 2)), lone])
+    distance, index = k_nearest(points, k, reach)
+    expected_distance, expected_index = cKDTree(points).query(points, k=k, distance_upper_bound=reach)
+    expected_distance = expected_distance.reshape(len(points), k)
+    np.testing.assert_array_equal(distance, expected_distance)
+    np.testing.assert_array_equal(index, np.asarray(expected_index).reshape(len(points), k))
+    assert np.isfinite(distance[:, -1]).any() and np.isinf(distance[:, -1]).any() == (k > 1)  # k = 1: itself
+    empty_distance, empty_index = k_nearest(np.zeros((0, 2)), k, reach)
+    assert empty_distance.shape == empty_index.shape == (0, k)
+    for bad_k, bad_reach in ((0, reach), (k, math.inf), (k, 0.0), (k, math.nan)):
+        with pytest.raises(ValueError, match="k_nearest"):
+            k_nearest(points, bad_k, bad_reach)
+    with pytest.raises(ValueError, match="NaN"):
+        k_nearest(np.array([[0.0, math.nan]]), k, reach)
 
 
 def test_grid_probability_equals_brute_force_mapping() -> None:

@@ -36,7 +36,6 @@ import math
 import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from shared.cells import first_per_cell
 from shared.grid import (
@@ -106,6 +105,82 @@ def _nearest_within(
     return distance
 
 
+def k_nearest(points_xy: FloatArray, k: int, reach: float) -> tuple[FloatArray, NDArray[np.intp]]:
+    """``scipy.spatial.cKDTree(points_xy).query(points_xy, k, distance_upper_bound=reach)``: for
+    each point its ``k`` nearest points closer than ``reach`` (itself first), nearest first, as
+    distances (n, k) and indices (n, k); inf and n where there are fewer. The same distances to
+    the last bit (the tree's arithmetic, sqrt(dx^2 + dy^2)); the mapper's points are a few
+    hundred to a few thousand, where building and querying the tree cost about 0.5 ms a scan."""
+    if not (math.isfinite(reach) and reach > 0.0) or k < 1:
+        raise ValueError(f"k_nearest needs k >= 1 and a finite reach > 0, got {k}, {reach}")
+    points = np.ascontiguousarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points contain NaN or inf")
+    return _k_nearest(points, k, reach)
+
+
+SQUARES_PER_REACH = 8  # k_nearest's squares: side reach / 8, searched ring by ring from the point's own
+TABLE_SQUARES = 1024  # at most this many squares along a side of k_nearest's table (wider clouds: larger squares)
+
+
+@numba.njit("Tuple((float64[:, ::1], intp[:, ::1]))(float64[:, ::1], int64, float64)", cache=True, nogil=True)
+def _k_nearest(points: FloatArray, k: int, reach: float) -> tuple[FloatArray, NDArray[np.intp]]:
+    """The loop of ``k_nearest``: the points are sorted into squares (a table of where each
+    square's points start), and each point searches the rings of squares around its own, nearest
+    ring first, keeping the ``k`` nearest in order (the earlier-seen first among equal
+    distances). A ring whose squares all lie farther than the k-th nearest found so far (or than
+    ``reach``) ends the search."""
+    n = points.shape[0]
+    distance = np.full((n, k), np.inf)
+    index = np.full((n, k), n, dtype=np.intp)
+    if n == 0:
+        return distance, index
+    x0, y0 = points[:, 0].min(), points[:, 1].min()
+    span = max(points[:, 0].max() - x0, points[:, 1].max() - y0)
+    side = max(reach / SQUARES_PER_REACH, span / TABLE_SQUARES)
+    rings = math.ceil(reach / side) + 1  # a point nearer than reach lies within this many squares
+    cx = np.floor((points[:, 0] - x0) / side).astype(np.int64) + rings  # offset: every ring stays on the table
+    cy = np.floor((points[:, 1] - y0) / side).astype(np.int64) + rings
+    rows = cy.max() + rings + 1
+    keys = cx * rows + cy
+    order = np.argsort(keys, kind="mergesort")
+    starts = np.zeros((cx.max() + rings + 1) * rows + 1, dtype=np.int64)  # square key -> its points in order
+    for key in keys:
+        starts[key + 1] += 1
+    starts = np.cumsum(starts)
+    bound_sq = reach * reach
+    best_sq = np.empty(k)
+    for i in range(n):
+        found = 0
+        px, py = points[i, 0], points[i, 1]
+        for ring in range(rings + 1):
+            nearest = max(ring - 1, 0) * side * (1.0 - 1e-9)  # no point of this ring is nearer (rounding spared)
+            limit = best_sq[k - 1] if found == k else bound_sq
+            if nearest * nearest > limit:
+                break
+            for sx in range(cx[i] - ring, cx[i] + ring + 1):
+                edge = sx == cx[i] - ring or sx == cx[i] + ring
+                for sy in range(cy[i] - ring, cy[i] + ring + 1, 1 if edge else 2 * ring):
+                    key = sx * rows + sy
+                    for s in range(starts[key], starts[key + 1]):
+                        j = order[s]
+                        dx, dy = px - points[j, 0], py - points[j, 1]
+                        d_sq = dx * dx + dy * dy
+                        if not d_sq < bound_sq or (found == k and not d_sq < best_sq[k - 1]):
+                            continue
+                        slot = min(found, k - 1)  # insert in order, dropping the farthest when full
+                        while slot > 0 and d_sq < best_sq[slot - 1]:
+                            best_sq[slot] = best_sq[slot - 1]
+                            index[i, slot] = index[i, slot - 1]
+                            slot -= 1
+                        best_sq[slot] = d_sq
+                        index[i, slot] = j
+                        found = min(found + 1, k)
+        for slot in range(found):
+            distance[i, slot] = math.sqrt(best_sq[slot])
+    return distance, index
+
+
 def thin(points_xy: FloatArray, step: float) -> FloatArray:
     """The first point (in input order) of each ``step`` x ``step`` cell that holds any."""
     return points_xy[first_per_cell(points_xy, step)]
@@ -132,7 +207,7 @@ def densify(
     if len(points_xy) < 2 or neighbours < 1:  # nothing to join (and a k=1 query returns 1-D arrays)
         return points_xy
     k = min(neighbours + 1, len(points_xy))
-    distance, index = cKDTree(points_xy).query(points_xy, k=k, distance_upper_bound=reach)
+    distance, index = k_nearest(points_xy, k, reach)
     joined = np.isfinite(distance) & (distance > step)
     if viewpoint is not None:
         bearing = np.arctan2(*(points_xy - np.asarray(viewpoint, dtype=float)).T[::-1])
