@@ -250,6 +250,18 @@ _MESH = f"Tuple(({_C2}, {_C2}, {_C2}, {_C2}, float64[::1], float64[::1]))"
 _BVH = f"Tuple((uint16[:, ::1], uint16[:, ::1], {_C2}, {_C2}, {_C2}, {_C2}, {_C2}))"
 
 
+@numba.njit(cache=True, nogil=True)
+def _plane_distances(
+    t: int, origin_end: NDArray[np.float64], normal: NDArray[np.float64], offset: NDArray[np.float64]
+) -> tuple[float, float]:
+    """Bullet's signed distances of the ray's two ends (origin_end: origin, end) from triangle
+    ``t``'s plane, scaled by its normal's length (v0 . n subtracted last, as Bullet does)."""
+    n0, n1, n2 = normal[t, 0], normal[t, 1], normal[t, 2]
+    dist_a = (n0 * origin_end[0] + n1 * origin_end[1] + n2 * origin_end[2]) - offset[t]
+    dist_b = (n0 * origin_end[3] + n1 * origin_end[4] + n2 * origin_end[5]) - offset[t]
+    return dist_a, dist_b
+
+
 @numba.njit(
     f"Tuple((intp[:], float64[:]))(int32[::1], float32[::1], float32[::1], float64[::1], {_C2}, float64, {_C2},"
     f" float64[::1], float64[::1], {_C2}, float64[::1])",
@@ -279,17 +291,15 @@ def _take_clear_hits(
     doubtful = np.empty(n, dtype=np.intp)
     fractions = np.empty(n)
     count = 0
-    o0, o1, o2 = origin[0], origin[1], origin[2]
+    origin_end = np.empty(6)
+    origin_end[:3] = origin
     for i in range(n):
         t = candidate[i]
         if t < 0:
             continue
-        n0, n1, n2 = normal[t, 0], normal[t, 1], normal[t, 2]
-        e0 = o0 + directions[i, 0] * range_m  # pybullet's ray ends, to the bit
-        e1 = o1 + directions[i, 1] * range_m
-        e2 = o2 + directions[i, 2] * range_m
-        dist_a = (n0 * o0 + n1 * o1 + n2 * o2) - offset[t]
-        dist_b = (n0 * e0 + n1 * e1 + n2 * e2) - offset[t]
+        for c in range(3):
+            origin_end[3 + c] = origin[c] + directions[i, c] * range_m  # pybullet's ray ends, to the bit
+        dist_a, dist_b = _plane_distances(t, origin_end, normal, offset)
         fraction = dist_a / (dist_a - dist_b)
         uu, vv = np.float64(u[i]), np.float64(v[i])
         s = scale[t]
@@ -324,8 +334,7 @@ def _bullet_fraction(
     tolerance."""
     o0, o1, o2, e0, e1, e2 = origin_end[0], origin_end[1], origin_end[2], origin_end[3], origin_end[4], origin_end[5]
     n0, n1, n2 = normal[t, 0], normal[t, 1], normal[t, 2]
-    dist_a = (n0 * o0 + n1 * o1 + n2 * o2) - offset[t]
-    dist_b = (n0 * e0 + n1 * e1 + n2 * e2) - offset[t]
+    dist_a, dist_b = _plane_distances(t, origin_end, normal, offset)
     fraction = dist_a / (dist_a - dist_b)
     if not (dist_a * dist_b < 0.0 and fraction < 1.0):
         return math.inf
