@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from shared.footprint import Footprint
-from shared.worlds import WorldError, clutter, family_worlds, load_world, parse_world, select_tasks
+from shared.worlds import WorldError, clutter, cspace, family_worlds, load_world, parse_world, select_tasks
 from shared.worlds.cspace import Cspace, Lattice, Solids
 
 FP = Footprint()
@@ -165,6 +165,27 @@ def test_cspace_shortest_route_matches_networkx_on_the_same_free_poses() -> None
         turns = np.count_nonzero(np.abs(np.diff(route.poses[:, 2])) > 1e-9)
         assert route.length_m + 1e-3 * turns == pytest.approx(best, abs=1e-9)
     assert space.connected(start, goal) == (route is not None)
+
+
+def test_cspace_fft_correlation_equals_stamping_and_scipy_signal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A group of more than STAMP_MAX solids is correlated by FFT: the same free poses as stamping
+    the kernel around each solid, and the same values as ``scipy.signal.fftconvolve``."""
+    from scipy.signal import fftconvolve
+
+    rng = np.random.default_rng(9)
+    lattice = Lattice.over((0.0, 0.0, 6.0, 4.0), 0.05)
+    at = rng.random(lattice.shape) < 0.05
+    assert at.sum() > cspace.STAMP_MAX
+    posts = Solids(at, lambda fp, yaw, v: fp.distance((0.0, 0.0, yaw), v) - 0.02, 0.02)
+    small = Footprint(length_m=0.2, width_m=0.1)
+    by_fft = Cspace(lattice, [posts], small, 0.0, 4).free
+    monkeypatch.setattr(cspace, "STAMP_MAX", at.size)
+    by_stamps = Cspace(lattice, [posts], small, 0.0, 4).free
+    np.testing.assert_array_equal(by_fft, by_stamps)
+    assert by_fft.any() and not by_fft.all()
+    kernel = (rng.random((31, 24)) < 0.5).astype(float)
+    image = at.astype(float)
+    np.testing.assert_array_equal(cspace._convolved_same(image, kernel), fftconvolve(image, kernel, mode="same"))
 
 
 # --- the route proof against an independent footprint check --------------------------------------
