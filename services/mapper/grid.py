@@ -110,7 +110,7 @@ def k_nearest(points_xy: FloatArray, k: int, reach: float) -> tuple[FloatArray, 
     each point its ``k`` nearest points closer than ``reach`` (itself first), nearest first, as
     distances (n, k) and indices (n, k); inf and n where there are fewer. The same distances to
     the last bit (the tree's arithmetic, sqrt(dx^2 + dy^2)); the mapper's points are a few
-    hundred to a few thousand, where building and querying the tree cost about 0.5 ms a scan."""
+    hundred to a few thousand, where building and querying the tree cost about 0.8 ms a scan."""
     if not (math.isfinite(reach) and reach > 0.0) or k < 1:
         raise ValueError(f"k_nearest needs k >= 1 and a finite reach > 0, got {k}, {reach}")
     points = np.ascontiguousarray(points_xy, dtype=np.float64).reshape(-1, 2)

@@ -221,7 +221,7 @@ class EmbreeRays:
             return out
         exact = _nearest(self._exact, origin, directions[doubtful])["primID"]
         _settle_doubtful(
-            doubtful, grown["primID"][doubtful], fraction, exact, origin, directions, range_m,
+            doubtful, grown["primID"], fraction, exact, origin, directions, range_m,
             self._mesh, self._bvh, self._low, self._high, out,
         )  # fmt: skip
         return out
@@ -431,9 +431,10 @@ def _settle_doubtful(
     grown_high: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
-    """The nearest hit Bullet takes of each doubtful ray, into ``out``: of its candidate, of every
-    triangle whose grown bounds hold the hit point on the candidate's plane, and of the nearest
-    exact triangle (``exact``, -1: none)."""
+    """The nearest hit Bullet takes of each doubtful ray, into ``out``: of its ``candidate`` (each
+    ray's grown triangle, as ``_take_clear_hits`` had it), of every triangle whose grown bounds
+    hold the hit point on the candidate's plane, and of the nearest exact triangle (``exact``,
+    one per doubtful ray, -1: none)."""
     origin_end = np.empty(6)
     origin_end[:3] = origin
     point = np.empty(3)
@@ -442,7 +443,7 @@ def _settle_doubtful(
         for c in range(3):
             origin_end[3 + c] = origin[c] + directions[i, c] * range_m
             point[c] = (1.0 - plane_fraction[j]) * origin[c] + plane_fraction[j] * origin_end[3 + c]
-        best = _taken_fraction(candidate[j], origin_end, mesh, bvh)
+        best = _taken_fraction(candidate[i], origin_end, mesh, bvh)
         for t in range(grown_low.shape[0]):
             if (
                 grown_low[t, 0] <= point[0] <= grown_high[t, 0]
