@@ -111,8 +111,14 @@ class Cluster:
 
     @cached_property
     def _principal(self) -> tuple[FloatArray, FloatArray]:
-        """Eigenvalues (ascending) and unit eigenvectors (columns) of the cells' covariance."""
-        eigen, vectors = np.linalg.eigh(np.cov((self.cells - self.centroid).T) + 1e-12 * np.eye(2))
+        """Eigenvalues (ascending) and unit eigenvectors (columns) of the cells' covariance:
+        ``np.cov((cells - centroid).T)``'s own steps, without its argument handling (which was
+        three quarters of the time; about one cluster a scan needs its shape)."""
+        deviations = np.array((self.cells - self.centroid).T, ndmin=2, dtype=np.float64)
+        deviations -= deviations.mean(axis=1)[:, None]
+        covariance = np.dot(deviations, deviations.T.conj())
+        covariance *= np.true_divide(1, deviations.shape[1] - 1)
+        eigen, vectors = np.linalg.eigh(covariance + 1e-12 * np.eye(2))
         return eigen, vectors
 
     @property
@@ -191,16 +197,24 @@ def sensor_position(pose: ArrayLike) -> FloatArray:
     return np.array([x + math.cos(yaw) * dx - math.sin(yaw) * dy, y + math.sin(yaw) * dx + math.cos(yaw) * dy])
 
 
-def _by_label(labels: NDArray[np.intp], count: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Indices grouped by label 0..count-1, each group in ascending order (a stable sort), and
-    where each group starts (count + 1 bounds)."""
-    order = np.argsort(labels, kind="stable")
-    return order, np.searchsorted(labels[order], np.arange(count + 1))
+LINK_TABLE_BUCKETS = 256  # at most this many buckets along a side of the linkage table (wider clouds: wider buckets)
 
 
-# Bucket indices are capped here (a bucket then holds everything beyond): the keys stay within
-# int64 for any finite cloud, and the pairs are still judged by their distance.
-_MAX_BUCKET = 1 << 30
+@numba.njit("Tuple((int64[::1], int64[::1]))(int64[::1], int64)", cache=True, nogil=True)
+def _grouped(labels: NDArray[np.int64], count: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Where each label 0..count-1 starts (count + 1 bounds) and the indices grouped by label,
+    each group ascending (a stable counting sort)."""
+    starts = np.zeros(count + 1, dtype=np.int64)
+    for label in labels:
+        starts[label + 1] += 1
+    for label in range(count):
+        starts[label + 1] += starts[label]
+    fill = starts[:-1].copy()
+    grouped = np.empty(len(labels), dtype=np.int64)
+    for i in range(len(labels)):
+        grouped[fill[labels[i]]] = i
+        fill[labels[i]] += 1
+    return starts, grouped
 
 
 @numba.njit("int64(int64[::1], int64)", cache=True, nogil=True)
@@ -223,33 +237,37 @@ def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
     Compiled (numba: when the module is imported, once per machine, then from its cache): the
     points go into square buckets 1.5 ``link`` wide (so that two points within ``link`` lie in the
     same or bordering buckets even when the division rounds: with buckets exactly ``link`` wide, two
-    returns on a 0.1 m lattice landed two buckets apart), each is compared with those of its own
-    and the eight bordering buckets, and a union-find joins them with the smaller index as the root.
+    returns on a 0.1 m lattice landed two buckets apart; wider on a cloud more than
+    ``LINK_TABLE_BUCKETS`` of them across), listed in a table of where each bucket's points start;
+    each point is compared with those of its own and the eight bordering buckets, and a union-find
+    joins them with the smaller index as the root, so neither the components nor their numbers
+    depend on the order the pairs are found in.
     """
     n = points.shape[0]
     root = np.arange(n)
     if n == 0:
         return root
     low_x, low_y = np.min(points[:, 0]), np.min(points[:, 1])
-    bucket_x, bucket_y = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-    width = 1.5 * link
-    for i in range(n):
-        bucket_x[i] = int(min((points[i, 0] - low_x) / width, _MAX_BUCKET))
-        bucket_y[i] = int(min((points[i, 1] - low_y) / width, _MAX_BUCKET))
-    keys = bucket_x * (_MAX_BUCKET + 2) + bucket_y
-    order = np.argsort(keys, kind="mergesort")
-    sorted_keys = keys[order]
+    span_x, span_y = np.max(points[:, 0]) - low_x, np.max(points[:, 1]) - low_y
+    width = max(1.5 * link, span_x / LINK_TABLE_BUCKETS, span_y / LINK_TABLE_BUCKETS)
+    wide = math.isfinite(width)  # else (a span past the float range) all in one bucket
+    columns = int(span_x / width) + 1 if wide else 1
+    rows = int(span_y / width) + 1 if wide else 1
+    bucket_x, bucket_y = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    if wide:
+        for i in range(n):
+            bucket_x[i] = min(int((points[i, 0] - low_x) / width), columns - 1)
+            bucket_y[i] = min(int((points[i, 1] - low_y) / width), rows - 1)
+    starts, members = _grouped(bucket_x * rows + bucket_y, columns * rows)
     link_sq = link * link
     for i in range(n):
-        for step_x in range(-1, 2):
-            for step_y in range(-1, 2):
-                key = (bucket_x[i] + step_x) * (_MAX_BUCKET + 2) + bucket_y[i] + step_y
-                for s in range(np.searchsorted(sorted_keys, key), n):
-                    if sorted_keys[s] != key:
-                        break
-                    j = order[s]
+        for column in range(max(bucket_x[i] - 1, 0), min(bucket_x[i] + 2, columns)):
+            for row in range(max(bucket_y[i] - 1, 0), min(bucket_y[i] + 2, rows)):
+                bucket = column * rows + row
+                for s in range(starts[bucket + 1] - 1, starts[bucket] - 1, -1):  # ascending: from the end
+                    j = members[s]
                     if j <= i:  # each pair once
-                        continue
+                        break
                     dx, dy = points[i, 0] - points[j, 0], points[i, 1] - points[j, 1]
                     if dx * dx + dy * dy <= link_sq:
                         a, b = _root_of(root, i), _root_of(root, j)
@@ -268,31 +286,91 @@ def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
     points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    points = finite_rows(points)
+    points = np.ascontiguousarray(finite_rows(points))
     if len(points) == 0:
         return []
     cells = np.floor(points / params.voxel_m).astype(np.int64)
     if np.abs(cells).max() < 1 << 30:  # one int64 key per cell: a 1-D sort, not a sort of rows
-        _, first, inverse = np.unique((cells[:, 0] << 32) + (cells[:, 1] + (1 << 31)), True, True)
+        order = np.argsort((cells[:, 0] << 32) + (cells[:, 1] + (1 << 31)), kind="stable")
     else:
-        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    seeds = points[first]  # one return per cell
-    labels = _linked_components(np.ascontiguousarray(seeds), params.link_m)
-    count = int(labels.max()) + 1
-    order, cell_starts = _by_label(labels, count)  # cells by cluster
-    ordered = seeds[order]
-    low = np.minimum.reduceat(ordered, cell_starts[:-1], axis=0)
-    high = np.maximum.reduceat(ordered, cell_starts[:-1], axis=0)
-    by_label, starts = _by_label(labels[inverse], count)  # the returns by cluster
+        order = np.lexsort((cells[:, 1], cells[:, 0]))
+    ordered, cell_starts, by_label, starts, low, high = _voxel_clusters(points, cells, order, params.link_m)
     found: list[Cluster] = []
     for label in np.flatnonzero(np.diff(cell_starts) >= params.min_cells):
         if math.hypot(*(high[label] - low[label])) >= params.max_extent_m:
             continue
         cell_xy = ordered[cell_starts[label] : cell_starts[label + 1]]
-        members = by_label[starts[label] : starts[label + 1]]  # ascending: the argsort is stable
+        members = by_label[starts[label] : starts[label + 1]]  # ascending
         found.append(Cluster(cell_xy.mean(axis=0), cell_xy, members))
     return found
+
+
+@numba.njit(
+    "Tuple((float64[:, ::1], int64[::1], int64[::1], int64[::1], float64[:, ::1], float64[:, ::1]))"
+    "(float64[:, ::1], int64[:, ::1], int64[::1], float64)",
+    cache=True,
+    nogil=True,
+)
+def _voxel_clusters(
+    points: FloatArray, cells: NDArray[np.int64], order: NDArray[np.int64], link: float
+) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], FloatArray, FloatArray]:
+    """The grouping of ``clusters``, compiled: one seed per voxel cell (``cells``: each return's,
+    ``order``: the returns sorted by cell, stably), the cell's first return, the seeds in cell
+    order (as ``np.unique`` of the cells gives them); single-linkage components of the seeds;
+    and both seeds and returns grouped by component.
+    Returns the seeds by component (C, 2), where each component's start among them (count + 1),
+    the returns' indices by component (each ascending) and where each component's start among
+    them, and each component's lowest and highest seed x, y (count, 2). The numpy version (a
+    unique, two stable argsorts, two reduceats) cost about 0.45 ms a scan in operations on a few
+    thousand returns."""
+    n = points.shape[0]
+    cell_of = np.empty(n, dtype=np.int64)  # each return's cell, numbered in (x, y) order
+    first = np.empty(n, dtype=np.int64)  # each cell's first return
+    seeded = 0
+    for s in range(n):
+        i = order[s]
+        if s == 0 or cells[i, 0] != cells[order[s - 1], 0] or cells[i, 1] != cells[order[s - 1], 1]:
+            first[seeded] = i
+            seeded += 1
+        cell_of[i] = seeded - 1
+    seeds = np.empty((seeded, 2))
+    for c in range(seeded):
+        seeds[c] = points[first[c]]
+    labels = _linked_components(seeds, link)
+    count = labels.max() + 1
+    cell_starts, by_cluster = _grouped(labels, count)
+    ordered = np.empty((seeded, 2))
+    low, high = np.full((count, 2), np.inf), np.full((count, 2), -np.inf)
+    for s in range(seeded):
+        c, label = by_cluster[s], labels[by_cluster[s]]
+        ordered[s] = seeds[c]
+        for axis in range(2):
+            low[label, axis] = min(low[label, axis], seeds[c, axis])
+            high[label, axis] = max(high[label, axis], seeds[c, axis])
+    starts, by_label = _grouped(labels[cell_of], count)
+    return ordered, cell_starts, by_label, starts, low, high
+
+
+@numba.njit("Tuple((intp[::1], float64[::1]))(float64[:, ::1], float64[::1], float64, int64)", cache=True, nogil=True)
+def _bearing_bins(
+    offset: FloatArray, angle: FloatArray, bin_rad: float, bins: int
+) -> tuple[NDArray[np.intp], FloatArray]:
+    """Bins of the angles (wrapped into [0, 2 pi)) and lengths of the (n, 2) offsets."""
+    bearing = np.empty(len(angle), dtype=np.intp)
+    distance = np.empty(len(angle))
+    for i in range(len(angle)):
+        bearing[i] = min(int((angle[i] % (2.0 * math.pi)) / bin_rad), bins - 1)
+        distance[i] = math.hypot(offset[i, 0], offset[i, 1])
+    return bearing, distance
+
+
+@numba.njit("float64[::1](intp[::1], float64[::1], int64)", cache=True, nogil=True)
+def _nearest_per_bin(bearing: NDArray[np.intp], distance: FloatArray, bins: int) -> FloatArray:
+    """The smallest distance in each bin (inf where none)."""
+    nearest = np.full(bins, np.inf)
+    for i in range(len(bearing)):
+        nearest[bearing[i]] = min(nearest[bearing[i]], distance[i])
+    return nearest
 
 
 class FreeSpace:
@@ -306,15 +384,15 @@ class FreeSpace:
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64).reshape(2)
         self.params = params
         self.bins = int(math.ceil(2.0 * math.pi / params.bearing_bin_rad))
-        self.nearest = np.full(self.bins, np.inf)
-        bearing, distance = self._polar(xy)
-        np.minimum.at(self.nearest, bearing, distance)
+        self.nearest = _nearest_per_bin(*self._polar(xy), self.bins)
 
     def _polar(self, xy: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
+        """Each point's bearing bin and distance from the viewpoint. The angle is numpy's
+        arctan2 (vectorised: it differs from libm's, which a compiled loop would call, in the last
+        bit of about one angle in fourteen), the rest a compiled loop."""
         offset = np.asarray(xy, dtype=np.float64).reshape(-1, 2) - self.viewpoint
-        angle = np.mod(np.arctan2(offset[:, 1], offset[:, 0]), 2.0 * math.pi)
-        bearing = np.minimum((angle / self.params.bearing_bin_rad).astype(np.intp), self.bins - 1)
-        return bearing, np.hypot(offset[:, 0], offset[:, 1])
+        angle = np.arctan2(offset[:, 1], offset[:, 0])
+        return _bearing_bins(offset, angle, self.params.bearing_bin_rad, self.bins)
 
     def free(self, xy: FloatArray) -> NDArray[np.bool_]:
         """Whether each point (n, 2) lies in space this scan saw free: every bin of the window

@@ -63,6 +63,27 @@ def test_filter_cloud_drops_bad_ground_high_body_and_far_returns() -> None:
     np.testing.assert_array_equal(kept, points[:2])
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(0, 3000), float32=st.booleans())
+def test_filter_cloud_equals_numpy_masks(seed: int, n: int, float32: bool) -> None:
+    """The compiled filter keeps the rows that numpy's masks keep (finite, in the height band,
+    np.hypot's horizontal distance within [self radius, max range]), in order, as float64."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.normal(0.0, rng.uniform(0.2, 10.0), (n, 3))
+    cloud[rng.integers(0, n, n // 8) if n else []] = rng.choice([np.nan, np.inf, -np.inf])
+    cloud = cloud.astype(np.float32) if float32 else cloud
+    robot = tuple(rng.normal(0.0, 1.0, 2))
+    reference = np.asarray(cloud, dtype=np.float64)
+    reference = reference[np.isfinite(reference).all(axis=1)]
+    horizontal = np.hypot(reference[:, 0] - robot[0], reference[:, 1] - robot[1])
+    z = reference[:, 2]
+    keep = (z >= PARAMS.ground_z_m) & (z <= PARAMS.max_z_m)
+    keep &= (horizontal >= PARAMS.self_radius_m) & (horizontal <= PARAMS.max_range_m)
+    kept = filter_cloud(cloud, robot, PARAMS)
+    assert kept.dtype == np.float64 and kept.flags.c_contiguous
+    assert kept.tobytes() == reference[keep].tobytes()
+
+
 @pytest.mark.parametrize("bad", [np.zeros((4, 2)), np.zeros(3), np.zeros((2, 3, 1))])
 def test_filter_cloud_rejects_wrong_shapes(bad: np.ndarray) -> None:
     with pytest.raises(ValueError, match="shape"):

@@ -13,7 +13,16 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from shared.footprint import Footprint
-from shared.moving import MoverParams, Movers, MoverTracker, ScanTracker, _linked_components, clusters, sensor_position
+from shared.moving import (
+    FreeSpace,
+    MoverParams,
+    Movers,
+    MoverTracker,
+    ScanTracker,
+    _linked_components,
+    clusters,
+    sensor_position,
+)
 from shared.params import GridParams
 
 SCAN_DT = 0.1  # [s]
@@ -166,6 +175,54 @@ def test_linked_components_are_scipy_s_on_the_kd_tree_pairs(
     pairs = cKDTree(points).query_pairs(link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     assert np.array_equal(_linked_components(points, link), connected_components(graph, directed=False)[1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(1, 2500), decimals=st.sampled_from([None, 1, 2]))
+def test_clusters_are_those_of_unique_cells_and_scipy_components(seed: int, n: int, decimals: int | None) -> None:
+    """Each candidate cluster, in order, is a component of scipy's connected components over the
+    KD-tree pairs of the cells' first returns (np.unique of the cells, in its order): its cells,
+    the indices of its returns ascending, and their mean, to the last bit."""
+    params = MoverParams()
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, rng.uniform(0.2, 6.0), (n, 2))
+    points = points.round(decimals) if decimals is not None else points
+    cells = np.floor(points / params.voxel_m).astype(np.int64)
+    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    seeds = points[first]
+    pairs = cKDTree(seeds).query_pairs(params.link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seeds), len(seeds)))
+    labels = connected_components(graph, directed=False)[1]
+    expected = []
+    for label in range(labels.max() + 1):
+        cell_xy = seeds[labels == label]
+        extent = math.hypot(*(cell_xy.max(axis=0) - cell_xy.min(axis=0)))
+        if len(cell_xy) >= params.min_cells and extent < params.max_extent_m:
+            expected.append((cell_xy.mean(axis=0), cell_xy, np.flatnonzero(labels[inverse.reshape(-1)] == label)))
+    found = clusters(points, params)
+    assert len(found) == len(expected)
+    for cluster, (centroid, cell_xy, members) in zip(found, expected, strict=True):
+        assert cluster.cells.tobytes() == cell_xy.tobytes() and cluster.centroid.tobytes() == centroid.tobytes()
+        assert np.array_equal(cluster.members, members)
+
+
+def test_free_space_keeps_the_nearest_return_of_each_bearing_bin() -> None:
+    """Per bin of the bearing from the viewpoint (numpy's arctan2, wrapped), the nearest return's
+    np.hypot distance, inf where none; a point short of it by the margin in every bin of its
+    window is free, one beyond it is not."""
+    params = MoverParams()
+    rng = np.random.default_rng(3)
+    xy, viewpoint = rng.normal(0.0, 4.0, (3000, 2)), np.array([0.4, -0.2])
+    offset = xy - viewpoint
+    bins = int(math.ceil(2.0 * math.pi / params.bearing_bin_rad))
+    bearing = (np.mod(np.arctan2(offset[:, 1], offset[:, 0]), 2.0 * math.pi) / params.bearing_bin_rad).astype(np.intp)
+    nearest = np.full(bins, np.inf)
+    np.minimum.at(nearest, np.minimum(bearing, bins - 1), np.hypot(offset[:, 0], offset[:, 1]))
+    seen = FreeSpace(xy, viewpoint, params)
+    assert seen.nearest.tobytes() == nearest.tobytes()
+    ahead = viewpoint + np.array([[0.05, 0.0]])  # nearer than any return in its bearing
+    behind = viewpoint + 20.0 * np.array([[1.0, 0.0]])
+    assert seen.free(ahead).tolist() == [True] and seen.free(behind).tolist() == [False]
 
 
 def test_linked_components_of_points_far_apart_are_judged_by_distance() -> None:
