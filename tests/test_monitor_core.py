@@ -20,10 +20,13 @@ from services.monitor.core import (
     SWEEP_DT_S,
     BlindCheck,
     check_command,
+    height_band,
+    near_sweep,
     obstacle_points,
     sector_returns,
     sectors_ahead,
     stoppable_speed,
+    within_reach,
 )
 from shared.footprint import Footprint, sweep_poses
 from shared.moving import Movers
@@ -341,3 +344,35 @@ def test_prediction_never_raises_a_speed_and_is_never_laxer_than_the_scan(comman
         assert abs(after) <= abs(before)
         assert after * before >= 0.0
     assert decision.scale <= plain.scale
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(0, 4000))
+def test_cloud_passes_equal_numpy_masks(seed: int, n: int) -> None:
+    """The compiled passes over a cloud keep what numpy's masks keep, in order, to the last bit:
+    the height band, the returns within reach, the returns near a sweep (squared distances to
+    every pose) and the per-sector counts (np.hypot ranges, the footprint's own test near the
+    body, numpy's arctan2 and np.bincount)."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.normal(0.0, rng.uniform(0.3, 6.0), (n, 3))
+    cloud[rng.integers(0, n, n // 10) if n else []] = rng.choice([np.nan, np.inf])
+    pose = (*rng.normal(0.0, 0.5, 2), rng.uniform(-math.pi, math.pi))
+    footprint = Footprint()
+    finite = cloud[np.isfinite(cloud).all(axis=1)]
+    band = finite[(finite[:, 2] >= 0.05) & (finite[:, 2] <= 1.0), :2]
+    assert height_band(cloud, 0.05, 1.0).tobytes() == band.tobytes()
+    near = band[np.hypot(band[:, 0] - pose[0], band[:, 1] - pose[1]) <= 1.5]
+    assert within_reach(band, pose, 1.5).tobytes() == near.tobytes()
+    poses = sweep_poses(pose, (0.6, 0.2, 0.4), 1.0, 0.05)
+    dx, dy = band[None, :, 0] - poses[:, None, 0], band[None, :, 1] - poses[:, None, 1]
+    reach = footprint.circumscribed_radius_m + footprint.margin_m + 2e-3
+    assert np.array_equal(near_sweep(poses, band, footprint), ((dx * dx + dy * dy) <= reach * reach).any(axis=0))
+    dx, dy = finite[:, 0] - pose[0], finite[:, 1] - pose[1]
+    distance = np.hypot(dx, dy)
+    keep = distance < 6.0
+    inside = keep & (distance <= footprint.circumscribed_radius_m)
+    keep[inside] = footprint.distance(pose, finite[inside, :2]) > 0.0
+    bearing = np.arctan2(dy[keep], dx[keep]) - pose[2] + math.pi / BLIND_SECTORS
+    sector = np.floor(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / BLIND_SECTORS)).astype(np.int64)
+    counts = np.bincount(np.minimum(sector, BLIND_SECTORS - 1), minlength=BLIND_SECTORS)
+    assert sector_returns(cloud, pose, footprint, 6.0).tolist() == counts.tolist()

@@ -35,11 +35,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from shared.footprint import Footprint, sweep_poses
-from shared.geometry import finite_rows
 from shared.moving import Movers
 from shared.params import MonitorParams
 
@@ -52,6 +52,8 @@ SWEEP_COARSE = 4  # near_sweep's first pass takes every this many swept poses
 BLIND_HISTORY = 20  # scans that make up the sensor's usual count
 BLIND_MIN_HISTORY = 5  # before this many good scans, only an empty scan is blind
 BLIND_SECTORS = 8  # body-frame azimuth sectors judged each on its own (45 deg each)
+_SECTOR_ANGLES = np.arange(BLIND_SECTORS) * (2.0 * math.pi / BLIND_SECTORS)
+_SECTOR_DIRECTIONS = np.column_stack([np.cos(_SECTOR_ANGLES), np.sin(_SECTOR_ANGLES)])  # (S, 2) sector centres
 BLIND_RECOVERY_SCANS = 3  # after a blind scan, this many good ones in a row before the sensor is trusted
 
 
@@ -77,15 +79,45 @@ def obstacle_points(
 def height_band(points: ArrayLike, ground_z_m: float, max_z_m: float) -> FloatArray:
     """The (M, 2) world-frame xy of the finite returns between the ground and overhead heights, in
     cloud order (once per cloud; ``within_reach`` then picks those near a pose)."""
-    cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    cloud = finite_rows(cloud)
-    return np.compress((cloud[:, 2] >= ground_z_m) & (cloud[:, 2] <= max_z_m), cloud[:, :2], axis=0)
+    cloud = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    return _height_band(cloud, ground_z_m, max_z_m)
+
+
+@numba.njit("float64[:, ::1](float64[:, ::1], float64, float64)", cache=True, nogil=True)
+def _height_band(cloud: FloatArray, ground: float, top: float) -> FloatArray:
+    """The loop of ``height_band``, compiled (one pass, where numpy took five masks and two copies)."""
+    keep = np.zeros(cloud.shape[0], dtype=np.bool_)
+    for i in range(cloud.shape[0]):
+        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
+        keep[i] = math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and ground <= z <= top
+    out = np.empty((int(keep.sum()), 2))
+    row = 0
+    for i in range(cloud.shape[0]):
+        if keep[i]:
+            out[row, 0], out[row, 1] = cloud[i, 0], cloud[i, 1]
+            row += 1
+    return out
 
 
 def within_reach(xy: FloatArray, pose: ArrayLike, reach_m: float) -> FloatArray:
     """The points of ``xy`` (M, 2) within ``reach_m`` [m] of the pose's position, in order."""
     x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
-    return np.compress(np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach_m, xy, axis=0)
+    return _within_reach(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2), x, y, reach_m)
+
+
+@numba.njit("float64[:, ::1](float64[:, ::1], float64, float64, float64)", cache=True, nogil=True)
+def _within_reach(xy: FloatArray, x: float, y: float, reach: float) -> FloatArray:
+    """The loop of ``within_reach``: libm's hypot, as numpy's."""
+    keep = np.zeros(xy.shape[0], dtype=np.bool_)
+    for i in range(xy.shape[0]):
+        keep[i] = math.hypot(xy[i, 0] - x, xy[i, 1] - y) <= reach
+    out = np.empty((int(keep.sum()), 2))
+    row = 0
+    for i in range(xy.shape[0]):
+        if keep[i]:
+            out[row] = xy[i]
+            row += 1
+    return out
 
 
 def reach_m(command: Command, footprint: Footprint, params: MonitorParams) -> float:
@@ -190,16 +222,25 @@ def near_sweep(poses: FloatArray, points: FloatArray, footprint: Footprint) -> N
     reach = footprint.circumscribed_radius_m + footprint.margin_m + 2.0 * APPROACH_EPS_M
     coarse = poses[::SWEEP_COARSE]
     gap = np.sqrt(((poses[:, None, :2] - coarse[None, :, :2]) ** 2).sum(axis=2).min(axis=1).max())
-    candidates = np.nonzero(_within(coarse, points, reach + gap + 1e-9))[0]
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    candidates = np.nonzero(_within(np.ascontiguousarray(coarse), points, reach + gap + 1e-9))[0]
     mask = np.zeros(len(points), dtype=bool)
-    mask[candidates[_within(poses, points[candidates], reach)]] = True
+    mask[candidates[_within(np.ascontiguousarray(poses), np.ascontiguousarray(points[candidates]), reach)]] = True
     return mask
 
 
+@numba.njit("bool_[::1](float64[:, ::1], float64[:, ::1], float64)", cache=True, nogil=True)
 def _within(poses: FloatArray, points: FloatArray, reach: float) -> NDArray[np.bool_]:
-    dx = points[None, :, 0] - poses[:, None, 0]
-    dy = points[None, :, 1] - poses[:, None, 1]
-    return np.asarray(((dx * dx + dy * dy) <= reach * reach).any(axis=0))
+    """Whether each point lies within ``reach`` of some pose's position (squared, inclusive)."""
+    near = np.zeros(points.shape[0], dtype=np.bool_)
+    reach_sq = reach * reach
+    for j in range(points.shape[0]):
+        for i in range(poses.shape[0]):
+            dx, dy = points[j, 0] - poses[i, 0], points[j, 1] - poses[i, 1]
+            if dx * dx + dy * dy <= reach_sq:
+                near[j] = True
+                break
+    return near
 
 
 def clearance_of(distances: FloatArray, min_points: int) -> float:
@@ -214,17 +255,50 @@ def sector_returns(points: ArrayLike, pose: ArrayLike, footprint: Footprint, max
     counter-clockwise): finite, outside the body's rectangle (inside it a "return" is the sensor's
     own, or a no-return reported as zero range) and nearer than ``max_range_m`` [m] (a no-return
     reported as the maximum range is no return) horizontally, the ground included."""
-    cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cloud = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-    finite = finite_rows(cloud)
-    dx, dy = finite[:, 0] - x, finite[:, 1] - y
-    distance = np.hypot(dx, dy)
-    keep = distance < max_range_m
-    near = keep & (distance <= footprint.circumscribed_radius_m)  # farther out is outside the rectangle
-    keep[near] = footprint.distance((x, y, yaw), finite[near, :2]) > 0.0
-    bearing = np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS
-    sector = np.floor(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / BLIND_SECTORS)).astype(np.int64)
-    return np.bincount(np.minimum(sector, BLIND_SECTORS - 1), minlength=BLIND_SECTORS)
+    xy, dx, dy, near = _in_range(cloud, x, y, max_range_m, footprint.circumscribed_radius_m)
+    keep = np.ones(len(xy), dtype=bool)
+    keep[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0  # farther out is outside the rectangle
+    # numpy's arctan2 on contiguous arrays (its SIMD loop; libm's differs in the last bit now and then)
+    return _sector_counts(np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS)
+
+
+@numba.njit(
+    "Tuple((float64[:, ::1], float64[::1], float64[::1], bool_[::1]))"
+    "(float64[:, ::1], float64, float64, float64, float64)",
+    cache=True,
+    nogil=True,
+)
+def _in_range(
+    cloud: FloatArray, x: float, y: float, max_range: float, near_radius: float
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """The finite returns horizontally nearer than ``max_range`` to (x, y): their x, y, their
+    offsets dx and dy from (x, y), and whether they lie within ``near_radius`` (libm's hypot, as
+    numpy's)."""
+    distance = np.full(cloud.shape[0], np.inf)
+    for i in range(cloud.shape[0]):
+        if math.isfinite(cloud[i, 0]) and math.isfinite(cloud[i, 1]) and math.isfinite(cloud[i, 2]):
+            distance[i] = math.hypot(cloud[i, 0] - x, cloud[i, 1] - y)
+    count = int((distance < max_range).sum())
+    xy, dx, dy, near = np.empty((count, 2)), np.empty(count), np.empty(count), np.zeros(count, dtype=np.bool_)
+    row = 0
+    for i in range(cloud.shape[0]):
+        if distance[i] < max_range:
+            xy[row, 0], xy[row, 1] = cloud[i, 0], cloud[i, 1]
+            dx[row], dy[row] = cloud[i, 0] - x, cloud[i, 1] - y
+            near[row] = distance[i] <= near_radius
+            row += 1
+    return xy, dx, dy, near
+
+
+@numba.njit("int64[::1](float64[::1])", cache=True, nogil=True)
+def _sector_counts(bearing: FloatArray) -> NDArray[np.int64]:
+    """Returns per sector of the bearings [rad] (sector 0 from 0 to 2 pi / ``BLIND_SECTORS``)."""
+    counts = np.zeros(BLIND_SECTORS, dtype=np.int64)
+    for b in bearing:
+        counts[min(int(math.floor((b % (2.0 * math.pi)) / (2.0 * math.pi / BLIND_SECTORS))), BLIND_SECTORS - 1)] += 1
+    return counts
 
 
 def sectors_ahead(command: Command, footprint: Footprint) -> NDArray[np.bool_]:
@@ -234,11 +308,10 @@ def sectors_ahead(command: Command, footprint: Footprint) -> NDArray[np.bool_]:
     half_l, half_w = footprint.half_length_m, footprint.half_width_m
     corners = np.array([[half_l, half_w], [half_l, -half_w], [-half_l, half_w], [-half_l, -half_w]])
     velocities = np.column_stack([vx - omega * corners[:, 1], vy + omega * corners[:, 0]])  # (4, 2)
-    angles = np.arange(BLIND_SECTORS) * (2.0 * math.pi / BLIND_SECTORS)
-    directions = np.column_stack([np.cos(angles), np.sin(angles)])  # (S, 2) sector centres
-    half_sector = math.pi / BLIND_SECTORS  # a corner moving at a sector's edge still enters it
-    reach = (velocities @ directions.T) > -np.linalg.norm(velocities, axis=1)[:, None] * math.sin(half_sector)
-    return np.asarray(np.any(reach & (np.linalg.norm(velocities, axis=1)[:, None] > 0.0), axis=0))
+    speeds = np.linalg.norm(velocities, axis=1)[:, None]
+    # a corner moving at a sector's edge still enters it
+    reach = (velocities @ _SECTOR_DIRECTIONS.T) > -speeds * math.sin(math.pi / BLIND_SECTORS)
+    return np.asarray(np.any(reach & (speeds > 0.0), axis=0))
 
 
 class BlindCheck:
