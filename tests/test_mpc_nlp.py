@@ -10,6 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from services.mpc import nlp
 from services.mpc.bench import integrate
 from services.mpc.cost import SLACK_QUADRATIC
 from services.mpc.nlp import MpcController, MpcInputError, MpcPolicy, MpcSolution
@@ -521,20 +522,25 @@ def test_a_post_dead_ahead_is_passed_with_the_margin(solver: str) -> None:
     assert least >= footprint.margin_m
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "rti"])
-def test_an_episode_solves_alike_whatever_ran_before_it(solver: str) -> None:
-    """start_episode gives the solvers fresh memory: a closed loop after two others solves bit for
-    bit as on a new controller. osqp keeps its workspace between calls, so reset alone let the last
-    bits of an RTI step depend on the previous episodes; and a new buffer of the same function got
-    the memory that an earlier one released, so the third episode ran on the first one's workspace
-    (1e-14 apart after 30 ticks, where one episode before it showed nothing)."""
+@pytest.mark.parametrize(("solver", "retired"), [("ipopt", 32), ("rti", 32), ("rti", 1)])
+def test_an_episode_solves_alike_whatever_ran_before_it(
+    solver: str, retired: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """start_episode gives the solvers fresh memory: a closed loop after three others solves bit
+    for bit as on a new controller. osqp keeps its workspace between calls, so reset alone let the
+    last bits of an RTI step depend on the previous episodes; and a new buffer of the same function
+    got the memory that an earlier one released, so the third episode ran on the first one's
+    workspace (1e-14 apart after 30 ticks, where one episode before it showed nothing). With one
+    retired buffer, the function is copied anew from its serialization too."""
+    monkeypatch.setattr(nlp, "RETIRED_BUFFERS", retired)
     params = MpcParams(horizon=N, solver=solver)
     fresh = MpcController(params, LIMITS)
     fresh.start_episode()
     expected, _ = closed_loop(fresh, disc(2.5, 0.3), ticks=30)
     used = MpcController(params, LIMITS)
-    for before in (np.vstack([disc(1.5, -0.3), disc(3.0, 0.4)]), np.vstack([disc(1.2, -0.2), disc(2.0, 0.5)])):
-        closed_loop(used, before, ticks=30)
+    earlier = (disc(1.5, -0.3), disc(3.0, 0.4)), (disc(1.2, -0.2), disc(2.0, 0.5)), (disc(1.8, 0.2), disc(2.6, -0.4))
+    for before in earlier:
+        closed_loop(used, np.vstack(before), ticks=30)
         used.start_episode()
     again, _ = closed_loop(used, disc(2.5, 0.3), ticks=30)
     assert np.array_equal(again, expected)

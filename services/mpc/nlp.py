@@ -108,6 +108,7 @@ RTI_MAX_RESIDUAL = 0.02
 RTI_COST_JUMP = 2.0  # accepted cost <= RTI_COST_JUMP * cost(shifted guess) + RTI_COST_SLACK
 RTI_COST_SLACK = 1.0
 RTI_STEPS = 2  # SQP steps at most per tick before the IPOPT fallback (the second only on a residual)
+RETIRED_BUFFERS = 32  # used buffers a function keeps alive (about 0.5 MB each) before ``fresh`` copies it anew
 
 # Clearance constraint inputs: half-planes are looked for this far from each disc's warm-start
 # position [m], among returns thinned to one per CLEARANCE_VOXEL_M cell [m] (a plane covers the
@@ -196,10 +197,17 @@ class _BufferedCall:
     every call (the buffer would otherwise keep pointing at the previous call's arrays).
     """
 
-    def __init__(self, function: ca.Function, outputs: tuple[str, ...], serialized: str | None = None) -> None:
+    def __init__(
+        self,
+        function: ca.Function,
+        outputs: tuple[str, ...],
+        serialized: str | None = None,
+        retired: tuple[_BufferedCall, ...] = (),
+    ) -> None:
         self._function = function
         self._names = outputs
-        self._serialized = serialized  # the function's serialization, made by the first ``fresh``
+        self._serialized = serialized  # the function's serialization, made when ``fresh`` first copies it
+        self._retired = retired  # used buffers of the same function, kept alive (see ``fresh``)
         self._used = False
         self._buffer: Any  # casadi's stubs lack the one-argument (memoryview) form of set_arg
         self._buffer, self._trigger = function.buffer()
@@ -228,11 +236,16 @@ class _BufferedCall:
 
     def fresh(self) -> _BufferedCall:
         """The same function with memory untouched by any call: ``self`` while it has not been
-        called, else a private copy deserialized from the function's serialization. A new buffer of
-        the same function would not do: CasADi hands it a memory that an earlier buffer released,
-        with that buffer's state (osqp's workspace, its step size rho among it) still in it."""
+        called, else a new buffer. CasADi hands a new buffer the memory that an earlier buffer
+        released, with that buffer's state (osqp's workspace, its step size rho among it) still in
+        it, so the used buffers are kept alive: a new buffer then gets a memory of its own (0.6 ms,
+        where deserializing a copy of the function took 70 ms, and serializing it 50 ms more the
+        first time). After ``RETIRED_BUFFERS`` of them, a private copy deserialized from the
+        function's serialization starts afresh, and the old memories go with the old function."""
         if not self._used:
             return self
+        if len(self._retired) < RETIRED_BUFFERS:
+            return _BufferedCall(self._function, self._names, self._serialized, (*self._retired, self))
         if self._serialized is None:
             self._serialized = self._function.serialize()
         return _BufferedCall(ca.Function.deserialize(self._serialized), self._names, self._serialized)
