@@ -93,18 +93,17 @@ class Footprint:
     def paired_clearance_matrix(self, poses: ArrayLike, points: ArrayLike) -> FloatArray:
         """Signed distance of points (m, n, 2) to the rectangle at poses (m, 3), pose i against its
         own points i (those predicted at that pose's time), (m, n) [m]; (1, n, 2) is every pose's."""
+        from shared.footprint_distance import rectangle_distances  # numba, only where distances are measured
+
         poses_arr = np.asarray(poses, dtype=float).reshape(-1, 3)
         pts = np.asarray(points, dtype=float)
-        dx = pts[..., 0] - poses_arr[:, None, 0]
-        dy = pts[..., 1] - poses_arr[:, None, 1]
-        c = np.cos(poses_arr[:, 2])[:, None]
-        s = np.sin(poses_arr[:, 2])[:, None]
-        # Into the body frame, folded into the first quadrant, then measured against the corner.
-        qx = np.abs(c * dx + s * dy) - self.half_length_m
-        qy = np.abs(-s * dx + c * dy) - self.half_width_m
-        outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-        inside = np.minimum(np.maximum(qx, qy), 0.0)
-        return np.asarray(outside + inside, dtype=float)
+        pts = pts.reshape(1, *pts.shape) if pts.ndim == 2 else pts
+        if pts.ndim != 3 or pts.shape[2] != 2:
+            raise ValueError(f"points must have shape (m, n, 2) or (n, 2), got {pts.shape}")
+        np.broadcast_shapes((len(poses_arr), 1), pts.shape[:2])  # a ValueError for shapes that do not pair up
+        c, s = np.cos(poses_arr[:, 2]), np.sin(poses_arr[:, 2])
+        xy = np.ascontiguousarray(poses_arr[:, :2])
+        return rectangle_distances(xy, c, s, np.ascontiguousarray(pts), self.half_length_m, self.half_width_m)
 
     def covering_discs(self, count: int) -> tuple[FloatArray, float]:
         """``count`` equal discs along body x whose union covers the rectangle.

@@ -60,6 +60,30 @@ def test_distance_matches_dense_sampling_outside(x: float, y: float, yaw: float,
         assert signed >= brute - 2e-3
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 100_000), poses=st.integers(1, 40), points=st.integers(0, 300), paired=st.booleans())
+def test_clearance_matrix_is_numpys_formula_to_the_last_bit(seed: int, poses: int, points: int, paired: bool) -> None:
+    """The compiled distances are numpy's, element by element, to the bit: body-frame fold,
+    np.maximum and np.minimum (NaN and signed zeros included), np.hypot; points on the edges and
+    corners, at the centre, NaN and inf among them."""
+    rng = np.random.default_rng(seed)
+    footprint = Footprint()
+    pose_array = np.column_stack([rng.normal(0.0, 2.0, (poses, 2)), rng.uniform(-7.0, 7.0, poses)])
+    pose_array[0] = (0.0, 0.0, 0.0)
+    hl, hw = footprint.half_length_m, footprint.half_width_m
+    cloud = np.vstack([rng.normal(0.0, 2.0, (points, 2)), [[hl, hw], [-hl, 0.0], [0.0, -hw], [0.0, 0.0], [-0.0, hw]]])
+    cloud[rng.integers(0, len(cloud), 2)] = rng.choice([np.nan, np.inf, -np.inf])
+    pts = (
+        np.repeat(cloud[None], poses, axis=0) + rng.normal(0.0, 0.01, (poses, len(cloud), 2)) if paired else cloud[None]
+    )
+    with np.errstate(invalid="ignore"):
+        dx, dy = pts[..., 0] - pose_array[:, None, 0], pts[..., 1] - pose_array[:, None, 1]
+        c, s = np.cos(pose_array[:, 2])[:, None], np.sin(pose_array[:, 2])[:, None]
+        qx, qy = np.abs(c * dx + s * dy) - hl, np.abs(-s * dx + c * dy) - hw
+        expected = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
+    assert footprint.paired_clearance_matrix(pose_array, pts).tobytes() == expected.tobytes()
+
+
 def test_clearances_are_the_per_pose_minimum() -> None:
     rng = np.random.default_rng(3)
     poses = np.column_stack([rng.uniform(-1, 1, 7), rng.uniform(-1, 1, 7), rng.uniform(-3, 3, 7)])

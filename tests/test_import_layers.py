@@ -34,6 +34,7 @@ FUNCTION_IMPORTS = {  # (module, function): why its imports wait until it runs
     ("navstack.up", "up"): "the Foxglove SDK with --foxglove",
     ("services.sim.tools", "world_show"): "matplotlib, for world show only",
     ("services.sim.tools", "_draw_dynamic"): "matplotlib, for world show only",
+    ("shared.footprint", "paired_clearance_matrix"): "numba, where distances are measured, not at every start",
 }
 
 
