@@ -177,43 +177,24 @@ def filter_cloud(points: ArrayLike, robot_xy: ArrayLike, params: GridParams) -> 
     if cloud.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {cloud.shape}")
     rx, ry = as_xy(robot_xy, "robot_xy")
-    return _obstacle_returns(
-        np.ascontiguousarray(cloud),
-        rx,
-        ry,
-        params.ground_z_m,
-        params.max_z_m,
-        params.self_radius_m,
-        params.max_range_m,
-    )
+    cloud = np.ascontiguousarray(cloud)
+    keep = _obstacle_mask(cloud, rx, ry, params.ground_z_m, params.max_z_m, params.self_radius_m, params.max_range_m)
+    return np.compress(keep, cloud, axis=0)
 
 
-@numba.njit(
-    "float64[:, ::1](float64[:, ::1], float64, float64, float64, float64, float64, float64)", cache=True, nogil=True
-)
-def _obstacle_returns(
+@numba.njit("bool_[::1](float64[:, ::1], float64, float64, float64, float64, float64, float64)", cache=True, nogil=True)
+def _obstacle_mask(
     cloud: FloatArray, rx: float, ry: float, ground: float, top: float, self_radius: float, max_range: float
-) -> FloatArray:
-    """The loop of ``filter_cloud``, compiled: one pass over the returns, keeping them in order
-    (the numpy version, five masks and two compressions of a 5,760-return scan, cost about
-    0.15 ms, and every scan goes through it three times: in the mapper, the MPC and the monitor).
-    The horizontal distance is libm's hypot, as numpy's."""
+) -> NDArray[np.bool_]:
+    """The test of ``filter_cloud``, compiled: one pass over the returns (the numpy version, five
+    masks over a 5,760-return scan, cost about 0.1 ms, and every scan is filtered three times: in
+    the mapper, the MPC and the monitor). The horizontal distance is libm's hypot, as numpy's."""
     keep = np.zeros(cloud.shape[0], dtype=np.bool_)
-    kept = 0
     for i in range(cloud.shape[0]):
         x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
-        if not (math.isfinite(x) and math.isfinite(y) and ground <= z <= top):  # NaN fails the band too
-            continue
-        if self_radius <= math.hypot(x - rx, y - ry) <= max_range:
-            keep[i] = True
-            kept += 1
-    out = np.empty((kept, 3))
-    row = 0
-    for i in range(cloud.shape[0]):
-        if keep[i]:
-            out[row] = cloud[i]
-            row += 1
-    return out
+        if math.isfinite(x) and math.isfinite(y) and ground <= z <= top:  # NaN fails the band too
+            keep[i] = self_radius <= math.hypot(x - rx, y - ry) <= max_range
+    return keep
 
 
 def grid_geometry(center_xy: ArrayLike, params: GridParams) -> tuple[tuple[float, float], int]:

@@ -286,7 +286,7 @@ def _linked_components(points: FloatArray, link: float) -> NDArray[np.int64]:
 def clusters(xy: ArrayLike, params: MoverParams) -> list[Cluster]:
     """The candidate clusters (small enough to track) of one scan's (n, 2) returns."""
     points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    points = np.ascontiguousarray(finite_rows(points))
+    points = finite_rows(points)  # a new C-contiguous array
     if len(points) == 0:
         return []
     cells = np.floor(points / params.voxel_m).astype(np.int64)

@@ -80,44 +80,33 @@ def height_band(points: ArrayLike, ground_z_m: float, max_z_m: float) -> FloatAr
     """The (M, 2) world-frame xy of the finite returns between the ground and overhead heights, in
     cloud order (once per cloud; ``within_reach`` then picks those near a pose)."""
     cloud = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    return _height_band(cloud, ground_z_m, max_z_m)
+    return np.compress(_in_band(cloud, ground_z_m, max_z_m), cloud[:, :2], axis=0)
 
 
-@numba.njit("float64[:, ::1](float64[:, ::1], float64, float64)", cache=True, nogil=True)
-def _height_band(cloud: FloatArray, ground: float, top: float) -> FloatArray:
-    """The loop of ``height_band``, compiled (one pass, where numpy took five masks and two copies)."""
+@numba.njit("bool_[::1](float64[:, ::1], float64, float64)", cache=True, nogil=True)
+def _in_band(cloud: FloatArray, ground: float, top: float) -> NDArray[np.bool_]:
+    """The test of ``height_band``, compiled (one pass, where numpy took five masks)."""
     keep = np.zeros(cloud.shape[0], dtype=np.bool_)
     for i in range(cloud.shape[0]):
         x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
-        keep[i] = math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and ground <= z <= top
-    out = np.empty((int(keep.sum()), 2))
-    row = 0
-    for i in range(cloud.shape[0]):
-        if keep[i]:
-            out[row, 0], out[row, 1] = cloud[i, 0], cloud[i, 1]
-            row += 1
-    return out
+        keep[i] = math.isfinite(x) and math.isfinite(y) and ground <= z <= top  # NaN fails the band too
+    return keep
 
 
 def within_reach(xy: FloatArray, pose: ArrayLike, reach_m: float) -> FloatArray:
     """The points of ``xy`` (M, 2) within ``reach_m`` [m] of the pose's position, in order."""
     x, y = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3)[:2])
-    return _within_reach(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2), x, y, reach_m)
+    points = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    return np.compress(_within_reach(points, x, y, reach_m), points, axis=0)
 
 
-@numba.njit("float64[:, ::1](float64[:, ::1], float64, float64, float64)", cache=True, nogil=True)
-def _within_reach(xy: FloatArray, x: float, y: float, reach: float) -> FloatArray:
-    """The loop of ``within_reach``: libm's hypot, as numpy's."""
+@numba.njit("bool_[::1](float64[:, ::1], float64, float64, float64)", cache=True, nogil=True)
+def _within_reach(xy: FloatArray, x: float, y: float, reach: float) -> NDArray[np.bool_]:
+    """The test of ``within_reach``: libm's hypot, as numpy's."""
     keep = np.zeros(xy.shape[0], dtype=np.bool_)
     for i in range(xy.shape[0]):
         keep[i] = math.hypot(xy[i, 0] - x, xy[i, 1] - y) <= reach
-    out = np.empty((int(keep.sum()), 2))
-    row = 0
-    for i in range(xy.shape[0]):
-        if keep[i]:
-            out[row] = xy[i]
-            row += 1
-    return out
+    return keep
 
 
 def reach_m(command: Command, footprint: Footprint, params: MonitorParams) -> float:
@@ -257,39 +246,26 @@ def sector_returns(points: ArrayLike, pose: ArrayLike, footprint: Footprint, max
     reported as the maximum range is no return) horizontally, the ground included."""
     cloud = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-    xy, dx, dy, near = _in_range(cloud, x, y, max_range_m, footprint.circumscribed_radius_m)
-    keep = np.ones(len(xy), dtype=bool)
-    keep[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0  # farther out is outside the rectangle
+    distance = _horizontal_distances(cloud, x, y)
+    keep = distance < max_range_m
+    xy = np.compress(keep, cloud[:, :2], axis=0)
+    dx, dy = xy[:, 0] - x, xy[:, 1] - y
+    near = distance[keep] <= footprint.circumscribed_radius_m  # farther out is outside the rectangle
+    inside = np.ones(len(xy), dtype=bool)
+    inside[near] = footprint.distance((x, y, yaw), xy[near]) > 0.0
     # numpy's arctan2 on contiguous arrays (its SIMD loop; libm's differs in the last bit now and then)
-    return _sector_counts(np.arctan2(dy[keep], dx[keep]) - yaw + math.pi / BLIND_SECTORS)
+    return _sector_counts(np.arctan2(dy[inside], dx[inside]) - yaw + math.pi / BLIND_SECTORS)
 
 
-@numba.njit(
-    "Tuple((float64[:, ::1], float64[::1], float64[::1], bool_[::1]))"
-    "(float64[:, ::1], float64, float64, float64, float64)",
-    cache=True,
-    nogil=True,
-)
-def _in_range(
-    cloud: FloatArray, x: float, y: float, max_range: float, near_radius: float
-) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
-    """The finite returns horizontally nearer than ``max_range`` to (x, y): their x, y, their
-    offsets dx and dy from (x, y), and whether they lie within ``near_radius`` (libm's hypot, as
+@numba.njit("float64[::1](float64[:, ::1], float64, float64)", cache=True, nogil=True)
+def _horizontal_distances(cloud: FloatArray, x: float, y: float) -> FloatArray:
+    """Each return's horizontal distance from (x, y), inf for a non-finite one (libm's hypot, as
     numpy's)."""
     distance = np.full(cloud.shape[0], np.inf)
     for i in range(cloud.shape[0]):
         if math.isfinite(cloud[i, 0]) and math.isfinite(cloud[i, 1]) and math.isfinite(cloud[i, 2]):
             distance[i] = math.hypot(cloud[i, 0] - x, cloud[i, 1] - y)
-    count = int((distance < max_range).sum())
-    xy, dx, dy, near = np.empty((count, 2)), np.empty(count), np.empty(count), np.zeros(count, dtype=np.bool_)
-    row = 0
-    for i in range(cloud.shape[0]):
-        if distance[i] < max_range:
-            xy[row, 0], xy[row, 1] = cloud[i, 0], cloud[i, 1]
-            dx[row], dy[row] = cloud[i, 0] - x, cloud[i, 1] - y
-            near[row] = distance[i] <= near_radius
-            row += 1
-    return xy, dx, dy, near
+    return distance
 
 
 @numba.njit("int64[::1](float64[::1])", cache=True, nogil=True)
